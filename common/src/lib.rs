@@ -1,0 +1,28 @@
+//! What the cpl actor and learner must agree on.
+//!
+//! # Layout
+//!
+//! - [`rng`]: the portable seeded generator every random choice goes through.
+//! - [`grid`]: cells, obstacles, actions, shortest-path distance tables.
+//! - [`world`]: MAPF instances and seeded random worlds.
+//! - [`movingai`]: the `.map` / `.scen` benchmark formats, read and written.
+//! - [`env`]: the environment: movement and collision rules, Table I
+//!   rewards, the team reward, episode ends.
+//! - [`obs`]: the agent window, goal vector and one-hot index, and the global
+//!   state, rendered into caller buffers for a batch of agents.
+//! - [`metrics`]: CA, CO, SR, MS, CR, TM per episode and their means.
+
+pub mod env;
+pub mod grid;
+pub mod metrics;
+pub mod movingai;
+pub mod obs;
+pub mod rng;
+pub mod world;
+
+pub use env::{Env, Outcome, Rewards, Step, DEFAULT_MAX_STEPS};
+pub use grid::{Action, Cell, Grid};
+pub use metrics::{EpisodeMetrics, MetricMeans};
+pub use obs::{AgentIndex, ObsLayout, Observer};
+pub use rng::Rng;
+pub use world::{Instance, WorldSpec};
