@@ -1,1 +1,138 @@
-fn main(){}
+//! `cpl-actor`: generate instances and evaluate policies on them.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use anyhow::{Context, Result, bail};
+use clap::{Parser, Subcommand};
+use cpl_actor::eval::{EvalOptions, evaluate};
+use cpl_actor::generate::generate;
+use cpl_actor::instances::{Filter, discover};
+use cpl_actor::policy::PolicySpec;
+use cpl_actor::summary::{Reference, summarize, write_summaries};
+use cpl_common::{DEFAULT_MAX_STEPS, WorldSpec};
+
+#[derive(Parser)]
+#[command(name = "cpl-actor", version, about = "cpl actor: MAPF instances, policies and the evaluation harness")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write seeded random worlds as MovingAI .map/.scen pairs named {agents}_{density}_{id}.
+    Generate {
+        /// Grid side (square worlds).
+        #[arg(long, default_value_t = 20)]
+        size: u32,
+        /// Obstacle probability per cell, in [0, 1).
+        #[arg(long, default_value_t = 0.0)]
+        density: f64,
+        #[arg(long, default_value_t = 8)]
+        agents: usize,
+        #[arg(long, default_value_t = 100)]
+        count: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run a policy on every selected instance and write result files and summaries.
+    Eval {
+        /// random, greedy or pibt.
+        #[arg(long)]
+        policy: String,
+        /// Directory of {agents}_{density}_{id}.map/.scen pairs.
+        #[arg(long)]
+        instances: PathBuf,
+        /// Keep only these agent counts (repeatable).
+        #[arg(long = "agents")]
+        agents: Vec<usize>,
+        /// Keep only these densities (repeatable).
+        #[arg(long = "density")]
+        densities: Vec<f64>,
+        /// Where result files and summary.csv / summary.md go.
+        #[arg(long)]
+        out: PathBuf,
+        /// A CSV of reference results (instance,...,solved,makespan,...) to compare with.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Step cap per episode.
+        #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
+        max_steps: u32,
+        /// Base seed of the policy's randomness (tie-breaking).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Worker threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Generate { size, density, agents, count, seed, out } => {
+            let spec = WorldSpec { width: size, height: size, density, agents };
+            let maps = generate(&spec, count, seed, &out).context("generating instances")?;
+            tracing::info!(count = maps.len(), out = %out.display(), "wrote instances");
+        }
+        Command::Eval {
+            policy,
+            instances,
+            agents,
+            densities,
+            out,
+            reference,
+            max_steps,
+            seed,
+            threads,
+            quiet,
+        } => {
+            let policy: PolicySpec = policy.parse()?;
+            if max_steps == 0 {
+                bail!("--max-steps must be at least 1");
+            }
+            if let Some(n) = threads {
+                rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting worker threads")?;
+            }
+            let reference = reference.map(|p| Reference::read(&p)).transpose().context("reading the reference")?;
+            let files = discover(&instances, &Filter { agents, densities })?;
+            tracing::info!(instances = files.len(), policy = %policy, "evaluating");
+            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, progress: !quiet };
+            let started = std::time::Instant::now();
+            let results = evaluate(&files, &opts, &out)?;
+            let cells = summarize(&results, reference.as_ref());
+            let title = format!("{policy} on {}", instances.display());
+            write_summaries(&out, &title, &cells, reference.as_ref())?;
+            let solved = results.iter().filter(|r| r.metrics.success).count();
+            tracing::info!(
+                solved,
+                instances = results.len(),
+                seconds = format!("{:.2}", started.elapsed().as_secs_f64()),
+                out = %out.display(),
+                "done"
+            );
+        }
+    }
+    Ok(())
+}

@@ -329,9 +329,9 @@ impl Env {
         let k = self.pos.len();
         self.worklist.clear();
         // Rule 1, and the intended targets.
-        for i in 0..k {
+        for (i, &action) in actions.iter().enumerate() {
             let here = self.pos[i];
-            match self.grid.apply(here, actions[i]) {
+            match self.grid.apply(here, action) {
                 None => {
                     self.co += 1;
                     self.target[i] = here;

@@ -161,7 +161,7 @@ impl Grid {
                 t
             }
             Action::Left => {
-                if c % w == 0 {
+                if c.is_multiple_of(w) {
                     return None;
                 }
                 c - 1

@@ -17,8 +17,8 @@
 //! 3. the agent's own goal.
 //!
 //! A goal outside the window is projected onto the window's border along the
-//! ray from the agent to the goal: offset `(dx, dy)` with `m = max(|dx|, |dy|)
-//! > r` is drawn at `(round(dx * r / m), round(dy * r / m))`, halves rounded away
+//! ray from the agent to the goal: offset `(dx, dy)` with
+//! `m = max(|dx|, |dy|) > r` is drawn at `(round(dx * r / m), round(dy * r / m))`, halves rounded away
 //! from zero. Projection applies to channel 2 and channel 3 alike.
 //!
 //! The vector input is `[ux, uy, dist, index...]`: the unit vector from the
@@ -66,7 +66,7 @@ impl ObsLayout {
     }
 
     pub fn validate(&self) -> Result<(), ObsError> {
-        if self.fov % 2 == 0 || self.fov > 255 {
+        if self.fov.is_multiple_of(2) || self.fov > 255 {
             return Err(ObsError::Fov(self.fov));
         }
         Ok(())
@@ -96,8 +96,14 @@ pub enum ObsError {
 
 const NONE: u32 = u32::MAX;
 
+/// Up to this many agents, the goals channel is filled by visiting every
+/// other agent (branch-free); above it, by scanning the window's cells, so
+/// the cost per agent stays bounded by the window size.
+const DIRECT_GOALS_MAX_AGENTS: usize = 128;
+
 /// Renders observations for one grid. Holds the grid padded by the window
-/// radius, so a window row is one copy; build one per grid and reuse it.
+/// radius, so a window row is one copy, and a table of projected goal cells;
+/// build one per grid and reuse it.
 #[derive(Clone, Debug)]
 pub struct Observer {
     layout: ObsLayout,
@@ -106,8 +112,30 @@ pub struct Observer {
     padded_width: usize,
     /// 1.0 for obstacles and for the off-map border.
     obstacles: Vec<f32>,
+    /// 1.0 where an agent stands, during an `encode` call; 0.0 otherwise.
+    agent_map: Vec<f32>,
     /// Agent id per padded cell during an `encode` call, `NONE` otherwise.
     occupant: Vec<u32>,
+    /// Window cell of every goal offset `(dx, dy)` the grid allows,
+    /// projected onto the border where needed: index
+    /// `(dy + H - 1) * (2W - 1) + dx + W - 1`.
+    projected: Vec<u16>,
+    /// Agent coordinates of the current call.
+    xs: Vec<i32>,
+    ys: Vec<i32>,
+    /// Goal coordinates of the current call (divisions hoisted out of the
+    /// pairwise loop, where they dominated).
+    gxs: Vec<i32>,
+    gys: Vec<i32>,
+    /// Agents in view of the agent being rendered (one spare slot).
+    shown: Vec<u32>,
+    /// Agents sorted by row: `by_row[row_start[y]..row_start[y + 1]]` are
+    /// the agents in row `y`, `by_row_x` their columns.
+    row_start: Vec<u32>,
+    by_row: Vec<u32>,
+    by_row_x: Vec<i32>,
+    /// Next free slot of each row while sorting.
+    row_fill: Vec<u32>,
 }
 
 impl Observer {
@@ -124,13 +152,30 @@ impl Observer {
                 obstacles[(y + r) * pw + x + r] = if blocked { 1.0 } else { 0.0 };
             }
         }
+        let mut projected = Vec::with_capacity((2 * w - 1) * (2 * h - 1));
+        for dy in -(h as i32 - 1)..=(h as i32 - 1) {
+            for dx in -(w as i32 - 1)..=(w as i32 - 1) {
+                projected.push(window_index(dx, dy, r) as u16);
+            }
+        }
         Ok(Observer {
             layout,
             width: w,
             height: h,
             padded_width: pw,
             obstacles,
+            agent_map: vec![0.0; pw * ph],
             occupant: vec![NONE; pw * ph],
+            projected,
+            xs: Vec::new(),
+            ys: Vec::new(),
+            gxs: Vec::new(),
+            gys: Vec::new(),
+            shown: Vec::new(),
+            row_start: Vec::new(),
+            by_row: Vec::new(),
+            by_row_x: Vec::new(),
+            row_fill: Vec::new(),
         })
     }
 
@@ -148,6 +193,18 @@ impl Observer {
         windows: &mut [f32],
         vectors: &mut [f32],
     ) -> Result<(), ObsError> {
+        self.encode_with(positions, goals, index, windows, vectors, DIRECT_GOALS_MAX_AGENTS)
+    }
+
+    fn encode_with(
+        &mut self,
+        positions: &[Cell],
+        goals: &[Cell],
+        index: AgentIndex,
+        windows: &mut [f32],
+        vectors: &mut [f32],
+        direct_goals_max_agents: usize,
+    ) -> Result<(), ObsError> {
         let k = positions.len();
         let lay = self.layout;
         check_len("window", windows.len(), k * lay.window_len())?;
@@ -158,42 +215,105 @@ impl Observer {
         if index == AgentIndex::OneHot && k > lay.index_width {
             return Err(ObsError::IndexWidth { agents: k, width: lay.index_width });
         }
-        let (fov, r, pw, w) = (lay.fov, lay.fov / 2, self.padded_width, self.width);
+        let (fov, r, pw, w, h) = (lay.fov, lay.fov / 2, self.padded_width, self.width, self.height);
         let area = fov * fov;
-        let xy = |c: Cell| ((c as usize % w) as i32, (c as usize / w) as i32);
-        for (i, &p) in positions.iter().enumerate() {
-            let (x, y) = xy(p);
-            self.occupant[(y as usize + r) * pw + x as usize + r] = i as u32;
+        let ri = r as i32;
+        // Row stride of the projection table, and its entry for offset (0, 0).
+        let stride = 2 * w as i32 - 1;
+        let origin = (h as i32 - 1) * stride + w as i32 - 1;
+        self.xs.clear();
+        self.ys.clear();
+        self.gxs.clear();
+        self.gys.clear();
+        for &g in goals {
+            self.gxs.push((g as usize % w) as i32);
+            self.gys.push((g as usize / w) as i32);
         }
-        for (i, (&p, &g)) in positions.iter().zip(goals).enumerate() {
-            let (x, y) = xy(p);
-            let (x, y) = (x as usize, y as usize);
+        for (i, &p) in positions.iter().enumerate() {
+            let (x, y) = (p as usize % w, p as usize / w);
+            self.xs.push(x as i32);
+            self.ys.push(y as i32);
+            let padded = (y + r) * pw + x + r;
+            self.occupant[padded] = i as u32;
+            self.agent_map[padded] = 1.0;
+        }
+        let direct = k <= direct_goals_max_agents;
+        if direct {
+            // Counting sort of the agents by row.
+            self.shown.resize(k + 1, 0);
+            self.row_start.clear();
+            self.row_start.resize(h + 1, 0);
+            for &y in &self.ys {
+                self.row_start[y as usize + 1] += 1;
+            }
+            for y in 0..h {
+                self.row_start[y + 1] += self.row_start[y];
+            }
+            self.by_row.resize(k, 0);
+            self.by_row_x.resize(k, 0);
+            self.row_fill.clear();
+            self.row_fill.extend_from_slice(&self.row_start[..h]);
+            for (i, &y) in self.ys.iter().enumerate() {
+                let at = self.row_fill[y as usize] as usize;
+                self.row_fill[y as usize] += 1;
+                self.by_row[at] = i as u32;
+                self.by_row_x[at] = self.xs[i];
+            }
+        }
+        for i in 0..k {
+            let (xi, yi) = (self.xs[i], self.ys[i]);
+            let (x, y) = (xi as usize, yi as usize);
             let win = &mut windows[i * lay.window_len()..(i + 1) * lay.window_len()];
             let (obst, rest) = win.split_at_mut(area);
             let (agents, rest) = rest.split_at_mut(area);
+            rest.fill(0.0);
             let (their_goals, own_goal) = rest.split_at_mut(area);
             // In padded coordinates the window's top-left cell is (x, y).
             for wy in 0..fov {
                 let row = (y + wy) * pw + x;
-                obst[wy * fov..(wy + 1) * fov].copy_from_slice(&self.obstacles[row..row + fov]);
+                copy_row(&mut obst[wy * fov..(wy + 1) * fov], &self.obstacles[row..row + fov]);
+                copy_row(&mut agents[wy * fov..(wy + 1) * fov], &self.agent_map[row..row + fov]);
             }
-            agents.fill(0.0);
-            their_goals.fill(0.0);
-            own_goal.fill(0.0);
-            for wy in 0..fov {
-                let row = (y + wy) * pw + x;
-                for (wx, &j) in self.occupant[row..row + fov].iter().enumerate() {
-                    if j != NONE && j as usize != i {
-                        agents[wy * fov + wx] = 1.0;
-                        let (gx, gy) = xy(goals[j as usize]);
-                        their_goals[window_index(gx - x as i32, gy - y as i32, r)] = 1.0;
+            agents[r * fov + r] = 0.0; // not the agent itself
+            let goal_cell = |j: usize| {
+                let (dx, dy) = (self.gxs[j] - xi, self.gys[j] - yi);
+                self.projected[(origin + dy * stride + dx) as usize] as usize
+            };
+            if direct {
+                // Only agents in the window's rows can be in view, and they
+                // are one contiguous run of the row-sorted list. Among them,
+                // a branch-free compaction of those in view, then plain
+                // stores: a read-modify-write per agent would chain through
+                // memory, since far goals project onto few border cells.
+                let y0 = y.saturating_sub(r);
+                let y1 = (y + r).min(h - 1);
+                let run = self.row_start[y0] as usize..self.row_start[y1 + 1] as usize;
+                let (ids, row_xs) = (&self.by_row[run.clone()], &self.by_row_x[run]);
+                let shown = &mut self.shown[..=k];
+                let mut n = 0;
+                for (&j, &xj) in ids.iter().zip(row_xs) {
+                    let visible = ((xj - xi).abs() <= ri) & (j as usize != i);
+                    shown[n] = j;
+                    n += visible as usize;
+                }
+                for &j in &shown[..n] {
+                    let j = j as usize;
+                    let (dx, dy) = (self.gxs[j] - xi, self.gys[j] - yi);
+                    their_goals[self.projected[(origin + dy * stride + dx) as usize] as usize] = 1.0;
+                }
+            } else {
+                for wy in 0..fov {
+                    let row = (y + wy) * pw + x;
+                    for &j in &self.occupant[row..row + fov] {
+                        if j != NONE && j as usize != i {
+                            their_goals[goal_cell(j as usize)] = 1.0;
+                        }
                     }
                 }
             }
-            let (gx, gy) = xy(g);
-            let (dx, dy) = (gx - x as i32, gy - y as i32);
-            own_goal[window_index(dx, dy, r)] = 1.0;
+            own_goal[goal_cell(i)] = 1.0;
 
+            let (dx, dy) = (self.gxs[i] - xi, self.gys[i] - yi);
             let v = &mut vectors[i * lay.vector_len()..(i + 1) * lay.vector_len()];
             let dist = ((dx * dx + dy * dy) as f32).sqrt();
             let (ux, uy) = if dist > 0.0 { (dx as f32 / dist, dy as f32 / dist) } else { (0.0, 0.0) };
@@ -206,9 +326,10 @@ impl Observer {
                 onehot[i] = 1.0;
             }
         }
-        for &p in positions {
-            let (x, y) = xy(p);
-            self.occupant[(y as usize + r) * pw + x as usize + r] = NONE;
+        for i in 0..k {
+            let padded = (self.ys[i] as usize + r) * pw + self.xs[i] as usize + r;
+            self.occupant[padded] = NONE;
+            self.agent_map[padded] = 0.0;
         }
         Ok(())
     }
@@ -236,6 +357,19 @@ impl Observer {
     }
 }
 
+/// A window row is a few dozen bytes, and `copy_from_slice` of a length
+/// unknown at compile time is a call to `memcpy`, which cost more than the
+/// copy (measured: 11% of the step+obs benchmark). The default window side
+/// gets a fixed-size copy the compiler inlines.
+#[inline(always)]
+fn copy_row(dst: &mut [f32], src: &[f32]) {
+    const DEFAULT_FOV: usize = 11;
+    match (<&mut [f32; DEFAULT_FOV]>::try_from(&mut *dst), <&[f32; DEFAULT_FOV]>::try_from(src)) {
+        (Ok(d), Ok(s)) => *d = *s,
+        _ => dst.copy_from_slice(src),
+    }
+}
+
 fn check_len(what: &'static str, got: usize, expected: usize) -> Result<(), ObsError> {
     if got == expected { Ok(()) } else { Err(ObsError::Buffer { what, got, expected }) }
 }
@@ -257,4 +391,30 @@ pub fn project(dx: i32, dy: i32, r: i32) -> (i32, i32) {
     // round(d * r / m), halves away from zero, in integers.
     let scale = |d: i32| d.signum() * ((2 * d.abs() * r + m) / (2 * m));
     (scale(dx), scale(dy))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::rng::Rng;
+    use crate::world::WorldSpec;
+
+    #[test]
+    fn both_goal_channel_strategies_agree() {
+        for seed in 0..20 {
+            let spec = WorldSpec { width: 20, height: 17, density: 0.2, agents: 40 };
+            let w = spec.generate(&mut Rng::new(seed)).unwrap();
+            let layout = ObsLayout { fov: 11, index_width: 40 };
+            let mut obs = Observer::new(&w.grid, layout).unwrap();
+            let k = w.num_agents();
+            let mut out = [vec![0.0; k * layout.window_len()], vec![0.0; k * layout.window_len()]];
+            let mut vec_out = [vec![0.0; k * layout.vector_len()], vec![0.0; k * layout.vector_len()]];
+            for (n, limit) in [usize::MAX, 0].into_iter().enumerate() {
+                obs.encode_with(&w.starts, &w.goals, AgentIndex::OneHot, &mut out[n], &mut vec_out[n], limit)
+                    .unwrap();
+            }
+            assert_eq!(out[0], out[1], "seed {seed}");
+            assert_eq!(vec_out[0], vec_out[1]);
+        }
+    }
 }

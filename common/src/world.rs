@@ -18,6 +18,18 @@ pub struct Instance {
 }
 
 impl Instance {
+    /// An instance from `(x, y)` starts and goals; for tests and examples.
+    /// Panics on coordinates outside the grid.
+    pub fn from_xy(grid: Grid, starts: &[(u32, u32)], goals: &[(u32, u32)]) -> Instance {
+        let cell = |&(x, y): &(u32, u32)| {
+            assert!(x < grid.width() && y < grid.height(), "({x},{y}) is outside the grid");
+            grid.cell(x, y)
+        };
+        let starts = starts.iter().map(cell).collect();
+        let goals = goals.iter().map(cell).collect();
+        Instance { grid, starts, goals }
+    }
+
     pub fn num_agents(&self) -> usize {
         self.starts.len()
     }
@@ -147,20 +159,20 @@ mod tests {
 
     #[test]
     fn pinned_world_fingerprint() {
-        // A change to generation order changes every world; pin one.
+        // A change to the generator (draw order, region choice, placement)
+        // silently changes every world; pin one world exactly. The values
+        // were observed, not derived: update them only on purpose.
         let w = spec(0.3, 4).generate(&mut Rng::new(2024)).unwrap();
-        let fp: u64 = w
+        // FNV-1a over the obstacle mask, one byte (0 or 1) per cell.
+        let fnv = w
             .grid
             .blocked_mask()
             .iter()
-            .enumerate()
-            .filter(|(_, b)| **b)
-            .map(|(i, _)| i as u64 * 31 + 7)
-            .sum::<u64>()
-            + w.starts.iter().chain(&w.goals).map(|&c| c as u64).sum::<u64>();
-        let again = spec(0.3, 4).generate(&mut Rng::new(2024)).unwrap();
-        assert_eq!(w, again);
-        assert!(fp > 0);
+            .fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3));
+        assert_eq!(w.grid.obstacle_count(), 123);
+        assert_eq!(fnv, 0x4d7d_a477_6105_cc30);
+        assert_eq!(w.starts, vec![384, 265, 31, 182]);
+        assert_eq!(w.goals, vec![193, 14, 253, 266]);
     }
 
     #[test]

@@ -1,0 +1,138 @@
+//! Priority Inheritance with Backtracking (Okumura et al., IJCAI 2019; AIJ
+//! 2022), the classic fast rule-based MAPF planner, following the reference
+//! implementation `pypibt` (Kei18) step for step:
+//!
+//! - Priorities start at `dist(start, goal) / |V|`; after each step an agent
+//!   not on its goal gains 1, one on its goal drops to its fractional part.
+//! - Agents decide in decreasing priority. An agent tries its current cell
+//!   and its neighbours, shuffled (the tie-breaker) then stably sorted by
+//!   distance to its goal; it takes the first cell nobody has reserved whose
+//!   occupant is not moving into its own cell (no swaps), and an occupant
+//!   still undecided must then find a cell itself (priority inheritance) or
+//!   the candidate is dropped (backtracking).
+//!
+//! The resulting joint move is always free of vertex and edge conflicts, so
+//! the environment executes it unchanged.
+
+use cpl_common::{Action, Cell, Env, Rng};
+
+use super::{DistanceTables, Policy};
+
+const NONE: u32 = u32::MAX;
+
+#[derive(Debug)]
+pub struct Pibt {
+    dist: DistanceTables,
+    rng: Rng,
+    priority: Vec<f64>,
+    order: Vec<usize>,
+    from: Vec<Cell>,
+    to: Vec<Cell>,
+    occupied_now: Vec<u32>,
+    occupied_next: Vec<u32>,
+}
+
+impl Default for Pibt {
+    fn default() -> Self {
+        Pibt {
+            dist: DistanceTables::default(),
+            rng: Rng::new(0),
+            priority: Vec::new(),
+            order: Vec::new(),
+            from: Vec::new(),
+            to: Vec::new(),
+            occupied_now: Vec::new(),
+            occupied_next: Vec::new(),
+        }
+    }
+}
+
+impl Policy for Pibt {
+    fn reset(&mut self, env: &Env, seed: u64) {
+        self.dist.reset(env);
+        self.rng = Rng::new(seed);
+        let cells = env.grid().num_cells();
+        self.priority.clear();
+        self.priority.extend(
+            env.positions().iter().enumerate().map(|(i, &s)| self.dist.get(i, s) as f64 / cells as f64),
+        );
+        self.occupied_now.clear();
+        self.occupied_now.resize(cells, NONE);
+        self.occupied_next.clear();
+        self.occupied_next.resize(cells, NONE);
+    }
+
+    fn act(&mut self, env: &Env, actions: &mut [Action]) {
+        let k = env.num_agents();
+        self.from.clear();
+        self.from.extend_from_slice(env.positions());
+        self.to.clear();
+        self.to.resize(k, NONE);
+        for (i, &v) in self.from.iter().enumerate() {
+            self.occupied_now[v as usize] = i as u32;
+        }
+        self.order.clear();
+        self.order.extend(0..k);
+        let priority = &self.priority;
+        // Stable: equal priorities keep index order, as Python's sorted does.
+        self.order.sort_by(|&a, &b| priority[b].total_cmp(&priority[a]));
+        for n in 0..k {
+            let i = self.order[n];
+            if self.to[i] == NONE {
+                self.plan(env, i);
+            }
+        }
+        let grid = env.grid();
+        for (i, action) in actions.iter_mut().enumerate() {
+            *action = Action::between(grid.xy(self.from[i]), grid.xy(self.to[i])).unwrap_or(Action::Stay);
+            self.occupied_now[self.from[i] as usize] = NONE;
+            self.occupied_next[self.to[i] as usize] = NONE;
+            // The environment executes PIBT's conflict-free plan as is, so
+            // the planned cell is where the agent will be.
+            if self.to[i] != env.goals()[i] {
+                self.priority[i] += 1.0;
+            } else {
+                self.priority[i] -= self.priority[i].floor();
+            }
+        }
+    }
+}
+
+impl Pibt {
+    /// funcPIBT: finds a next cell for agent `i`; false if it must stay
+    /// (after which it has reserved its current cell).
+    fn plan(&mut self, env: &Env, i: usize) -> bool {
+        let here = self.from[i];
+        let mut candidates = [0 as Cell; 5];
+        let mut n = 0;
+        candidates[n] = here;
+        n += 1;
+        for c in env.grid().neighbours(here) {
+            candidates[n] = c;
+            n += 1;
+        }
+        let candidates = &mut candidates[..n];
+        self.rng.shuffle(candidates);
+        let table = self.dist.table(i);
+        candidates.sort_by_key(|&c| table[c as usize]);
+
+        for &v in candidates.iter() {
+            if self.occupied_next[v as usize] != NONE {
+                continue;
+            }
+            let j = self.occupied_now[v as usize];
+            if j != NONE && self.to[j as usize] == here {
+                continue; // j is moving into our cell: that would be a swap
+            }
+            self.to[i] = v;
+            self.occupied_next[v as usize] = i as u32;
+            if j != NONE && self.to[j as usize] == NONE && !self.plan(env, j as usize) {
+                continue;
+            }
+            return true;
+        }
+        self.to[i] = here;
+        self.occupied_next[here as usize] = i as u32;
+        false
+    }
+}
