@@ -1,0 +1,220 @@
+//! Black-box tests of the `cpl-actor` binary: `generate`, `eval`, their
+//! refusals, and the result files checked by the independent checker
+//! (`tools/check_results.py`, which shares no code with the writer).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn actor(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cpl-actor")).args(args).env("RUST_LOG", "warn").output().expect("run cpl-actor")
+}
+
+fn ok(args: &[&str]) -> Output {
+    let out = actor(args);
+    assert!(out.status.success(), "cpl-actor {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn fails(args: &[&str]) -> String {
+    let out = actor(args);
+    assert!(!out.status.success(), "cpl-actor {args:?} should have failed");
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// The shared benchmark set beside the checkout (`CPL_BENCHMARKS` overrides).
+fn shared_benchmarks() -> PathBuf {
+    let dir = std::env::var_os("CPL_BENCHMARKS")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| repo().join("../shared/benchmarks"));
+    assert!(
+        dir.join("pico-20x20").is_dir(),
+        "the shared benchmark set is not at {} (set CPL_BENCHMARKS to its folder)",
+        dir.display()
+    );
+    dir
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("cpl-actor-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+/// Runs the independent checker; returns its last line.
+fn check(instances: &Path, results: &Path) -> String {
+    let out = Command::new("python3")
+        .arg(repo().join("tools/check_results.py"))
+        .args(["--instances", s(instances), "--results", s(results), "--require-all"])
+        .output()
+        .expect("python3 is needed for the independent result checker");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(out.status.success(), "checker found violations:\n{}", &stdout[..stdout.len().min(4000)]);
+    stdout.lines().last().unwrap_or_default().to_string()
+}
+
+/// summary.csv rows keyed by (agents, density).
+fn summary(dir: &Path) -> Vec<(usize, String, Vec<f64>)> {
+    let text = std::fs::read_to_string(dir.join("summary.csv")).unwrap();
+    let mut lines = text.lines();
+    assert!(lines.next().unwrap().starts_with("agents,density,instances,CA,CO,SR,MS,CR,TM"));
+    lines
+        .map(|l| {
+            let f: Vec<&str> = l.split(',').collect();
+            (f[0].parse().unwrap(), f[1].to_string(), f[2..].iter().filter_map(|v| v.parse().ok()).collect())
+        })
+        .collect()
+}
+
+#[test]
+fn generate_is_deterministic_and_readable() {
+    let a = tmp("gen-a");
+    let b = tmp("gen-b");
+    for dir in [&a, &b] {
+        ok(&["generate", "--size", "12", "--density", "0.2", "--agents", "5", "--count", "4", "--seed", "9", "--out", s(dir)]);
+    }
+    let mut names: Vec<String> =
+        std::fs::read_dir(&a).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    names.sort();
+    assert_eq!(names.len(), 8);
+    assert_eq!(&names[..2], ["5_0.2_0.map", "5_0.2_0.scen"]);
+    for n in &names {
+        assert_eq!(std::fs::read(a.join(n)).unwrap(), std::fs::read(b.join(n)).unwrap(), "{n} differs between runs");
+    }
+    let inst = cpl_common::movingai::read_instance(&a.join("5_0.2_3.map"), &a.join("5_0.2_3.scen"), None).unwrap();
+    assert_eq!((inst.grid.width(), inst.num_agents()), (12, 5));
+    // A different seed gives different worlds.
+    let c = tmp("gen-c");
+    ok(&["generate", "--size", "12", "--density", "0.2", "--agents", "5", "--count", "1", "--seed", "10", "--out", s(&c)]);
+    assert_ne!(std::fs::read(a.join("5_0.2_0.map")).unwrap(), std::fs::read(c.join("5_0.2_0.map")).unwrap());
+}
+
+#[test]
+fn generate_refuses_bad_specs() {
+    let d = tmp("gen-bad");
+    assert!(fails(&["generate", "--density", "1.5", "--out", s(&d)]).contains("density 1.5 is out of range"));
+    assert!(fails(&["generate", "--agents", "0", "--out", s(&d)]).contains("agent count 0"));
+    assert!(fails(&["generate", "--size", "2", "--agents", "9", "--out", s(&d)]).contains("room for 9 agents"));
+}
+
+#[test]
+fn eval_refusals_say_what_is_wrong() {
+    let out = tmp("eval-refusals");
+    let inst = tmp("eval-refusals-inst");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "2", "--out", s(&inst)]);
+    let e = fails(&["eval", "--policy", "astar", "--instances", s(&inst), "--out", s(&out)]);
+    assert!(e.contains("unknown policy 'astar': expected one of random, greedy, pibt"), "{e}");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", "/nonexistent/cpl", "--out", s(&out)]);
+    assert!(e.contains("/nonexistent/cpl does not exist"), "{e}");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--agents", "64", "--out", s(&out)]);
+    assert!(e.contains("no instances in") && e.contains("agents 64"), "{e}");
+    // A malformed map is named with its line before anything runs.
+    std::fs::write(inst.join("3_0.0_1.map"), "type octile\nheight 8\nwidth 8\nmap\n........\n...x....\n").unwrap();
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out)]);
+    assert!(e.contains("3_0.0_1.map:6: column 3: 'x' is not a map cell"), "{e}");
+    assert!(!out.join("3_0.0_0.txt").exists(), "nothing runs when an instance is malformed");
+    // A scenario that does not fit its map.
+    let inst2 = tmp("eval-refusals-inst2");
+    std::fs::write(inst2.join("2_0.0_0.map"), "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n").unwrap();
+    std::fs::write(inst2.join("2_0.0_0.scen"), "version 1\n0\tm\t3\t2\t0\t0\t2\t1\t3\n0\tm\t3\t2\t1\t1\t0\t1\t1\n").unwrap();
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst2), "--out", s(&out)]);
+    assert!(e.contains("2_0.0_0.scen:3: start (1,1) is on an obstacle"), "{e}");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--reference", "/nonexistent.csv"]);
+    assert!(e.contains("cannot read /nonexistent.csv"), "{e}");
+}
+
+#[test]
+fn eval_on_generated_worlds_passes_the_checker() {
+    let inst = tmp("gen-eval-inst");
+    for (d, k) in [("0.0", "6"), ("0.3", "12")] {
+        ok(&["generate", "--size", "14", "--density", d, "--agents", k, "--count", "15", "--seed", "3", "--out", s(&inst)]);
+    }
+    for policy in ["random", "greedy", "pibt"] {
+        let out = tmp(&format!("gen-eval-{policy}"));
+        ok(&["eval", "--policy", policy, "--instances", s(&inst), "--out", s(&out), "--quiet", "--max-steps", "64"]);
+        // The checker's cap must match the run's.
+        let o = Command::new("python3")
+            .arg(repo().join("tools/check_results.py"))
+            .args(["--instances", s(&inst), "--results", s(&out), "--max-steps", "64", "--require-all"])
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout);
+        assert!(o.status.success(), "{policy}: checker found violations:\n{stdout}");
+        assert!(stdout.trim_end().ends_with("checked 30 files: 0 violations"), "{stdout}");
+        let cells = summary(&out);
+        assert_eq!(cells.len(), 2);
+        assert_eq!(cells[0].2[0], 15.0);
+        if policy == "random" {
+            // Random moves hardly ever solve 12 agents in 64 steps.
+            assert!(cells[1].2[3] < 50.0, "{cells:?}");
+        }
+    }
+}
+
+#[test]
+fn eval_selects_by_agents_and_density() {
+    let out = tmp("filter");
+    let bench = shared_benchmarks().join("pico-20x20");
+    ok(&["eval", "--policy", "greedy", "--instances", s(&bench), "--agents", "8", "--agents", "16", "--density", "0.1", "--out", s(&out), "--quiet"]);
+    let cells = summary(&out);
+    let keys: Vec<(usize, &str)> = cells.iter().map(|(a, d, _)| (*a, d.as_str())).collect();
+    assert_eq!(keys, [(8, "0.1"), (16, "0.1")]);
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 202, "200 result files and two summaries");
+}
+
+/// Kei18's pypibt on the same 1,600 worlds, 256-step cap, three
+/// tie-breaking seeds: the SR range per (agents, density) cell.
+const PYPIBT_SR: [(usize, [(f64, f64); 4]); 4] = [
+    (8, [(100.0, 100.0), (100.0, 100.0), (100.0, 100.0), (99.0, 99.0)]),
+    (16, [(100.0, 100.0), (100.0, 100.0), (99.0, 99.0), (88.0, 92.0)]),
+    (32, [(100.0, 100.0), (99.0, 99.0), (85.0, 85.0), (61.0, 69.0)]),
+    (64, [(99.0, 99.0), (91.0, 91.0), (62.0, 62.0), (14.0, 25.0)]),
+];
+
+#[test]
+fn pibt_and_greedy_on_the_shared_benchmark() {
+    let bench = shared_benchmarks();
+    let instances = bench.join("pico-20x20");
+    let reference = bench.join("pico-20x20-lacam.csv");
+    for policy in ["pibt", "greedy"] {
+        let out = tmp(&format!("pico-{policy}"));
+        ok(&["eval", "--policy", policy, "--instances", s(&instances), "--out", s(&out), "--reference", s(&reference), "--quiet"]);
+        assert_eq!(check(&instances, &out), "checked 1600 files: 0 violations");
+        let cells = summary(&out);
+        assert_eq!(cells.len(), 16);
+        let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+        assert!(md.contains("pico-20x20-lacam SR %"), "{md}");
+        if policy == "pibt" {
+            for (agents, densities) in PYPIBT_SR {
+                for (n, (lo, hi)) in densities.into_iter().enumerate() {
+                    let (_, _, v) = &cells.iter().filter(|c| c.0 == agents).nth(n).unwrap();
+                    let sr = v[3];
+                    assert!(
+                        sr >= lo - 8.0 && sr <= hi + 8.0,
+                        "pibt SR {sr} at {agents} agents, density index {n} is more than 8 points from pypibt's {lo}-{hi}"
+                    );
+                    assert_eq!(v[1], 0.0, "PIBT plans are collision-free, so CA must be 0");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn checker_self_tests_pass() {
+    // The checker is only worth trusting if it flags what it should.
+    let out = Command::new("python3")
+        .args(["-m", "unittest", "-q", "tools/test_check_results.py"])
+        .current_dir(repo())
+        .output()
+        .expect("python3 is needed for the independent result checker");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
