@@ -5,8 +5,9 @@
 //! rounds; the figure quoted is the median round, with the spread. Cases
 //! are interleaved round by round so machine noise hits all of them alike:
 //!
-//! - `step+obs`: random legal actions, `Env::step`, `Observer::encode` for all
-//!   agents (the actor's inner loop without the network);
+//! - `step+obs`: random actions (uniform over all five, read from a
+//!   pre-drawn table), `Env::step`, `Observer::encode` for all agents: the
+//!   actor's inner loop without the network;
 //! - `step`: the same without rendering;
 //! - `obs`: rendering alone, on a frozen state;
 //! - `fill`: writing zeros over the same observation buffers, the memory
@@ -33,7 +34,8 @@ struct Bench {
     windows: Vec<f32>,
     vectors: Vec<f32>,
     actions: Vec<Action>,
-    rng: Rng,
+    action_table: Vec<Action>,
+    cursor: usize,
     next_world: usize,
 }
 
@@ -49,22 +51,23 @@ impl Bench {
             windows: vec![0.0; case.agents * layout.window_len()],
             vectors: vec![0.0; case.agents * layout.vector_len()],
             actions: vec![Action::Stay; case.agents],
-            rng: Rng::new(1),
+            action_table: {
+                let mut rng = Rng::new(1);
+                (0..65_536).map(|_| Action::ALL[rng.below(5) as usize]).collect()
+            },
+            cursor: 0,
             next_world: 1,
         }
     }
 
     fn step(&mut self, case: &Case) {
-        for (i, a) in self.actions.iter_mut().enumerate() {
-            let legal = self.env.legal_actions(i);
-            loop {
-                let pick = Action::ALL[self.rng.below(5) as usize];
-                if legal[pick.index()] {
-                    *a = pick;
-                    break;
-                }
-            }
-        }
+        // Uniform over all five actions, illegal ones included, as in
+        // POGEMA's random-action benchmark; drawn from a pre-filled table so
+        // the figure is the environment's, not the sampler's.
+        let k = self.actions.len();
+        let start = self.cursor;
+        self.cursor = (self.cursor + k) % (self.action_table.len() - k);
+        self.actions.copy_from_slice(&self.action_table[start..start + k]);
         if self.env.step(&self.actions).done {
             let w = &case.worlds[self.next_world % case.worlds.len()];
             self.next_world += 1;
@@ -101,9 +104,12 @@ fn median(v: &mut [f64]) -> f64 {
 }
 
 fn main() {
-    // `cargo bench` passes `--bench`; nothing else to parse.
+    // `cargo bench` passes `--bench`; any other argument selects the cases
+    // whose agent count it names (`-- 64`).
+    let only: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
     let cases: Vec<Case> = [(8, 0.1), (64, 0.3)]
         .into_iter()
+        .filter(|(agents, _)| only.is_empty() || only.contains(agents))
         .map(|(agents, density)| {
             let spec = WorldSpec { width: 20, height: 20, density, agents };
             let worlds = (0..32).map(|i| spec.generate(&mut Rng::derive(99, i)).unwrap()).collect();
