@@ -30,7 +30,6 @@ struct Case {
 struct Bench {
     env: Env,
     observer: Observer,
-    layout: ObsLayout,
     windows: Vec<f32>,
     vectors: Vec<f32>,
     actions: Vec<Action>,
@@ -47,7 +46,6 @@ impl Bench {
         Bench {
             env,
             observer,
-            layout,
             windows: vec![0.0; case.agents * layout.window_len()],
             vectors: vec![0.0; case.agents * layout.vector_len()],
             actions: vec![Action::Stay; case.agents],
@@ -72,7 +70,7 @@ impl Bench {
             let w = &case.worlds[self.next_world % case.worlds.len()];
             self.next_world += 1;
             self.env.reset(w);
-            self.observer = Observer::new(self.env.grid(), self.layout).unwrap();
+            self.observer.reset(self.env.grid());
         }
     }
 

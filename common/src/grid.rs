@@ -58,11 +58,25 @@ impl Action {
 }
 
 /// Width, height and obstacles of a world.
-#[derive(Clone, Debug, PartialEq, Eq)]
+#[derive(Debug, PartialEq, Eq)]
 pub struct Grid {
     width: u32,
     height: u32,
     blocked: Vec<bool>,
+}
+
+impl Clone for Grid {
+    fn clone(&self) -> Self {
+        Grid { width: self.width, height: self.height, blocked: self.blocked.clone() }
+    }
+
+    /// Reuses the obstacle buffer (the derived one would not), so
+    /// `Env::reset` onto a same-sized world allocates nothing.
+    fn clone_from(&mut self, source: &Self) {
+        self.width = source.width;
+        self.height = source.height;
+        self.blocked.clone_from(&source.blocked);
+    }
 }
 
 /// Distance value of a cell that cannot reach the table's source.

@@ -141,32 +141,15 @@ pub struct Observer {
 impl Observer {
     pub fn new(grid: &Grid, layout: ObsLayout) -> Result<Observer, ObsError> {
         layout.validate()?;
-        let r = layout.fov / 2;
-        let (w, h) = (grid.width() as usize, grid.height() as usize);
-        let pw = w + 2 * r;
-        let ph = h + 2 * r;
-        let mut obstacles = vec![1.0f32; pw * ph];
-        for y in 0..h {
-            for x in 0..w {
-                let blocked = grid.is_blocked((y * w + x) as Cell);
-                obstacles[(y + r) * pw + x + r] = if blocked { 1.0 } else { 0.0 };
-            }
-        }
-        let mut projected = Vec::with_capacity((2 * w - 1) * (2 * h - 1));
-        for dy in -(h as i32 - 1)..=(h as i32 - 1) {
-            for dx in -(w as i32 - 1)..=(w as i32 - 1) {
-                projected.push(window_index(dx, dy, r) as u16);
-            }
-        }
-        Ok(Observer {
+        let mut observer = Observer {
             layout,
-            width: w,
-            height: h,
-            padded_width: pw,
-            obstacles,
-            agent_map: vec![0.0; pw * ph],
-            occupant: vec![NONE; pw * ph],
-            projected,
+            width: 0,
+            height: 0,
+            padded_width: 0,
+            obstacles: Vec::new(),
+            agent_map: Vec::new(),
+            occupant: Vec::new(),
+            projected: Vec::new(),
             xs: Vec::new(),
             ys: Vec::new(),
             gxs: Vec::new(),
@@ -176,7 +159,37 @@ impl Observer {
             by_row: Vec::new(),
             by_row_x: Vec::new(),
             row_fill: Vec::new(),
-        })
+        };
+        observer.reset(grid);
+        Ok(observer)
+    }
+
+    /// Switches to another grid, reusing the buffers: no allocation when
+    /// the new grid is no larger than the ones seen before.
+    pub fn reset(&mut self, grid: &Grid) {
+        let r = self.layout.fov / 2;
+        let (w, h) = (grid.width() as usize, grid.height() as usize);
+        let pw = w + 2 * r;
+        let ph = h + 2 * r;
+        (self.width, self.height, self.padded_width) = (w, h, pw);
+        self.obstacles.clear();
+        self.obstacles.resize(pw * ph, 1.0);
+        for y in 0..h {
+            for x in 0..w {
+                let blocked = grid.is_blocked((y * w + x) as Cell);
+                self.obstacles[(y + r) * pw + x + r] = if blocked { 1.0 } else { 0.0 };
+            }
+        }
+        self.agent_map.clear();
+        self.agent_map.resize(pw * ph, 0.0);
+        self.occupant.clear();
+        self.occupant.resize(pw * ph, NONE);
+        self.projected.clear();
+        for dy in -(h as i32 - 1)..=(h as i32 - 1) {
+            for dx in -(w as i32 - 1)..=(w as i32 - 1) {
+                self.projected.push(window_index(dx, dy, r) as u16);
+            }
+        }
     }
 
     pub fn layout(&self) -> ObsLayout {
