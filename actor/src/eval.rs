@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 use crate::instances::InstanceFile;
-use crate::policy::PolicySpec;
+use crate::policy::{LearnedError, PolicySpec};
 use crate::result::{ResultHeader, result_text};
 use crate::rollout::rollout;
 
@@ -23,6 +23,8 @@ pub struct EvalOptions {
     /// Base seed of the policies' randomness; each instance derives its own
     /// from this and its name, so a result does not depend on the filter.
     pub seed: u64,
+    /// Exploration rate of a learned policy during evaluation (0: greedy).
+    pub epsilon: f64,
     /// Show a progress bar on standard error.
     pub progress: bool,
 }
@@ -44,6 +46,10 @@ pub enum EvalError {
     Format(#[from] FormatError),
     #[error("cannot write {path}: {source}")]
     Write { path: PathBuf, source: std::io::Error },
+    #[error("policy {policy}: {message}")]
+    Policy { policy: String, message: String },
+    #[error("policy {policy} drives teams of at most {max} agents; {instance} has {agents}")]
+    TeamTooLarge { policy: String, max: usize, instance: String, agents: usize },
 }
 
 /// The per-instance seed: `seed` mixed with an FNV-1a hash of the name.
@@ -60,6 +66,21 @@ pub fn instance_seed(seed: u64, name: &str) -> u64 {
 /// file stops the run before any work is spent.
 pub fn evaluate(files: &[InstanceFile], opts: &EvalOptions, out: &Path) -> Result<Vec<InstanceResult>, EvalError> {
     let instances = files.par_iter().map(|f| f.load()).collect::<Result<Vec<_>, _>>()?;
+    let policy_err = |e: &LearnedError| EvalError::Policy { policy: opts.policy.to_string(), message: e.to_string() };
+    // Build one policy up front, so a bad checkpoint or a team too large for
+    // it is reported before any work is spent.
+    let probe = opts.policy.build(opts.epsilon).map_err(|e| policy_err(&e))?;
+    if let Some(max) = probe.max_agents() {
+        if let Some(f) = files.iter().find(|f| f.agents > max) {
+            return Err(EvalError::TeamTooLarge {
+                policy: opts.policy.to_string(),
+                max,
+                instance: f.name.clone(),
+                agents: f.agents,
+            });
+        }
+    }
+    drop(probe);
     std::fs::create_dir_all(out).map_err(|source| EvalError::Write { path: out.to_path_buf(), source })?;
     let bar = if opts.progress { ProgressBar::new(files.len() as u64) } else { ProgressBar::hidden() };
     bar.set_style(
@@ -72,8 +93,9 @@ pub fn evaluate(files: &[InstanceFile], opts: &EvalOptions, out: &Path) -> Resul
         .par_iter()
         .zip(&instances)
         .map_init(
-            || opts.policy.build(),
+            || opts.policy.build(opts.epsilon),
             |policy, (file, instance)| {
+                let policy = policy.as_mut().map_err(|e| policy_err(e))?;
                 let seed = instance_seed(opts.seed, &file.name);
                 let started = Instant::now();
                 let r = rollout(instance, policy.as_mut(), opts.max_steps, seed);

@@ -40,9 +40,12 @@ enum Command {
     },
     /// Run a policy on every selected instance and write result files and summaries.
     Eval {
-        /// random, greedy or pibt.
+        /// random, greedy, pibt or checkpoint:PATH (a learned policy).
         #[arg(long)]
         policy: String,
+        /// Exploration rate of a learned policy (0: greedy).
+        #[arg(long, default_value_t = 0.0)]
+        epsilon: f64,
         /// Directory of {agents}_{density}_{id}.map/.scen pairs.
         #[arg(long)]
         instances: PathBuf,
@@ -98,6 +101,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Eval {
             policy,
+            epsilon,
             instances,
             agents,
             densities,
@@ -118,7 +122,10 @@ fn run(cli: Cli) -> Result<()> {
             let reference = reference.map(|p| Reference::read(&p)).transpose().context("reading the reference")?;
             let files = discover(&instances, &Filter { agents, densities })?;
             tracing::info!(instances = files.len(), policy = %policy, "evaluating");
-            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, progress: !quiet };
+            if !(0.0..=1.0).contains(&epsilon) {
+                bail!("--epsilon {epsilon}: expected a number in [0, 1]");
+            }
+            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, epsilon, progress: !quiet };
             let started = std::time::Instant::now();
             let results = evaluate(&files, &opts, &out)?;
             let cells = summarize(&results, reference.as_ref());

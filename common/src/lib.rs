@@ -11,11 +11,17 @@
 //! - [`obs`]: the agent window, goal vector and one-hot index, and the global
 //!   state, rendered into caller buffers for a batch of agents.
 //! - [`metrics`]: CA, CO, SR, MS, CR, TM per episode and their means.
+//! - [`nets`]: the agent network, the QMIX mixer, the fast convolution op,
+//!   Adam and gradient clipping.
+//! - [`episode`]: the compact episode record sent from actor to learner,
+//!   its recorder, and its boundary check.
 
 pub mod env;
+pub mod episode;
 pub mod grid;
 pub mod metrics;
 pub mod movingai;
+pub mod nets;
 pub mod obs;
 pub mod rng;
 pub mod world;

@@ -6,16 +6,20 @@
 
 mod distance;
 mod greedy;
+mod learned;
+pub mod network;
 mod pibt;
 mod random;
 
 use std::fmt;
+use std::path::PathBuf;
 use std::str::FromStr;
 
 use cpl_common::{Action, Env};
 
 pub use distance::DistanceTables;
 pub use greedy::Greedy;
+pub use learned::{Learned, LearnedError};
 pub use pibt::Pibt;
 pub use random::RandomLegal;
 
@@ -27,6 +31,12 @@ pub trait Policy: Send {
 
     /// Writes one action per agent into `actions` for the current state.
     fn act(&mut self, env: &Env, actions: &mut [Action]);
+
+    /// The largest team this policy can drive, if it has a limit (a learned
+    /// network's one-hot agent index has a fixed width).
+    fn max_agents(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// A policy named on the command line.
@@ -35,18 +45,22 @@ pub enum PolicySpec {
     Random,
     Greedy,
     Pibt,
+    /// A learned network from a checkpoint (`checkpoint:PATH`).
+    Checkpoint(PathBuf),
 }
 
 impl PolicySpec {
-    pub const NAMES: &'static str = "random, greedy, pibt";
+    pub const NAMES: &'static str = "random, greedy, pibt, checkpoint:PATH";
 
-    /// A fresh policy of this kind.
-    pub fn build(&self) -> Box<dyn Policy> {
-        match self {
+    /// A fresh policy of this kind; `epsilon` is the exploration rate of a
+    /// learned policy (0 for greedy) and is ignored by the others.
+    pub fn build(&self, epsilon: f64) -> Result<Box<dyn Policy>, LearnedError> {
+        Ok(match self {
             PolicySpec::Random => Box::new(RandomLegal::default()),
             PolicySpec::Greedy => Box::new(Greedy::default()),
             PolicySpec::Pibt => Box::new(Pibt::default()),
-        }
+            PolicySpec::Checkpoint(path) => Box::new(Learned::load(path, epsilon)?),
+        })
     }
 }
 
@@ -62,18 +76,22 @@ impl FromStr for PolicySpec {
             "random" => Ok(PolicySpec::Random),
             "greedy" => Ok(PolicySpec::Greedy),
             "pibt" => Ok(PolicySpec::Pibt),
-            other => Err(UnknownPolicy(other.to_string())),
+            other => match other.strip_prefix("checkpoint:") {
+                Some(path) if !path.is_empty() => Ok(PolicySpec::Checkpoint(PathBuf::from(path))),
+                _ => Err(UnknownPolicy(other.to_string())),
+            },
         }
     }
 }
 
 impl fmt::Display for PolicySpec {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(match self {
-            PolicySpec::Random => "random",
-            PolicySpec::Greedy => "greedy",
-            PolicySpec::Pibt => "pibt",
-        })
+        match self {
+            PolicySpec::Random => f.write_str("random"),
+            PolicySpec::Greedy => f.write_str("greedy"),
+            PolicySpec::Pibt => f.write_str("pibt"),
+            PolicySpec::Checkpoint(p) => write!(f, "checkpoint:{}", p.display()),
+        }
     }
 }
 
@@ -83,10 +101,11 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_unknown_is_refused() {
-        for name in ["random", "greedy", "pibt"] {
+        for name in ["random", "greedy", "pibt", "checkpoint:models/x.safetensors"] {
             assert_eq!(name.parse::<PolicySpec>().unwrap().to_string(), name);
         }
         let err = "astar".parse::<PolicySpec>().unwrap_err();
-        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt");
+        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, checkpoint:PATH");
+        assert!("checkpoint:".parse::<PolicySpec>().is_err());
     }
 }

@@ -1,0 +1,126 @@
+//! The acting loop: draw a random world, roll the current policy out with
+//! epsilon-greedy exploration, record the episode, hand it to the learner,
+//! pick up new weights between episodes.
+
+use std::sync::Arc;
+
+use cpl_common::episode::{Episode, EpisodeRecorder};
+use cpl_common::nets::AgentNetConfig;
+use cpl_common::{Action, AgentIndex, Env, ObsLayout, Rng, WorldSpec};
+
+use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal};
+use crate::transport::{ActorLink, LinkError, Weights};
+
+/// What an actor needs to know besides the weights it is sent.
+#[derive(Clone, Debug)]
+pub struct ActingConfig {
+    pub size: u32,
+    pub density_min: f64,
+    pub density_max: f64,
+    pub max_steps: u32,
+    /// Observation shapes; `index_width` is the stage-2/3 team size.
+    pub layout: ObsLayout,
+    pub model: AgentNetConfig,
+    /// Seed of this actor's worlds and exploration.
+    pub seed: u64,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ActingError {
+    #[error(transparent)]
+    Link(#[from] LinkError),
+    #[error("weights version {version}: {source}")]
+    Network { version: u64, source: NetworkError },
+    #[error(transparent)]
+    World(#[from] cpl_common::world::WorldError),
+}
+
+/// Counters an actor reports when it stops.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ActorStats {
+    pub episodes: u64,
+    pub steps: u64,
+    pub successes: u64,
+}
+
+/// One actor: rolls episodes until the learner says stop (or goes away).
+pub struct Actor {
+    cfg: ActingConfig,
+    rng: Rng,
+    weights: Option<Arc<Weights>>,
+    driver: Option<NetworkDriver>,
+    actions: Vec<Action>,
+}
+
+impl Actor {
+    pub fn new(cfg: ActingConfig) -> Actor {
+        let rng = Rng::new(cfg.seed);
+        Actor { cfg, rng, weights: None, driver: None, actions: Vec::new() }
+    }
+
+    /// Runs until the link asks to stop. A learner that hangs up ends the
+    /// loop cleanly: episodes already sent were accepted, nothing is lost.
+    pub fn run(&mut self, link: &mut dyn ActorLink) -> Result<ActorStats, ActingError> {
+        let mut stats = ActorStats::default();
+        while !link.should_stop() {
+            match self.refresh(link) {
+                Ok(()) => {}
+                Err(ActingError::Link(_)) if link.should_stop() => break,
+                Err(e) => return Err(e),
+            }
+            let episode = self.episode()?;
+            stats.episodes += 1;
+            stats.steps += episode.len() as u64;
+            stats.successes += episode.success as u64;
+            match link.send_episode(episode) {
+                Ok(()) => {}
+                Err(_) if link.should_stop() => break,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Ok(stats)
+    }
+
+    /// Swaps in newer weights, if any (waiting for the first ones).
+    fn refresh(&mut self, link: &mut dyn ActorLink) -> Result<(), ActingError> {
+        let have = self.weights.as_ref().map(|w| w.version);
+        if let Some(w) = link.latest_weights(have)? {
+            let driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.model, self.cfg.layout)
+                .map_err(|source| ActingError::Network { version: w.version, source })?;
+            self.driver = Some(driver);
+            self.weights = Some(w);
+        }
+        Ok(())
+    }
+
+    /// One episode with the current weights.
+    pub fn episode(&mut self) -> Result<Episode, ActingError> {
+        let w = self.weights.clone().expect("refresh before episode");
+        let density = self.cfg.density_min + (self.cfg.density_max - self.cfg.density_min) * self.rng.unit_f64();
+        let spec = WorldSpec { width: self.cfg.size, height: self.cfg.size, density, agents: w.agents };
+        let instance = spec.generate(&mut self.rng)?;
+        let mut env = Env::new(&instance, self.cfg.max_steps);
+        let driver = self.driver.as_mut().expect("refresh before episode");
+        let net_err = |source| ActingError::Network { version: w.version, source };
+        driver.reset(&env).map_err(net_err)?;
+        let index = if w.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
+        let mut recorder = EpisodeRecorder::new(&env, w.version, w.stage);
+        self.actions.resize(w.agents, Action::Stay);
+        while !env.is_done() {
+            let q = driver.q_values(&env, index).map_err(net_err)?;
+            for (i, a) in self.actions.iter_mut().enumerate() {
+                let legal = env.legal_actions(i);
+                *a = if self.rng.unit_f64() < w.epsilon as f64 {
+                    let n = legal.iter().filter(|&&l| l).count() as u32;
+                    let pick = self.rng.below(n) as usize;
+                    Action::ALL.into_iter().filter(|a| legal[a.index()]).nth(pick).unwrap_or(Action::Stay)
+                } else {
+                    greedy_legal(&q[i * Action::COUNT..(i + 1) * Action::COUNT], &legal)
+                };
+            }
+            let step = env.step(&self.actions);
+            recorder.record(&self.actions, &env, step.team_reward);
+        }
+        Ok(recorder.finish(&env))
+    }
+}

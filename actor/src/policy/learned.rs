@@ -1,0 +1,65 @@
+//! The learned policy: the shared agent network, each agent acting on its
+//! own observation only (decentralised execution), greedy over its legal
+//! actions, or epsilon-greedy when asked.
+
+use std::path::Path;
+
+use cpl_common::{Action, AgentIndex, Env, Rng};
+
+use super::Policy;
+use super::network::{NetworkDriver, greedy_legal};
+use crate::checkpoint::{CheckpointError, read_sidecar, read_weights};
+
+pub struct Learned {
+    driver: NetworkDriver,
+    index: AgentIndex,
+    epsilon: f64,
+    rng: Rng,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum LearnedError {
+    #[error(transparent)]
+    Checkpoint(#[from] CheckpointError),
+    #[error("{path}: {source}")]
+    Network { path: String, source: super::network::NetworkError },
+}
+
+impl Learned {
+    pub fn load(path: &Path, epsilon: f64) -> Result<Learned, LearnedError> {
+        let sidecar = read_sidecar(path)?;
+        let bytes = read_weights(path)?;
+        let driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
+            .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
+        let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
+        Ok(Learned { driver, index, epsilon, rng: Rng::new(0) })
+    }
+
+}
+
+impl Policy for Learned {
+    fn reset(&mut self, env: &Env, seed: u64) {
+        self.rng = Rng::new(seed);
+        // The harness checks team sizes before running (see `eval`), so a
+        // failure here is a bug, not bad input.
+        self.driver.reset(env).expect("observer for a validated instance");
+    }
+
+    fn act(&mut self, env: &Env, actions: &mut [Action]) {
+        let q = self.driver.q_values(env, self.index).expect("network step on validated shapes");
+        for (i, a) in actions.iter_mut().enumerate() {
+            let legal = env.legal_actions(i);
+            *a = if self.epsilon > 0.0 && self.rng.unit_f64() < self.epsilon {
+                let choices: Vec<Action> = Action::ALL.into_iter().filter(|a| legal[a.index()]).collect();
+                choices[self.rng.below(choices.len() as u32) as usize]
+            } else {
+                greedy_legal(&q[i * Action::COUNT..(i + 1) * Action::COUNT], &legal)
+            };
+        }
+    }
+
+    /// The widest team the network's one-hot index admits.
+    fn max_agents(&self) -> Option<usize> {
+        Some(self.driver.layout().index_width)
+    }
+}

@@ -1,0 +1,106 @@
+//! Running the shared agent network for a team, one step at a time: each
+//! agent's own observation in, its Q-values out, batched over the agents,
+//! with one LSTM state per agent carried through the episode.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use cpl_common::nets::{AgentNet, AgentNetConfig, LstmState};
+use cpl_common::{Action, AgentIndex, Env, ObsLayout, Observer};
+
+/// The network plus everything needed to feed it from an `Env`.
+pub struct NetworkDriver {
+    net: AgentNet,
+    layout: ObsLayout,
+    device: Device,
+    observer: Option<Observer>,
+    state: Option<LstmState>,
+    windows: Vec<f32>,
+    vectors: Vec<f32>,
+    q: Vec<f32>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum NetworkError {
+    #[error("network: {0}")]
+    Candle(#[from] candle_core::Error),
+    #[error("observation: {0}")]
+    Obs(#[from] cpl_common::obs::ObsError),
+}
+
+impl NetworkDriver {
+    /// A driver for weights in safetensors form, named `agent.*`.
+    pub fn from_safetensors(bytes: &[u8], cfg: &AgentNetConfig, layout: ObsLayout) -> Result<Self, NetworkError> {
+        let device = Device::Cpu;
+        let tensors = candle_core::safetensors::load_buffer(bytes, &device)?;
+        let vb = VarBuilder::from_tensors(tensors, DType::F32, &device);
+        let net = AgentNet::new(vb.pp("agent"), cfg, layout)?;
+        Ok(NetworkDriver {
+            net,
+            layout,
+            device,
+            observer: None,
+            state: None,
+            windows: Vec::new(),
+            vectors: Vec::new(),
+            q: Vec::new(),
+        })
+    }
+
+    pub fn layout(&self) -> ObsLayout {
+        self.layout
+    }
+
+    /// Starts an episode on `env`: a fresh LSTM state per agent.
+    pub fn reset(&mut self, env: &Env) -> Result<(), NetworkError> {
+        match &mut self.observer {
+            Some(o) => o.reset(env.grid()),
+            None => self.observer = Some(Observer::new(env.grid(), self.layout)?),
+        }
+        self.state = Some(self.net.initial_state(env.num_agents(), &self.device)?);
+        Ok(())
+    }
+
+    /// Q-values of every agent for the current state, `Action::COUNT` per
+    /// agent, advancing the LSTM states.
+    pub fn q_values(&mut self, env: &Env, index: AgentIndex) -> Result<&[f32], NetworkError> {
+        let k = env.num_agents();
+        let lay = self.layout;
+        self.windows.resize(k * lay.window_len(), 0.0);
+        self.vectors.resize(k * lay.vector_len(), 0.0);
+        let observer = self.observer.as_mut().expect("reset before q_values");
+        observer.encode(env.positions(), env.goals(), index, &mut self.windows, &mut self.vectors)?;
+        let w = Tensor::from_slice(&self.windows, (k, cpl_common::obs::OBS_CHANNELS, lay.fov, lay.fov), &self.device)?;
+        let v = Tensor::from_slice(&self.vectors, (k, lay.vector_len()), &self.device)?;
+        let state = self.state.as_ref().expect("reset before q_values");
+        let (q, next) = self.net.step(&w, &v, state)?;
+        self.state = Some(next);
+        self.q = q.flatten_all()?.to_vec1::<f32>()?;
+        Ok(&self.q)
+    }
+}
+
+/// The legal action with the highest Q-value (the first on ties).
+pub fn greedy_legal(q: &[f32], legal: &[bool; Action::COUNT]) -> Action {
+    let mut best = Action::Stay;
+    let mut best_q = f32::NEG_INFINITY;
+    for (a, (&qa, &ok)) in Action::ALL.into_iter().zip(q.iter().zip(legal)) {
+        if ok && qa > best_q {
+            best_q = qa;
+            best = a;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn greedy_skips_illegal_actions() {
+        let q = [0.0, 5.0, 1.0, -1.0, 2.0];
+        assert_eq!(greedy_legal(&q, &[true; 5]), Action::Up);
+        assert_eq!(greedy_legal(&q, &[true, false, true, true, true]), Action::Right);
+        assert_eq!(greedy_legal(&q, &[true, false, false, false, false]), Action::Stay);
+    }
+}

@@ -1,0 +1,62 @@
+//! The networks: the agent network every agent shares, the QMIX mixer of
+//! curriculum 3, and the optimizer, on candle, CPU first.
+//!
+//! # Layout
+//!
+//! - [`conv`]: [`Conv2d`], convolution as tiled im2col + gemm with an
+//!   explicit backward pass (candle's CPU `conv2d` is about 10x slower).
+//! - [`pool`]: 2x2 max-pooling with a backward pass that is right for odd
+//!   sides.
+//! - [`stack`]: [`ConvStack`], convolution and pooling layers described by
+//!   a list of [`Layer`]s in config.
+//! - [`agent`]: [`AgentNet`], PRIMAL's network: conv trunk, a linear layer
+//!   over the flattened features and the vector input, an LSTM, Q-values.
+//! - [`mixer`]: [`Mixer`], QMIX's monotonic mixing network with
+//!   hypernetworks that read the global state.
+//! - [`optim`]: [`Adam`] with state that a checkpoint can save, and
+//!   [`clip_grad_norm`].
+//!
+//! Inside the networks images are channels-last, `[N, H, W, C]`; the
+//! public inputs are `[N, C, H, W]` as [`crate::obs`] renders them.
+//! Weights are named by path (`agent.conv1.weight`, `agent.lstm.weight_ih`,
+//! `mixer.w1.weight`, ...), so a checkpoint is a readable safetensors file.
+
+pub mod agent;
+pub mod conv;
+pub mod mixer;
+pub mod optim;
+pub mod pool;
+pub mod stack;
+
+pub use agent::{AgentNet, AgentNetConfig, LstmState, ACTIONS};
+pub use conv::{Conv2d, ConvImpl};
+pub use mixer::{Mixer, MixerConfig, Readout, Trunks};
+pub use optim::{clip_grad_norm, Adam, AdamConfig};
+pub use pool::max_pool_2x2;
+pub use stack::{ConvStack, Layer, Padding};
+
+use candle_core::backend::BackendStorage;
+use candle_core::{CpuStorage, Layout, Result};
+
+/// What is wrong with a network config.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum NetsError {
+    #[error("network input of {height}x{width}x{channels} is empty")]
+    EmptyInput { height: usize, width: usize, channels: usize },
+    #[error("layer {index}: {reason}")]
+    Layer { index: usize, reason: String },
+    #[error("{field} must be at least 1, got 0")]
+    Zero { field: &'static str },
+}
+
+/// The f32 data of a contiguous tensor's storage, or an error naming `op`.
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let data = match s {
+        CpuStorage::F32(data) => data,
+        other => candle_core::bail!("{op}: only f32 is supported, got {:?}", other.dtype()),
+    };
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{op}: expected a contiguous tensor"),
+    }
+}

@@ -1,0 +1,313 @@
+//! The episode record: the recorder against real rollouts, the boundary
+//! check against every kind of corruption, and the measured size.
+//!
+//! Test names all contain "episode", so `cargo test -p cpl-common episode`
+//! runs them.
+
+use cpl_common::episode::{Episode, EpisodeError, EpisodeRecorder};
+use cpl_common::grid::UNREACHABLE;
+use cpl_common::{Action, Cell, Env, Grid, Instance, Rng, WorldSpec};
+
+/// Mostly greedy along shortest paths, sometimes random, always legal: it
+/// solves some episodes and gets cut on others.
+fn act(env: &Env, dist: &[Vec<u32>], greed: f64, rng: &mut Rng, actions: &mut [Action]) {
+    for (i, a) in actions.iter_mut().enumerate() {
+        let legal = env.legal_actions(i);
+        let here = env.positions()[i];
+        *a = if rng.unit_f64() < greed {
+            let mut best = (UNREACHABLE, Action::Stay);
+            for action in Action::ALL {
+                if let Some(c) = env.grid().apply(here, action)
+                    && dist[i][c as usize] < best.0
+                {
+                    best = (dist[i][c as usize], action);
+                }
+            }
+            best.1
+        } else {
+            loop {
+                let pick = Action::ALL[rng.below(5) as usize];
+                if legal[pick.index()] {
+                    break pick;
+                }
+            }
+        };
+    }
+}
+
+/// What the rollout did, captured without the recorder.
+struct Seen {
+    positions: Vec<Cell>,
+    actions: Vec<Action>,
+    rewards: Vec<f32>,
+    team_rewards: Vec<f32>,
+    success: bool,
+}
+
+fn rollout(instance: &Instance, max_steps: u32, greed: f64, seed: u64) -> (Episode, Seen) {
+    let mut env = Env::new(instance, max_steps);
+    let dist: Vec<Vec<u32>> = instance.goals.iter().map(|&g| instance.grid.distances(g)).collect();
+    let mut rng = Rng::new(seed);
+    let mut recorder = EpisodeRecorder::new(&env, seed, 2);
+    let mut seen = Seen {
+        positions: env.positions().to_vec(),
+        actions: Vec::new(),
+        rewards: Vec::new(),
+        team_rewards: Vec::new(),
+        success: false,
+    };
+    let mut actions = vec![Action::Stay; env.num_agents()];
+    while !env.is_done() {
+        act(&env, &dist, greed, &mut rng, &mut actions);
+        let step = env.step(&actions);
+        recorder.record(&actions, &env, step.team_reward);
+        seen.positions.extend_from_slice(env.positions());
+        seen.actions.extend_from_slice(&actions);
+        seen.rewards.extend_from_slice(env.rewards());
+        seen.team_rewards.push(step.team_reward);
+        seen.success = step.success;
+    }
+    assert_eq!(recorder.len() as u32, env.t());
+    (recorder.finish(&env), seen)
+}
+
+#[test]
+fn recorded_episode_is_the_rollout() {
+    let (mut solved, mut cut) = (0, 0);
+    for seed in 0..40 {
+        let spec = WorldSpec { width: 12, height: 10, density: 0.2, agents: 1 + seed as usize % 6 };
+        let instance = spec.generate(&mut Rng::derive(11, seed)).unwrap();
+        let (episode, seen) = rollout(&instance, 48, 0.8, seed);
+        assert_eq!(episode.validate(), Ok(()), "seed {seed}");
+        let k = instance.num_agents();
+        assert_eq!(episode.num_agents(), k);
+        assert_eq!(episode.weights_version, seed);
+        assert_eq!(episode.stage, 2);
+        assert_eq!(episode.grid, instance.grid);
+        assert_eq!(episode.goals, instance.goals);
+        assert_eq!(&episode.positions[..k], &instance.starts[..]);
+        assert_eq!(episode.positions, seen.positions);
+        assert_eq!(episode.actions, seen.actions);
+        assert_eq!(episode.rewards, seen.rewards);
+        assert_eq!(episode.team_rewards, seen.team_rewards);
+        assert_eq!(episode.success, seen.success);
+        assert_eq!(episode.len(), seen.team_rewards.len());
+        assert_eq!(episode.positions.len(), (episode.len() + 1) * k);
+        if episode.success {
+            solved += 1;
+            assert!(episode.len() <= 48);
+        } else {
+            cut += 1;
+            assert_eq!(episode.len(), 48, "a cut episode runs to the cap");
+        }
+        // finish releases the room reserved for the cap.
+        assert_eq!(episode.positions.capacity(), episode.positions.len());
+    }
+    assert!(solved >= 5 && cut >= 5, "both kinds of ending are exercised: {solved} solved, {cut} cut");
+}
+
+#[test]
+fn episode_solved_at_reset_has_no_steps() {
+    let instance = Instance::from_xy(Grid::open(3, 3), &[(1, 1)], &[(1, 1)]);
+    let env = Env::new(&instance, 10);
+    assert!(env.is_done());
+    let episode = EpisodeRecorder::new(&env, 0, 1).finish(&env);
+    assert!(episode.is_empty() && episode.success);
+    assert_eq!(episode.positions, vec![4]);
+    assert_eq!(episode.validate(), Ok(()));
+}
+
+/// Two agents on an open 3x3 grid: agent 0 goes (0,0) -> (2,0), agent 1
+/// waits at (1,2) and then reaches (1,1). Built by playing the environment.
+fn small_episode() -> Episode {
+    use Action::{Right, Stay, Up};
+    let instance = Instance::from_xy(Grid::open(3, 3), &[(0, 0), (1, 2)], &[(2, 0), (1, 1)]);
+    let mut env = Env::new(&instance, 10);
+    let mut recorder = EpisodeRecorder::new(&env, 3, 2);
+    for actions in [[Right, Stay], [Right, Up]] {
+        let step = env.step(&actions);
+        recorder.record(&actions, &env, step.team_reward);
+    }
+    assert!(env.is_done());
+    recorder.finish(&env)
+}
+
+#[track_caller]
+fn refused(episode: &Episode, words: &[&str]) -> EpisodeError {
+    let err = episode.validate().expect_err("a corrupt episode must be refused");
+    let msg = err.to_string();
+    for w in words {
+        assert!(msg.contains(w), "message {msg:?} should mention {w:?}");
+    }
+    err
+}
+
+#[test]
+fn validate_refuses_each_kind_of_episode_corruption() {
+    let good = small_episode();
+    assert_eq!(good.validate(), Ok(()));
+    assert!(good.success && good.len() == 2);
+    let with = |f: &dyn Fn(&mut Episode)| {
+        let mut e = good.clone();
+        f(&mut e);
+        e
+    };
+
+    for stage in [0, 4] {
+        let e = with(&|e| e.stage = stage);
+        assert_eq!(refused(&e, &["stage", &stage.to_string()]), EpisodeError::Stage(stage));
+    }
+    let e = with(&|e| e.grid = Grid::new(0, 3, Vec::new()));
+    assert!(matches!(refused(&e, &["grid", "0x3"]), EpisodeError::GridSize { .. }));
+    let e = with(&|e| e.goals.clear());
+    assert_eq!(refused(&e, &["goals"]), EpisodeError::NoAgents);
+
+    // Lengths.
+    let e = with(&|e| {
+        e.positions.pop();
+    });
+    assert!(matches!(refused(&e, &["positions", "5", "6"]), EpisodeError::Length { field: "positions", .. }));
+    let e = with(&|e| e.actions.push(Action::Stay));
+    assert!(matches!(refused(&e, &["actions", "5", "4"]), EpisodeError::Length { field: "actions", .. }));
+    let e = with(&|e| {
+        e.rewards.pop();
+    });
+    assert!(matches!(refused(&e, &["rewards", "3", "4"]), EpisodeError::Length { field: "rewards", .. }));
+    // A missing team reward changes T, so the other fields are judged by it.
+    let e = with(&|e| {
+        e.team_rewards.pop();
+    });
+    assert!(matches!(refused(&e, &["positions", "T = 1"]), EpisodeError::Length { field: "positions", .. }));
+
+    // Goals.
+    let e = with(&|e| e.goals[1] = 9);
+    assert!(matches!(refused(&e, &["goals[1]", "cell 9", "3x3"]), EpisodeError::GoalOutside { agent: 1, .. }));
+    let e = with(&|e| e.goals[1] = e.goals[0]);
+    assert!(matches!(
+        refused(&e, &["goals[0]", "goals[1]", "(2,0)"]),
+        EpisodeError::GoalShared { agent: 0, other: 1, .. }
+    ));
+    let mut blocked = vec![false; 9];
+    blocked[8] = true;
+    let e = with(&|e| e.grid = Grid::new(3, 3, blocked.clone()));
+    assert_eq!(e.validate(), Ok(()), "an obstacle nobody uses is fine");
+    let e = with(&|e| {
+        e.grid = Grid::new(3, 3, blocked.clone());
+        e.goals[0] = 8;
+    });
+    assert!(matches!(refused(&e, &["goals[0]", "(2,2)", "obstacle"]), EpisodeError::GoalBlocked { agent: 0, .. }));
+
+    // Positions: timestep 1 is agent 0 at (1,0), agent 1 at (1,2).
+    let e = with(&|e| e.positions[2 + 1] = 42);
+    assert!(matches!(
+        refused(&e, &["positions", "timestep 1", "agent 1", "cell 42"]),
+        EpisodeError::PositionOutside { step: 1, agent: 1, .. }
+    ));
+    let mut blocked = vec![false; 9];
+    blocked[1] = true; // (1,0), where agent 0 stands at timestep 1
+    let e = with(&|e| e.grid = Grid::new(3, 3, blocked.clone()));
+    assert!(matches!(
+        refused(&e, &["positions", "timestep 1", "agent 0", "(1,0)", "obstacle"]),
+        EpisodeError::PositionBlocked { step: 1, agent: 0, .. }
+    ));
+    let e = with(&|e| e.positions[2 + 1] = e.positions[2]);
+    assert!(matches!(
+        refused(&e, &["positions", "timestep 1", "agents 0 and 1", "(1,0)"]),
+        EpisodeError::PositionShared { step: 1, agent: 0, other: 1, .. }
+    ));
+    // Agent 1 jumps from (1,2) at timestep 1 to (0,0) at timestep 2.
+    let e = with(&|e| e.positions[4 + 1] = 0);
+    assert!(matches!(
+        refused(&e, &["positions", "agent 1", "timestep 1", "(1, 2)", "(0, 0)", "4-neighbour"]),
+        EpisodeError::Jump { step: 1, agent: 1, .. }
+    ));
+    // A legal-looking move that is not the one chosen.
+    let e = with(&|e| e.actions[2] = Action::Down);
+    assert!(matches!(
+        refused(&e, &["actions", "step 1", "agent 0", "Down", "(1, 0)", "(2, 0)"]),
+        EpisodeError::NotChosen { step: 1, agent: 0, .. }
+    ));
+    // Moving while choosing to stay.
+    let e = with(&|e| e.actions[3] = Action::Stay);
+    assert!(matches!(refused(&e, &["actions", "step 1", "agent 1", "Stay"]), EpisodeError::NotChosen { .. }));
+
+    // Rewards.
+    let e = with(&|e| e.rewards[3] = f32::NAN);
+    assert!(matches!(
+        refused(&e, &["rewards", "step 1", "agent 1", "NaN"]),
+        EpisodeError::Reward { step: 1, agent: 1, .. }
+    ));
+    let e = with(&|e| e.team_rewards[0] = f32::INFINITY);
+    assert!(matches!(refused(&e, &["team_rewards", "step 0", "inf"]), EpisodeError::TeamReward { step: 0, .. }));
+
+    // Ends.
+    let e = with(&|e| e.success = false);
+    assert!(matches!(
+        refused(&e, &["success is false", "T = 2", "2 of 2"]),
+        EpisodeError::Success { success: false, on_goal: 2, .. }
+    ));
+    let e = with(&|e| {
+        // Agent 1 never moves: the episode is cut, not solved.
+        e.positions[5] = e.positions[3];
+        e.actions[3] = Action::Stay;
+    });
+    assert!(matches!(refused(&e, &["success is true", "1 of 2"]), EpisodeError::Success { success: true, .. }));
+    let e = with(&|e| {
+        // One more step after everyone is home.
+        e.positions.extend_from_slice(&[2, 4]);
+        e.actions.extend_from_slice(&[Action::Stay, Action::Stay]);
+        e.rewards.extend_from_slice(&[0.0, 0.0]);
+        e.team_rewards.push(0.0);
+    });
+    assert!(matches!(refused(&e, &["timestep 2", "T = 3"]), EpisodeError::EarlyEnd { step: 2, steps: 3 }));
+}
+
+#[test]
+fn validate_refuses_an_episode_with_a_swap() {
+    // The environment never executes a swap; a forged record does.
+    let e = Episode {
+        weights_version: 0,
+        stage: 2,
+        grid: Grid::open(3, 1),
+        goals: vec![2, 0],
+        positions: vec![0, 1, 1, 0],
+        actions: vec![Action::Right, Action::Left],
+        rewards: vec![-0.3, -0.3],
+        team_rewards: vec![-0.6],
+        success: false,
+    };
+    assert!(matches!(
+        refused(&e, &["step 0", "agents 0 and 1", "swap"]),
+        EpisodeError::Swap { step: 0, agent: 0, other: 1 }
+    ));
+}
+
+/// The sizes quoted in docs/replay.md:
+/// `cargo test -p cpl-common --test episode episode_bytes -- --nocapture`.
+#[test]
+fn episode_bytes_for_the_replay_docs() {
+    let inline = std::mem::size_of::<Episode>();
+    println!("size_of::<Episode>() = {inline}");
+    for agents in [8, 64] {
+        let spec = WorldSpec { width: 20, height: 20, density: 0.3, agents };
+        let instance = spec.generate(&mut Rng::new(1)).unwrap();
+        // Random legal moves never get 8 or 64 agents home at once in 256
+        // steps, so the episode runs to the cap.
+        let (episode, _) = rollout(&instance, 256, 0.0, 1);
+        assert_eq!(episode.validate(), Ok(()));
+        assert_eq!(episode.len(), 256);
+        let bytes = episode.bytes();
+        let k = agents;
+        let expected = inline + 400 + 4 * k + 4 * 257 * k + 256 * k + 4 * 256 * k + 4 * 256;
+        assert_eq!(bytes, expected, "no spare capacity is kept");
+        let rendered = 257 * k * 4 * 11 * 11 * 4;
+        println!(
+            "{agents} agents x 256 steps on 20x20: Episode::bytes() = {bytes} \
+             ({:.1} MB for 5,000); rendered 4x11x11 f32 windows alone: {rendered} \
+             ({:.1} GB for 5,000), {:.0}x more",
+            bytes as f64 * 5000.0 / 1e6,
+            rendered as f64 * 5000.0 / 1e9,
+            rendered as f64 / bytes as f64
+        );
+    }
+}

@@ -1,0 +1,279 @@
+//! The training configuration: one TOML file, one `serde` struct per
+//! concern, every field documented and defaulted (the paper's value where
+//! the paper gives one), unknown fields refused, and `validate` naming the
+//! allowed values when it refuses one.
+
+use std::path::{Path, PathBuf};
+
+use cpl_common::nets::{AgentNetConfig, MixerConfig};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub env: EnvConfig,
+    pub model: AgentNetConfig,
+    pub mixer: MixerConfig,
+    pub replay: ReplayConfig,
+    pub train: LearnConfig,
+    pub curriculum: CurriculumConfig,
+    pub run: RunConfig,
+}
+
+/// The random training worlds.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EnvConfig {
+    /// Side of the square training worlds (paper: 20).
+    pub size: u32,
+    /// Obstacle densities are drawn uniformly from [density_min, density_max].
+    pub density_min: f64,
+    /// Upper end of the density range (paper evaluates 0 to 0.3).
+    pub density_max: f64,
+    /// Agents k in stages 2 and 3 (stage 1 always uses one).
+    pub agents: usize,
+    /// Step cap of an episode (paper: 256).
+    pub max_steps: u32,
+    /// Side of the observation window, odd (paper: 11).
+    pub fov: usize,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        EnvConfig { size: 20, density_min: 0.0, density_max: 0.3, agents: 8, max_steps: 256, fov: 11 }
+    }
+}
+
+/// The replay buffer and how batches are cut from it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReplayConfig {
+    /// Episodes kept (paper: 5,000).
+    pub capacity: usize,
+    /// Sequences per batch (paper: 32).
+    pub batch: usize,
+    /// Steps per sequence that carry a loss.
+    pub seq_len: usize,
+    /// Steps before them that only warm up the LSTM state.
+    pub burn_in: usize,
+    /// Transitions stored before the first update.
+    pub warmup_steps: usize,
+}
+
+impl Default for ReplayConfig {
+    fn default() -> Self {
+        ReplayConfig { capacity: 5000, batch: 32, seq_len: 16, burn_in: 8, warmup_steps: 2000 }
+    }
+}
+
+/// The DQN / QMIX updates.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LearnConfig {
+    /// Discount (paper: 0.95).
+    pub gamma: f64,
+    /// Adam learning rate (paper: 5e-4).
+    pub lr: f64,
+    /// Double Q-learning: the online network picks the next action, the
+    /// target network values it.
+    pub double_q: bool,
+    /// Updates between hard copies of the online weights into the target.
+    pub target_update_every: u64,
+    /// Global gradient-norm clip.
+    pub grad_clip: f64,
+    /// Exploration epsilon of the actors once annealed (paper: 0.05).
+    pub epsilon: f64,
+    /// Epsilon at the start of training; equal to `epsilon` for no anneal.
+    pub epsilon_start: f64,
+    /// Episodes over which epsilon anneals linearly to `epsilon`.
+    pub epsilon_anneal_episodes: u64,
+    /// Updates per collected environment step (of the whole team); the
+    /// update-to-data ratio.
+    pub updates_per_step: f64,
+    /// Updates between weight broadcasts to the actors.
+    pub publish_every: u64,
+    /// Seed of everything random in the run.
+    pub seed: u64,
+}
+
+impl Default for LearnConfig {
+    fn default() -> Self {
+        LearnConfig {
+            gamma: 0.95,
+            lr: 5e-4,
+            double_q: true,
+            target_update_every: 500,
+            grad_clip: 10.0,
+            epsilon: 0.05,
+            epsilon_start: 0.05,
+            epsilon_anneal_episodes: 0,
+            updates_per_step: 0.05,
+            publish_every: 10,
+            seed: 0,
+        }
+    }
+}
+
+/// The three stages.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct CurriculumConfig {
+    /// Stage to start in: 1 for CPL, 3 for the non-CPL ablation (QMIX from
+    /// scratch).
+    pub start_stage: u8,
+    /// Episodes of stage 1, one agent (paper: 5,000).
+    pub stage1_episodes: u64,
+    /// Episodes of stage 2, k agents, individual rewards (paper: 5,000).
+    pub stage2_episodes: u64,
+    /// Episodes of stage 3, QMIX on the team reward (paper: until
+    /// convergence).
+    pub stage3_episodes: u64,
+    /// Leave stages 1 and 2 early once the success rate over the last
+    /// `success_window` episodes reaches this (0 disables).
+    pub success_threshold: f64,
+    /// Episodes the success rate is measured over.
+    pub success_window: usize,
+}
+
+impl Default for CurriculumConfig {
+    fn default() -> Self {
+        CurriculumConfig {
+            start_stage: 1,
+            stage1_episodes: 5000,
+            stage2_episodes: 5000,
+            stage3_episodes: 5000,
+            success_threshold: 0.0,
+            success_window: 200,
+        }
+    }
+}
+
+/// Where and how the run executes.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunConfig {
+    /// Acting threads beside the learner.
+    pub actors: usize,
+    /// Directory for checkpoints and the learning curve.
+    pub out_dir: PathBuf,
+    /// Updates between checkpoints.
+    pub checkpoint_every: u64,
+    /// Stop after this many seconds of wall clock (0: no limit); a
+    /// checkpoint is written on the way out, so the run can resume.
+    pub time_limit_secs: u64,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        RunConfig { actors: 1, out_dir: PathBuf::from("runs/default"), checkpoint_every: 500, time_limit_secs: 0 }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid config: {0}")]
+    Invalid(String),
+}
+
+impl TrainConfig {
+    pub fn load(path: &Path) -> Result<TrainConfig, ConfigError> {
+        let text =
+            std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
+        let cfg: TrainConfig =
+            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |m: String| Err(ConfigError::Invalid(m));
+        let e = &self.env;
+        if !(2..=1024).contains(&e.size) {
+            return bad(format!("env.size = {}: expected 2 to 1024", e.size));
+        }
+        if !(0.0 <= e.density_min && e.density_min <= e.density_max && e.density_max < 1.0) {
+            return bad(format!(
+                "env.density_min = {}, env.density_max = {}: expected 0 <= min <= max < 1",
+                e.density_min, e.density_max
+            ));
+        }
+        if !(1..=256).contains(&e.agents) {
+            return bad(format!("env.agents = {}: expected 1 to 256", e.agents));
+        }
+        if e.max_steps == 0 {
+            return bad("env.max_steps = 0: expected at least 1".into());
+        }
+        if e.fov % 2 == 0 || e.fov > 63 {
+            return bad(format!("env.fov = {}: expected an odd number up to 63", e.fov));
+        }
+        let r = &self.replay;
+        if r.capacity == 0 || r.batch == 0 || r.seq_len == 0 {
+            return bad("replay.capacity, replay.batch and replay.seq_len must be at least 1".into());
+        }
+        let t = &self.train;
+        if !(0.0..1.0).contains(&t.gamma) {
+            return bad(format!("train.gamma = {}: expected [0, 1)", t.gamma));
+        }
+        if !(t.lr > 0.0 && t.lr < 1.0) {
+            return bad(format!("train.lr = {}: expected (0, 1)", t.lr));
+        }
+        for (name, v) in [("train.epsilon", t.epsilon), ("train.epsilon_start", t.epsilon_start)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(format!("{name} = {v}: expected [0, 1]"));
+            }
+        }
+        if t.grad_clip <= 0.0 || t.updates_per_step <= 0.0 {
+            return bad("train.grad_clip and train.updates_per_step must be positive".into());
+        }
+        if t.target_update_every == 0 || t.publish_every == 0 {
+            return bad("train.target_update_every and train.publish_every must be at least 1".into());
+        }
+        let c = &self.curriculum;
+        if !matches!(c.start_stage, 1 | 3) {
+            return bad(format!(
+                "curriculum.start_stage = {}: expected 1 (CPL) or 3 (the non-CPL ablation)",
+                c.start_stage
+            ));
+        }
+        if !(0.0..=1.0).contains(&c.success_threshold) || c.success_window == 0 {
+            return bad("curriculum.success_threshold must be in [0, 1] and success_window at least 1".into());
+        }
+        if self.run.actors == 0 {
+            return bad("run.actors = 0: expected at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_round_trip() {
+        let cfg = TrainConfig::default();
+        cfg.validate().unwrap();
+        let text = toml::to_string(&cfg).unwrap();
+        let back: TrainConfig = toml::from_str(&text).unwrap();
+        assert_eq!(back, cfg);
+    }
+
+    #[test]
+    fn refusals_name_the_field() {
+        let err = |f: fn(&mut TrainConfig)| {
+            let mut c = TrainConfig::default();
+            f(&mut c);
+            c.validate().unwrap_err().to_string()
+        };
+        assert!(err(|c| c.env.fov = 10).contains("env.fov = 10"));
+        assert!(err(|c| c.train.gamma = 1.0).contains("train.gamma = 1"));
+        assert!(err(|c| c.curriculum.start_stage = 2).contains("expected 1 (CPL) or 3"));
+        assert!(err(|c| c.env.density_max = 1.0).contains("env.density_max = 1"));
+        let unknown = toml::from_str::<TrainConfig>("[train]\nlearning_rate = 0.1\n").unwrap_err().to_string();
+        assert!(unknown.contains("unknown field `learning_rate`"), "{unknown}");
+    }
+}

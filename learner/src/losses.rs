@@ -1,0 +1,94 @@
+//! The paper's losses on a re-rendered batch, as tensor code.
+//!
+//! With `Q` the online network's Q-values and `Q'` the target network's over
+//! a sequence (the LSTM run over the whole window, burn-in included):
+//!
+//! - Eq. 1 and Eq. 2 (stages 1 and 2): per agent and step,
+//!   `td = Q(o_t, a_t) - (r_t + gamma (1 - terminal_t) V'(o_{t+1}))`, where
+//!   `V'` is the max of `Q'` over the legal next actions (double Q: `Q'` at the
+//!   online network's legal argmax). The loss sums `td^2` over agents (Eq. 2;
+//!   one agent in stage 1) and averages over the real, non-burn-in steps.
+//! - Eq. 5 (stage 3): the same with `Q_tot = mixer(Q(o_t, a_t), s_t)` on the
+//!   team reward, the next value `mixer'(V'(o_{t+1}), s_{t+1})`, each agent's
+//!   max taken separately under its own mask (monotonic mixing makes the
+//!   per-agent maxima the joint maximum, Eq. 3).
+
+use candle_core::{D, DType, Result, Tensor};
+
+/// Masked entries are pushed this far below any real Q-value.
+const ILLEGAL: f64 = 1e9;
+
+/// Q-values of the chosen actions: `q [n, t+1, 5]`, `actions [n, t]` ->
+/// `[n, t]` (the first `t` steps).
+pub fn chosen(q: &Tensor, actions: &Tensor) -> Result<Tensor> {
+    let t = actions.dim(1)?;
+    q.narrow(1, 0, t)?.contiguous()?.gather(&actions.contiguous()?.unsqueeze(2)?, 2)?.squeeze(2)
+}
+
+/// The next-state value of every agent: `q_online`, `q_target` `[n, t+1, 5]`,
+/// `masks [n, t+1, 5]` (1 legal, 0 not) -> `[n, t]` for steps 1..=t.
+pub fn next_values(q_online: &Tensor, q_target: &Tensor, masks: &Tensor, double_q: bool) -> Result<Tensor> {
+    let t = q_online.dim(1)? - 1;
+    let penalty = ((masks.narrow(1, 1, t)? - 1.0)? * ILLEGAL)?;
+    let target_next = q_target.narrow(1, 1, t)?.contiguous()?;
+    if double_q {
+        let pick = (q_online.narrow(1, 1, t)?.detach() + &penalty)?.argmax_keepdim(D::Minus1)?;
+        target_next.gather(&pick.contiguous()?, 2)?.squeeze(2)
+    } else {
+        (target_next + penalty)?.max(D::Minus1)
+    }
+}
+
+/// `sum(mask * (prediction - target)^2) / divisor`, the target held fixed.
+pub fn masked_td_loss(prediction: &Tensor, target: &Tensor, mask: &Tensor, divisor: f64) -> Result<Tensor> {
+    let td = (prediction - target.detach())?;
+    ((td.sqr()? * mask)?.sum_all()? / divisor.max(1.0))?.to_dtype(DType::F32)
+}
+
+/// `r + gamma (1 - terminal) next`.
+pub fn td_target(rewards: &Tensor, terminal: &Tensor, next: &Tensor, gamma: f64) -> Result<Tensor> {
+    let keep = ((terminal.neg()? + 1.0)? * gamma)?;
+    rewards + (next * keep)?
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn double_q_uses_the_online_argmax_under_the_mask() {
+        let dev = Device::Cpu;
+        // One agent, t = 1: step 0 is the current state, step 1 the next one.
+        let online = Tensor::new(&[[[0f32, 0., 0., 0., 0.], [1., 9., 2., 3., 0.]]], &dev).unwrap();
+        let target = Tensor::new(&[[[0f32, 0., 0., 0., 0.], [10., 20., 30., 40., 50.]]], &dev).unwrap();
+        let masks = Tensor::new(&[[[1f32, 1., 1., 1., 1.], [1., 0., 1., 1., 0.]]], &dev).unwrap();
+        // Online argmax among legal {0, 2, 3} is action 3 -> target 40.
+        let v = next_values(&online, &target, &masks, true).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(v, [[40.0]]);
+        // Plain max of the target among legal {0, 2, 3} is 40 too; make it differ.
+        let masks2 = Tensor::new(&[[[1f32, 1., 1., 1., 1.], [1., 1., 1., 0., 0.]]], &dev).unwrap();
+        let v2 = next_values(&online, &target, &masks2, true).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(v2, [[20.0]], "online picks action 1 (Q 9)");
+        let v3 = next_values(&online, &target, &masks2, false).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(v3, [[30.0]], "plain max over legal target values");
+    }
+
+    #[test]
+    fn td_target_and_loss_by_hand() {
+        let dev = Device::Cpu;
+        let r = Tensor::new(&[[1f32, -0.3]], &dev).unwrap();
+        let term = Tensor::new(&[[0f32, 1.]], &dev).unwrap();
+        let next = Tensor::new(&[[10f32, 10.]], &dev).unwrap();
+        let y = td_target(&r, &term, &next, 0.95).unwrap().to_vec2::<f32>().unwrap();
+        assert!((y[0][0] - 10.5).abs() < 1e-5 && (y[0][1] + 0.3).abs() < 1e-6, "{y:?}");
+        let pred = Tensor::new(&[[11.5f32, 0.7]], &dev).unwrap();
+        let y = Tensor::new(&[[10.5f32, -0.3]], &dev).unwrap();
+        let mask = Tensor::new(&[[1f32, 0.]], &dev).unwrap();
+        let l = masked_td_loss(&pred, &y, &mask, 1.0).unwrap().to_scalar::<f32>().unwrap();
+        assert!((l - 1.0).abs() < 1e-6, "only the unmasked step counts: (11.5 - 10.5)^2");
+        let c = chosen(&Tensor::new(&[[[0f32, 1., 2., 3., 4.], [5., 6., 7., 8., 9.]]], &dev).unwrap(),
+            &Tensor::new(&[[3u32]], &dev).unwrap()).unwrap().to_vec2::<f32>().unwrap();
+        assert_eq!(c, [[3.0]]);
+    }
+}

@@ -1,0 +1,358 @@
+//! `cpl-learner train`: the learner loop with local actor threads (the
+//! embedded default), the curriculum, the update-to-data limiter,
+//! checkpoints and the learning curve.
+//!
+//! The loop never asks where an episode came from: it reads a
+//! [`LearnerLink`]. Here that is the in-process channel.
+
+use std::collections::{HashMap, VecDeque};
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use cpl_actor::acting::{ActingConfig, Actor};
+use cpl_actor::checkpoint::{FORMAT, Sidecar, read_sidecar, write_atomic, write_checkpoint};
+use cpl_actor::transport::Weights;
+use cpl_common::episode::Episode;
+use cpl_common::{AgentIndex, ObsLayout, Rng};
+use serde::{Deserialize, Serialize};
+
+use crate::config::TrainConfig;
+use crate::curriculum::Curriculum;
+use crate::replay::{Batch, Replay, SampleSpec};
+use crate::trainer::{Trainer, UpdateStats};
+use crate::transport::{LearnerLink, in_process};
+
+/// Counters that survive a resume.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Progress {
+    /// Episodes accepted into training (all stages).
+    pub episodes: u64,
+    /// Team steps in those episodes.
+    pub env_steps: u64,
+    pub updates: u64,
+    pub weights_version: u64,
+    /// Wall-clock seconds over all sessions of the run.
+    pub seconds: f64,
+}
+
+/// The learner part of a checkpoint sidecar.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct LearnerState {
+    pub progress: Progress,
+    pub curriculum: Curriculum,
+    /// The run's config as TOML, so a checkpoint says how it was made.
+    pub config: String,
+}
+
+/// What a finished (or stopped) run reports.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainSummary {
+    pub progress: Progress,
+    pub stage: u8,
+    pub finished: bool,
+    pub checkpoint: PathBuf,
+}
+
+/// Where a run keeps its files.
+pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("checkpoint.safetensors")
+}
+
+fn layout(cfg: &TrainConfig) -> ObsLayout {
+    ObsLayout { fov: cfg.env.fov, index_width: cfg.env.agents }
+}
+
+fn epsilon(cfg: &TrainConfig, episodes: u64) -> f32 {
+    let t = &cfg.train;
+    let frac = if t.epsilon_anneal_episodes == 0 {
+        1.0
+    } else {
+        (episodes as f64 / t.epsilon_anneal_episodes as f64).min(1.0)
+    };
+    (t.epsilon_start + (t.epsilon - t.epsilon_start) * frac) as f32
+}
+
+/// The run in progress: everything the loop mutates.
+struct Run {
+    cfg: TrainConfig,
+    trainer: Trainer,
+    curriculum: Curriculum,
+    replay: Replay,
+    progress: Progress,
+    rng: Rng,
+    batch: Batch,
+    last: UpdateStats,
+    recent: VecDeque<(bool, usize)>,
+    curve: String,
+    started: Instant,
+    seconds_before: f64,
+}
+
+impl Run {
+    fn agents(&self) -> usize {
+        if self.curriculum.stage() == 1 { 1 } else { self.cfg.env.agents }
+    }
+
+    fn weights(&mut self) -> Result<Weights> {
+        self.progress.weights_version += 1;
+        Ok(Weights {
+            version: self.progress.weights_version,
+            stage: self.curriculum.stage(),
+            agents: self.agents(),
+            epsilon: epsilon(&self.cfg, self.progress.episodes),
+            safetensors: Arc::new(self.trainer.agent_safetensors()?),
+        })
+    }
+
+    /// Takes an episode in; true if the stage changed.
+    fn accept(&mut self, ep: Episode) -> Result<bool> {
+        if let Err(e) = ep.validate() {
+            tracing::warn!(error = %e, "dropping an invalid episode");
+            return Ok(false);
+        }
+        let stage = self.curriculum.stage();
+        // Stage 3 takes over stage 2's data; anything else from an older
+        // stage (one agent instead of k) is of no use now.
+        let usable = ep.stage == stage || (stage == 3 && ep.stage == 2 && ep.num_agents() == self.cfg.env.agents);
+        if !usable {
+            return Ok(false);
+        }
+        self.progress.episodes += 1;
+        self.progress.env_steps += ep.len() as u64;
+        self.recent.push_back((ep.success, ep.len()));
+        if self.recent.len() > self.cfg.curriculum.success_window {
+            self.recent.pop_front();
+        }
+        let (ep_stage, success) = (ep.stage, ep.success);
+        self.replay.push(ep)?;
+        if self.progress.episodes % 50 == 0 {
+            self.log_curve();
+        }
+        match self.curriculum.on_episode(ep_stage, success) {
+            Some(next) => {
+                tracing::info!(stage = next, episodes = self.progress.episodes, "next curriculum stage");
+                if next == 2 {
+                    // Stage 1's one-agent episodes cannot feed k-agent batches.
+                    self.replay.clear();
+                }
+                self.trainer.begin_stage(next)?;
+                self.recent.clear();
+                Ok(true)
+            }
+            None => Ok(false),
+        }
+    }
+
+    fn success_rate(&self) -> f64 {
+        if self.recent.is_empty() { 0.0 } else { self.recent.iter().filter(|r| r.0).count() as f64 / self.recent.len() as f64 }
+    }
+
+    fn log_curve(&mut self) {
+        let mean_len = if self.recent.is_empty() {
+            0.0
+        } else {
+            self.recent.iter().map(|r| r.1 as f64).sum::<f64>() / self.recent.len() as f64
+        };
+        let _ = writeln!(
+            self.curve,
+            "{},{},{},{},{:.4},{:.1},{:.5},{:.3},{:.1}",
+            self.progress.episodes,
+            self.curriculum.stage(),
+            self.progress.updates,
+            self.progress.env_steps,
+            self.success_rate(),
+            mean_len,
+            self.last.loss,
+            self.last.q_mean,
+            self.seconds(),
+        );
+    }
+
+    fn seconds(&self) -> f64 {
+        self.seconds_before + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Updates the loop owes to keep `updates_per_step` updates per step.
+    fn owed(&self) -> bool {
+        self.replay.steps() >= self.cfg.replay.warmup_steps
+            && (self.progress.updates as f64) < self.cfg.train.updates_per_step * self.progress.env_steps as f64
+    }
+
+    fn update(&mut self) -> Result<()> {
+        let stage = self.curriculum.stage();
+        let spec = SampleSpec {
+            batch: self.cfg.replay.batch,
+            burn_in: self.cfg.replay.burn_in,
+            seq_len: self.cfg.replay.seq_len,
+            index: if stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot },
+            layout: layout(&self.cfg),
+        };
+        self.replay.sample(&spec, &mut self.rng, &mut self.batch)?;
+        self.last = self.trainer.update(&self.batch, stage)?;
+        self.progress.updates += 1;
+        if !self.last.loss.is_finite() {
+            bail!("the loss diverged (update {}, loss {})", self.progress.updates, self.last.loss);
+        }
+        Ok(())
+    }
+
+    fn checkpoint(&mut self) -> Result<PathBuf> {
+        let path = checkpoint_path(&self.cfg.run.out_dir);
+        self.progress.seconds = self.seconds();
+        let tensors = self.trainer.checkpoint_tensors()?;
+        let bytes = safetensors::serialize(tensors, None).context("serializing the checkpoint")?;
+        let state = LearnerState {
+            progress: self.progress.clone(),
+            curriculum: self.curriculum.clone(),
+            config: toml::to_string(&self.cfg).context("config to TOML")?,
+        };
+        let sidecar = Sidecar {
+            format: FORMAT,
+            stage: self.curriculum.stage(),
+            agents: self.cfg.env.agents,
+            fov: self.cfg.env.fov,
+            model: self.cfg.model.clone(),
+            learner: serde_json::to_value(&state).context("learner state to JSON")?,
+        };
+        write_checkpoint(&path, &bytes, &sidecar)?;
+        let header = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
+        let curve_path = self.cfg.run.out_dir.join("curve.csv");
+        let mut text = std::fs::read_to_string(&curve_path).unwrap_or_else(|_| header.to_string());
+        text.push_str(&self.curve);
+        write_atomic(&curve_path, text.as_bytes())?;
+        self.curve.clear();
+        Ok(path)
+    }
+}
+
+/// Trains per `cfg`, resuming from `out_dir`'s checkpoint when `resume` is
+/// set, until the curriculum ends, the time limit passes or `shutdown` is
+/// raised. Always leaves a checkpoint behind.
+pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Result<TrainSummary> {
+    cfg.validate()?;
+    let lay = layout(&cfg);
+    let hw = (cfg.env.size as usize, cfg.env.size as usize);
+    let mut trainer = Trainer::new(&cfg.model, &cfg.mixer, lay, hw, cfg.train.clone())?;
+    let mut curriculum = Curriculum::new(cfg.curriculum.clone());
+    let mut progress = Progress::default();
+    let ckpt = checkpoint_path(&cfg.run.out_dir);
+    if resume && ckpt.exists() {
+        let sidecar = read_sidecar(&ckpt)?;
+        let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
+            .with_context(|| format!("{}: learner state", ckpt.display()))?;
+        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+        let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+            .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
+        curriculum = state.curriculum;
+        progress = state.progress;
+        trainer.restore(&tensors, curriculum.stage(), progress.updates)?;
+        tracing::info!(episodes = progress.episodes, updates = progress.updates, stage = curriculum.stage(), "resumed");
+    } else {
+        trainer.begin_stage(curriculum.stage())?;
+    }
+    std::fs::create_dir_all(&cfg.run.out_dir).with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
+
+    let seconds_before = progress.seconds;
+    let mut run = Run {
+        rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
+        replay: Replay::new(cfg.replay.capacity),
+        batch: Batch::default(),
+        last: UpdateStats::default(),
+        recent: VecDeque::new(),
+        curve: String::new(),
+        started: Instant::now(),
+        seconds_before,
+        cfg,
+        trainer,
+        curriculum,
+        progress,
+    };
+    let mut link = in_process(2 * run.cfg.run.actors.max(1));
+    let mut actors = Vec::new();
+    for id in 0..run.cfg.run.actors {
+        let acting = ActingConfig {
+            size: run.cfg.env.size,
+            density_min: run.cfg.env.density_min,
+            density_max: run.cfg.env.density_max,
+            max_steps: run.cfg.env.max_steps,
+            layout: lay,
+            model: run.cfg.model.clone(),
+            // A resumed run draws new worlds rather than replaying old ones.
+            seed: Rng::derive(run.cfg.train.seed, ((run.progress.episodes) << 16) | id as u64).next_u64(),
+        };
+        let mut end = link.actor();
+        actors.push(std::thread::Builder::new().name(format!("actor-{id}")).spawn(move || Actor::new(acting).run(&mut end))?);
+    }
+    link.publish(run.weights()?);
+
+    let limit = match run.cfg.run.time_limit_secs {
+        0 => None,
+        s => Some(Duration::from_secs(s)),
+    };
+    let mut last_log = Instant::now();
+    let mut last_checkpoint = run.progress.updates;
+    let result = (|| -> Result<()> {
+        while !run.curriculum.finished() && !shutdown.load(Ordering::SeqCst) {
+            if limit.is_some_and(|l| run.started.elapsed() >= l) {
+                tracing::info!("time limit reached");
+                break;
+            }
+            if actors.iter().any(|a| a.is_finished()) {
+                bail!("an actor thread stopped unexpectedly");
+            }
+            if run.owed() {
+                run.update()?;
+                if run.progress.updates % run.cfg.train.publish_every == 0 {
+                    let w = run.weights()?;
+                    link.publish(w);
+                }
+                if run.progress.updates - last_checkpoint >= run.cfg.run.checkpoint_every {
+                    run.checkpoint()?;
+                    last_checkpoint = run.progress.updates;
+                }
+                continue;
+            }
+            if let Some(ep) = link.recv(Duration::from_millis(50)) {
+                if run.accept(ep)? {
+                    let w = run.weights()?;
+                    link.publish(w);
+                }
+            }
+            if last_log.elapsed() >= Duration::from_secs(10) {
+                last_log = Instant::now();
+                tracing::info!(
+                    stage = run.curriculum.stage(),
+                    episodes = run.progress.episodes,
+                    success = format!("{:.2}", run.success_rate()),
+                    updates = run.progress.updates,
+                    loss = format!("{:.4}", run.last.loss),
+                    q = format!("{:.2}", run.last.q_mean),
+                    updates_per_s = format!("{:.1}", run.progress.updates as f64 / run.seconds().max(1e-9)),
+                    "training"
+                );
+            }
+        }
+        Ok(())
+    })();
+    link.stop();
+    for a in actors {
+        match a.join() {
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
+            Err(_) => tracing::warn!("actor thread panicked"),
+        }
+    }
+    // Checkpoint even after an error: whatever was learned is kept.
+    let checkpoint = run.checkpoint()?;
+    result?;
+    Ok(TrainSummary {
+        progress: run.progress.clone(),
+        stage: run.curriculum.stage(),
+        finished: run.curriculum.finished(),
+        checkpoint,
+    })
+}

@@ -1,0 +1,273 @@
+//! The learner's networks and one gradient update.
+//!
+//! Holds the online and target agent networks, the online and target QMIX
+//! mixers, and Adam. [`Trainer::update`] turns a re-rendered replay batch
+//! into tensors and applies Eq. 1/2 (stages 1 and 2) or Eq. 5 (stage 3); see
+//! [`crate::losses`].
+
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Result, Shape, Tensor, Var, WithDType};
+use candle_nn::{VarBuilder, VarMap};
+use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm};
+use cpl_common::obs::{OBS_CHANNELS, STATE_CHANNELS};
+use cpl_common::ObsLayout;
+
+use crate::config::LearnConfig;
+use crate::losses::{chosen, masked_td_loss, next_values, td_target};
+use crate::replay::Batch;
+
+/// Tensor name prefixes in a checkpoint.
+pub const AGENT: &str = "agent";
+pub const TARGET_AGENT: &str = "target_agent";
+pub const MIXER: &str = "mixer";
+pub const TARGET_MIXER: &str = "target_mixer";
+pub const ADAM: &str = "adam";
+
+/// A tensor of `shape` from the front of `data` (replay buffers only grow,
+/// so they may hold more than the current batch).
+fn tensor<T: WithDType, S: Into<Shape>>(data: &[T], shape: S, dev: &Device) -> Result<Tensor> {
+    let shape: Shape = shape.into();
+    let n = shape.elem_count();
+    let data = data.get(..n).ok_or_else(|| {
+        candle_core::Error::Msg(format!("batch buffer holds {} values, {shape:?} needs {n}", data.len()))
+    })?;
+    Tensor::from_slice(data, shape, dev)
+}
+
+/// A network and the variables behind it.
+struct Net<N> {
+    vars: VarMap,
+    net: N,
+}
+
+pub struct Trainer {
+    device: Device,
+    layout: ObsLayout,
+    learn: LearnConfig,
+    agent: Net<AgentNet>,
+    target_agent: Net<AgentNet>,
+    mixer: Net<Mixer>,
+    target_mixer: Net<Mixer>,
+    /// Optimises the agent network alone (stages 1-2) or with the mixer
+    /// (stage 3).
+    adam: Adam,
+    adam_with_mixer: bool,
+    updates: u64,
+}
+
+/// What one update did.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct UpdateStats {
+    pub loss: f32,
+    /// Global gradient norm before clipping.
+    pub grad_norm: f32,
+    /// Mean Q-value of the chosen actions.
+    pub q_mean: f32,
+}
+
+fn agent_net(cfg: &AgentNetConfig, layout: ObsLayout, device: &Device) -> Result<Net<AgentNet>> {
+    let vars = VarMap::new();
+    let net = AgentNet::new(VarBuilder::from_varmap(&vars, DType::F32, device).pp(AGENT), cfg, layout)?;
+    Ok(Net { vars, net })
+}
+
+fn mixer_net(cfg: &MixerConfig, hw: (usize, usize), agents: usize, device: &Device) -> Result<Net<Mixer>> {
+    let vars = VarMap::new();
+    let vb = VarBuilder::from_varmap(&vars, DType::F32, device).pp(MIXER);
+    let net = Mixer::new(vb, cfg, STATE_CHANNELS, hw.0, hw.1, agents)?;
+    Ok(Net { vars, net })
+}
+
+/// Copies every variable of `from` into the same-named one of `to`.
+fn copy_vars(from: &VarMap, to: &VarMap) -> Result<()> {
+    let src = from.data().lock().expect("var map");
+    let dst = to.data().lock().expect("var map");
+    for (name, var) in src.iter() {
+        dst[name].set(var.as_tensor())?;
+    }
+    Ok(())
+}
+
+fn sorted_vars(map: &VarMap) -> Vec<(String, Var)> {
+    let mut v: Vec<(String, Var)> =
+        map.data().lock().expect("var map").iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+impl Trainer {
+    /// Fresh networks; the target networks start as copies.
+    pub fn new(
+        model: &AgentNetConfig,
+        mixer: &MixerConfig,
+        layout: ObsLayout,
+        grid_hw: (usize, usize),
+        learn: LearnConfig,
+    ) -> Result<Trainer> {
+        let device = Device::Cpu;
+        let agents = layout.index_width;
+        let agent = agent_net(model, layout, &device)?;
+        let target_agent = agent_net(model, layout, &device)?;
+        copy_vars(&agent.vars, &target_agent.vars)?;
+        let mixer_n = mixer_net(mixer, grid_hw, agents, &device)?;
+        let target_mixer = mixer_net(mixer, grid_hw, agents, &device)?;
+        copy_vars(&mixer_n.vars, &target_mixer.vars)?;
+        let adam = Adam::new(sorted_vars(&agent.vars), AdamConfig { lr: learn.lr, ..AdamConfig::default() })?;
+        Ok(Trainer {
+            device,
+            layout,
+            learn,
+            agent,
+            target_agent,
+            mixer: mixer_n,
+            target_mixer,
+            adam,
+            adam_with_mixer: false,
+            updates: 0,
+        })
+    }
+
+    pub fn updates(&self) -> u64 {
+        self.updates
+    }
+
+    /// Prepares for `stage`: stage 3 trains the mixer with the agent
+    /// network, so its optimiser takes both (fresh moments for the pair).
+    pub fn begin_stage(&mut self, stage: u8) -> Result<()> {
+        let want_mixer = stage == 3;
+        if want_mixer != self.adam_with_mixer {
+            let mut vars = sorted_vars(&self.agent.vars);
+            if want_mixer {
+                vars.extend(sorted_vars(&self.mixer.vars));
+            }
+            self.adam = Adam::new(vars, AdamConfig { lr: self.learn.lr, ..AdamConfig::default() })?;
+            self.adam_with_mixer = want_mixer;
+        }
+        Ok(())
+    }
+
+    /// One gradient step on `batch` with the loss of `stage`.
+    pub fn update(&mut self, batch: &Batch, stage: u8) -> Result<UpdateStats> {
+        let (b, t, k) = (batch.b, batch.t, batch.k);
+        let t1 = t + 1;
+        let dev = &self.device;
+        let lay = self.layout;
+        let f = lay.fov;
+        // Replay layout is [b, step, agent, ...]; the network wants one
+        // sequence per (b, agent): [b, agent, step, ...].
+        let windows = tensor(&batch.windows, (b, t1, k, OBS_CHANNELS * f * f), dev)?
+            .permute((0, 2, 1, 3))?
+            .reshape((b * k * t1, OBS_CHANNELS, f, f))?;
+        let vectors = tensor(&batch.vectors, (b, t1, k, lay.vector_len()), dev)?
+            .permute((0, 2, 1, 3))?
+            .reshape((b * k * t1, lay.vector_len()))?;
+        let masks = tensor(&batch.masks, (b, t1, k, 5), dev)?.permute((0, 2, 1, 3))?.reshape((b * k, t1, 5))?;
+        let actions = tensor(&batch.actions, (b, t, k), dev)?.permute((0, 2, 1))?.reshape((b * k, t))?;
+        let terminal = tensor(&batch.terminal, (b, t), dev)?;
+        let loss_mask = tensor(&batch.loss_mask, (b, t), dev)?;
+        let steps_counted = batch.loss_mask[..b * t].iter().sum::<f32>() as f64;
+
+        let zero = self.agent.net.initial_state(b * k, dev)?;
+        let (q, _) = self.agent.net.forward_seq(&windows, &vectors, b * k, t1, &zero)?;
+        let (q_target, _) = self.target_agent.net.forward_seq(&windows, &vectors, b * k, t1, &zero)?;
+        let q_target = q_target.detach();
+        let q_taken = chosen(&q, &actions)?; // [b*k, t]
+        let next = next_values(&q, &q_target, &masks, self.learn.double_q)?.detach(); // [b*k, t]
+
+        let loss = if stage < 3 {
+            let rewards = tensor(&batch.rewards, (b, t, k), dev)?.permute((0, 2, 1))?.reshape((b * k, t))?;
+            let per_agent = |x: &Tensor| x.unsqueeze(1)?.broadcast_as((b, k, t))?.reshape((b * k, t));
+            let y = td_target(&rewards, &per_agent(&terminal)?, &next, self.learn.gamma)?;
+            // Eq. 2 sums the agents' squared TD errors; average over steps.
+            masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted)?
+        } else {
+            let (hh, ww) = batch.grid_hw;
+            let states = tensor(&batch.states, (b, t1, STATE_CHANNELS, hh, ww), dev)?;
+            let s_now = states.narrow(1, 0, t)?.reshape((b * t, STATE_CHANNELS, hh, ww))?;
+            let s_next = states.narrow(1, 1, t)?.reshape((b * t, STATE_CHANNELS, hh, ww))?;
+            let by_step = |x: &Tensor| x.reshape((b, k, t))?.permute((0, 2, 1))?.reshape((b * t, k));
+            let q_tot = self.mixer.net.forward(&by_step(&q_taken)?, &s_now)?; // [b*t]
+            let next_tot = self.target_mixer.net.forward(&by_step(&next)?, &s_next)?.detach();
+            let team = tensor(&batch.team_rewards, (b * t,), dev)?;
+            let y = td_target(&team, &terminal.reshape((b * t,))?, &next_tot, self.learn.gamma)?;
+            masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted)?
+        };
+
+        let mut grads = loss.backward()?;
+        let vars = self.adam.vars();
+        let grad_norm = clip_grad_norm(&mut grads, &vars, self.learn.grad_clip)?;
+        self.adam.step(&grads)?;
+        self.updates += 1;
+        if self.updates % self.learn.target_update_every == 0 {
+            self.sync_targets()?;
+        }
+        let mask_bk = loss_mask.unsqueeze(1)?.broadcast_as((b, k, t))?.reshape((b * k, t))?;
+        let q_mean = ((q_taken.detach() * &mask_bk)?.sum_all()?.to_scalar::<f32>()? as f64
+            / (steps_counted * k as f64).max(1.0)) as f32;
+        Ok(UpdateStats { loss: loss.to_scalar::<f32>()?, grad_norm, q_mean })
+    }
+
+    /// Hard copy of the online weights into the targets.
+    pub fn sync_targets(&mut self) -> Result<()> {
+        copy_vars(&self.agent.vars, &self.target_agent.vars)?;
+        copy_vars(&self.mixer.vars, &self.target_mixer.vars)
+    }
+
+    /// The online agent network as safetensors bytes, named `agent.*`: what
+    /// actors are sent.
+    pub fn agent_safetensors(&self) -> Result<Vec<u8>> {
+        let tensors: Vec<(String, Tensor)> =
+            sorted_vars(&self.agent.vars).into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+        safetensors::serialize(tensors, None).map_err(|e| candle_core::Error::Msg(e.to_string()))
+    }
+
+    /// Every tensor a resume needs, named by prefix.
+    pub fn checkpoint_tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out = Vec::new();
+        for (prefix, map) in [
+            (AGENT, &self.agent.vars),
+            (TARGET_AGENT, &self.target_agent.vars),
+            (MIXER, &self.mixer.vars),
+            (TARGET_MIXER, &self.target_mixer.vars),
+        ] {
+            for (name, var) in sorted_vars(map) {
+                // Var names already start with `agent.` or `mixer.`; targets
+                // get their own prefix in front of that.
+                let key = if prefix.starts_with("target") { format!("{prefix}/{name}") } else { name };
+                out.push((key, var.as_tensor().clone()));
+            }
+        }
+        for (name, t) in self.adam.state_tensors()? {
+            out.push((format!("{ADAM}/{name}"), t));
+        }
+        Ok(out)
+    }
+
+    /// Restores what [`Trainer::checkpoint_tensors`] saved; `adam_with_mixer`
+    /// must match the stage the checkpoint was taken in (see `begin_stage`).
+    pub fn restore(&mut self, tensors: &HashMap<String, Tensor>, stage: u8, updates: u64) -> Result<()> {
+        for (prefix, map) in [
+            (AGENT, &self.agent.vars),
+            (TARGET_AGENT, &self.target_agent.vars),
+            (MIXER, &self.mixer.vars),
+            (TARGET_MIXER, &self.target_mixer.vars),
+        ] {
+            for (name, var) in sorted_vars(map) {
+                let key = if prefix.starts_with("target") { format!("{prefix}/{name}") } else { name.clone() };
+                let t = tensors
+                    .get(&key)
+                    .ok_or_else(|| candle_core::Error::Msg(format!("checkpoint has no tensor '{key}'")))?;
+                var.set(t)?;
+            }
+        }
+        self.begin_stage(stage)?;
+        let adam: HashMap<String, Tensor> = tensors
+            .iter()
+            .filter_map(|(k, v)| k.strip_prefix(&format!("{ADAM}/")).map(|n| (n.to_string(), v.clone())))
+            .collect();
+        self.adam.load_state(&adam)?;
+        self.updates = updates;
+        Ok(())
+    }
+}
