@@ -14,8 +14,8 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cpl_common::nets::{clip_grad_norm, Adam, AdamConfig, AgentNet, AgentNetConfig, Conv2d, ConvImpl, ACTIONS};
-use cpl_common::obs::{ObsLayout, OBS_CHANNELS};
+use cpl_common::nets::{ACTIONS, Adam, AdamConfig, AgentNet, AgentNetConfig, Conv2d, ConvImpl, clip_grad_norm};
+use cpl_common::obs::{OBS_CHANNELS, ObsLayout};
 
 const BATCH: usize = 32;
 const SEQ: usize = 16;
@@ -59,7 +59,8 @@ struct Batch {
 }
 
 fn batch(rows: usize, layout: ObsLayout, dev: &Device) -> candle_core::Result<Batch> {
-    let windows = Tensor::rand(0f32, 1.0, (rows, OBS_CHANNELS, layout.fov, layout.fov), dev)?.ge(0.8)?.to_dtype(DType::F32)?;
+    let windows =
+        Tensor::rand(0f32, 1.0, (rows, OBS_CHANNELS, layout.fov, layout.fov), dev)?.ge(0.8)?.to_dtype(DType::F32)?;
     let vectors = Tensor::randn(0f32, 1.0, (rows, layout.vector_len()), dev)?;
     let actions = Tensor::rand(0f32, ACTIONS as f32, rows, dev)?.floor()?.to_dtype(DType::U32)?;
     let targets = Tensor::randn(0f32, 1.0, rows, dev)?;
@@ -152,7 +153,9 @@ fn main() -> candle_core::Result<()> {
         paper.net.step(&agents.windows, &agents.vectors, &paper_state).map(|_| ())
     })?);
 
-    // The convolutions of the cpu preset alone, at the training batch.
+    // The convolutions of the cpu preset alone, at the training batch. The
+    // backward rows use loss = sum(y), whose broadcast gradient candle
+    // materialises with a strided pass, so they overstate the backward.
     let rows_n = BATCH * SEQ;
     for (i, (c, o, side)) in [(OBS_CHANNELS, 32, 11), (32, 32, 11), (32, 64, 5)].into_iter().enumerate() {
         let x = Tensor::randn(0f32, 1.0, (rows_n, side, side, c), &dev)?;
@@ -167,9 +170,10 @@ fn main() -> candle_core::Result<()> {
             eprintln!("    {:.1} GFLOP/s", flops / r.times_ms[r.times_ms.len() / 2] / 1e6);
         }
         rows.push(row);
-        let xv = candle_core::Var::from_tensor(&x)?;
+        // As in the network, the first layer's input needs no gradient.
+        let x = if i == 0 { x } else { candle_core::Var::from_tensor(&x)?.as_tensor().clone() };
         let name = format!("    conv{} {c}->{o} on {side}x{side}: forward + backward", i + 1);
-        rows.push(time(&name, ROUNDS, || conv.forward_nhwc(xv.as_tensor(), true)?.sum_all()?.backward().map(|_| ()))?);
+        rows.push(time(&name, ROUNDS, || conv.forward_nhwc(&x, true)?.sum_all()?.backward().map(|_| ()))?);
     }
 
     let mut slow = Learner::new(&AgentNetConfig { conv: ConvImpl::Candle, ..cpu }, layout, &dev)?;
@@ -193,9 +197,8 @@ fn main() -> candle_core::Result<()> {
             t.len()
         );
     }
-    let median = |prefix: &str| {
-        rows.iter().find(|r| r.name.starts_with(prefix)).map(|r| r.times_ms[r.times_ms.len() / 2])
-    };
+    let median =
+        |prefix: &str| rows.iter().find(|r| r.name.starts_with(prefix)).map(|r| r.times_ms[r.times_ms.len() / 2]);
     if let (Some(a), Some(c)) = (median("(a)"), median("(c)")) {
         println!("speedup of im2col over candle conv2d on the train step: {:.1}x", c / a);
     }

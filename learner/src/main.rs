@@ -39,6 +39,7 @@ enum Command {
 }
 
 fn main() -> ExitCode {
+    cpl_common::nets::single_threaded_candle_pool();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)

@@ -285,7 +285,14 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
             seed: Rng::derive(run.cfg.train.seed, ((run.progress.episodes) << 16) | id as u64).next_u64(),
         };
         let mut end = link.actor();
-        actors.push(std::thread::Builder::new().name(format!("actor-{id}")).spawn(move || Actor::new(acting).run(&mut end))?);
+        // Each actor runs its network inside a one-thread pool of its own:
+        // candle's matmuls go to the current rayon pool, and an actor's small
+        // per-step products queued behind the learner's large ones in the
+        // global pool made acting several times slower.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).thread_name(move |_| format!("actor-{id}")).build()?;
+        actors.push(std::thread::Builder::new().name(format!("actor-{id}-main")).spawn(move || {
+            pool.install(|| Actor::new(acting).run(&mut end))
+        })?);
     }
     link.publish(run.weights()?);
 

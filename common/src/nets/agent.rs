@@ -12,15 +12,15 @@
 //! The flattened conv features are taken channels-last (`h, w, c` order),
 //! the layout of the trunk; a PyTorch port must permute before flattening.
 
-use candle_core::{Device, Module, Result, Tensor, D};
+use candle_core::{D, Device, Module, Result, Tensor};
 use candle_nn::{Init, Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::conv::ConvImpl;
-use super::stack::{output_shape, ConvStack, Layer, Padding};
 use super::NetsError;
+use super::conv::ConvImpl;
+use super::stack::{ConvStack, Layer, Padding, output_shape};
 use crate::grid::Action;
-use crate::obs::{ObsLayout, OBS_CHANNELS};
+use crate::obs::{OBS_CHANNELS, ObsLayout};
 
 /// Q-values per agent: one per [`Action`].
 pub const ACTIONS: usize = Action::COUNT;
@@ -189,7 +189,9 @@ impl AgentNet {
         let fov = self.layout.fov;
         let (n, c, h, w) = windows.dims4()?;
         if (c, h, w) != (OBS_CHANNELS, fov, fov) {
-            candle_core::bail!("agent net: windows are [{n}, {c}, {h}, {w}], expected [n, {OBS_CHANNELS}, {fov}, {fov}]");
+            candle_core::bail!(
+                "agent net: windows are [{n}, {c}, {h}, {w}], expected [n, {OBS_CHANNELS}, {fov}, {fov}]"
+            );
         }
         let (vn, vl) = vectors.dims2()?;
         if (vn, vl) != (n, self.layout.vector_len()) {
@@ -315,7 +317,8 @@ mod tests {
     fn config_reads_partial_json_and_refuses_unknown_fields() {
         let cfg: AgentNetConfig = serde_json::from_str(r#"{"fc": 64}"#).unwrap();
         assert_eq!(cfg, AgentNetConfig { fc: 64, ..AgentNetConfig::cpu() });
-        let back: AgentNetConfig = serde_json::from_str(&serde_json::to_string(&AgentNetConfig::paper()).unwrap()).unwrap();
+        let back: AgentNetConfig =
+            serde_json::from_str(&serde_json::to_string(&AgentNetConfig::paper()).unwrap()).unwrap();
         assert_eq!(back, AgentNetConfig::paper());
         assert!(serde_json::from_str::<AgentNetConfig>(r#"{"hidden": 64}"#).is_err());
     }
@@ -325,7 +328,8 @@ mod tests {
         let dev = Device::Cpu;
         let layout = ObsLayout { fov: 7, index_width: 4 };
         let vm = VarMap::new();
-        let net = AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &small_cfg(), layout).unwrap();
+        let net =
+            AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &small_cfg(), layout).unwrap();
         let (w, v) = inputs(6, layout, &dev);
         let (q, next) = net.step(&w, &v, &net.initial_state(6, &dev).unwrap()).unwrap();
         assert_eq!(q.dims(), &[6, ACTIONS]);
@@ -374,7 +378,8 @@ mod tests {
         for s in 0..t {
             let rows: Vec<u32> = (0..b).map(|seq| (seq * t + s) as u32).collect();
             let rows = Tensor::new(rows.as_slice(), &dev).unwrap();
-            let (q, next) = net.step(&w.index_select(&rows, 0).unwrap(), &v.index_select(&rows, 0).unwrap(), &state).unwrap();
+            let (q, next) =
+                net.step(&w.index_select(&rows, 0).unwrap(), &v.index_select(&rows, 0).unwrap(), &state).unwrap();
             let diff = (q - q_seq.narrow(1, s, 1).unwrap().squeeze(1).unwrap()).unwrap().abs().unwrap();
             let diff = diff.flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
             assert!(diff < 1e-5, "step {s}: {diff}");
@@ -389,7 +394,8 @@ mod tests {
         let dev = Device::Cpu;
         let layout = ObsLayout { fov: 7, index_width: 4 };
         let vm = VarMap::new();
-        let net = AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &small_cfg(), layout).unwrap();
+        let net =
+            AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &small_cfg(), layout).unwrap();
         let (b, t) = (2, 3);
         let (w, v) = inputs(b * t, layout, &dev);
         let (q, _) = net.forward_seq(&w, &v, b, t, &random_state(b, 10, &dev)).unwrap();

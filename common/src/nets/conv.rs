@@ -358,7 +358,6 @@ fn column_sums(grad: &[f32], o: usize) -> Vec<f32> {
         )
 }
 
-
 /// Weight `[o, c, k, k]` as `[(dy, dx, c), o]`, the forward's right factor.
 fn weight_rows(w: &[f32], o: usize, c: usize, k: usize) -> Vec<f32> {
     let mut wr = vec![0f32; w.len()];
@@ -439,11 +438,8 @@ impl CustomOp3 for ConvOp {
         let dw = x.apply_op2_no_bwd(&grad, &ConvWeightGrad { padding: self.padding, kernel: w.dims()[2] })?;
         // The network's input window needs no gradient: skip the largest
         // product of the first layer's backward pass.
-        let dx = if x.track_op() {
-            Some(grad.apply_op2_no_bwd(w, &ConvInputGrad { padding: self.padding })?)
-        } else {
-            None
-        };
+        let dx =
+            if x.track_op() { Some(grad.apply_op2_no_bwd(w, &ConvInputGrad { padding: self.padding })?) } else { None };
         Ok((dx, Some(dw), Some(db)))
     }
 }
@@ -623,7 +619,9 @@ mod tests {
         let w = Tensor::zeros((4, 3, 3, 3), DType::F32, &dev).unwrap();
         let b = Tensor::zeros(4, DType::F32, &dev).unwrap();
         assert!(Conv2d::from_tensors(w.clone(), b.clone(), 3, ConvImpl::Im2col).is_err());
-        assert!(Conv2d::from_tensors(w.clone(), Tensor::zeros(5, DType::F32, &dev).unwrap(), 1, ConvImpl::Im2col).is_err());
+        assert!(
+            Conv2d::from_tensors(w.clone(), Tensor::zeros(5, DType::F32, &dev).unwrap(), 1, ConvImpl::Im2col).is_err()
+        );
         let conv = Conv2d::from_tensors(w, b, 0, ConvImpl::Im2col).unwrap();
         let x = Tensor::zeros((1, 2, 2, 3), DType::F32, &dev).unwrap();
         assert!(conv.forward_nhwc(&x, false).is_err(), "2x2 input, 3x3 valid kernel");

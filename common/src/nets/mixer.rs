@@ -27,9 +27,9 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
-use super::conv::ConvImpl;
-use super::stack::{output_shape, ConvStack, Layer};
 use super::NetsError;
+use super::conv::ConvImpl;
+use super::stack::{ConvStack, Layer, output_shape};
 
 /// Whether the hypernetworks share their conv trunk.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -201,7 +201,8 @@ mod tests {
             for readout in [Readout::Mean, Readout::Flatten] {
                 let cfg = MixerConfig { trunks, readout, ..MixerConfig::default() };
                 let vm = VarMap::new();
-                let mixer = Mixer::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg, STATE_CHANNELS, 6, 8, 5).unwrap();
+                let mixer =
+                    Mixer::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &cfg, STATE_CHANNELS, 6, 8, 5).unwrap();
                 let qs = Var::randn(0f32, 3.0, (16, 5), &dev).unwrap();
                 let state = Tensor::rand(0f32, 1.0, (16, STATE_CHANNELS, 6, 8), &dev).unwrap();
                 let q_tot = mixer.forward(qs.as_tensor(), &state).unwrap();

@@ -28,15 +28,28 @@ pub mod optim;
 pub mod pool;
 pub mod stack;
 
-pub use agent::{AgentNet, AgentNetConfig, LstmState, ACTIONS};
+pub use agent::{ACTIONS, AgentNet, AgentNetConfig, LstmState};
 pub use conv::{Conv2d, ConvImpl};
 pub use mixer::{Mixer, MixerConfig, Readout, Trunks};
-pub use optim::{clip_grad_norm, Adam, AdamConfig};
+pub use optim::{Adam, AdamConfig, clip_grad_norm};
 pub use pool::max_pool_2x2;
 pub use stack::{ConvStack, Layer, Padding};
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, Layout, Result};
+
+/// Makes candle run its element-wise work on the calling thread unless the
+/// user chose otherwise. candle's own spinning thread pool competes with
+/// rayon's (which the convolution and matmuls use) for the cores: measured,
+/// one training step took 461 ms instead of 242 ms with both at 2 threads.
+/// Call first thing in `main`, before any thread starts.
+pub fn single_threaded_candle_pool() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: called at the start of `main`, before any other thread
+        // exists that could read the environment concurrently.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
+}
 
 /// What is wrong with a network config.
 #[derive(Debug, thiserror::Error, PartialEq)]

@@ -46,7 +46,7 @@ impl AdamConfig {
                 return Err(format!("adam {name} must be in [0, 1), got {b}"));
             }
         }
-        if !(self.eps > 0.0) {
+        if self.eps.is_nan() || self.eps <= 0.0 {
             return Err(format!("adam eps must be positive, got {}", self.eps));
         }
         Ok(())

@@ -2,9 +2,9 @@
 //!
 //! candle's `max_pool2d` has a backward pass, but it routes the gradient
 //! through `upsample_nearest2d` back to the input size, which maps rows
-//! wrongly when the side is odd (11 -> 5, the agent window's case: input
-//! row 6 is sent to pooled row 2 rather than 3), and it works on `[N, C, H,
-//! W]`. This op keeps the layout of the convolutions around it and routes
+//! wrongly when the side is odd: on an 11 x 11 input (the agent window)
+//! the gradient of `sum(max_pool2d(x))` sums to 2.25 instead of 25
+//! (candle 0.11.1, checked). It also works on `[N, C, H, W]`. This op keeps the layout of the convolutions around it and routes
 //! each output's gradient to the first maximum of its window, as PyTorch
 //! does; rows and columns dropped by the floor get zero gradient.
 
@@ -21,7 +21,6 @@ pub fn max_pool_2x2(x: &Tensor) -> Result<Tensor> {
     }
     x.contiguous()?.apply_op1(MaxPool)
 }
-
 
 /// Offsets, within an image, of the four inputs of output `(y, x)` at
 /// channel 0, in the order ties are broken.
@@ -132,6 +131,17 @@ mod tests {
         let g = (y * 3.0).unwrap().sum_all().unwrap().backward().unwrap();
         let dx = g.get(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
         assert_eq!(dx, vec![0., 0., 0., 3., 0., 0., 0., 0., 0.]);
+    }
+
+    #[test]
+    fn every_output_sends_its_gradient_to_one_input() {
+        let dev = Device::Cpu;
+        let x = Var::randn(0f32, 1.0, (2, 11, 11, 3), &dev).unwrap();
+        let g = max_pool_2x2(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        let dx = g.get(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // 2 images x 5 x 5 outputs x 3 channels, each routing a 1 to one cell.
+        assert_eq!(dx.iter().sum::<f32>(), 150.0);
+        assert!(dx.iter().all(|&d| d == 0.0 || d == 1.0));
     }
 
     #[test]

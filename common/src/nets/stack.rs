@@ -5,9 +5,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
+use super::NetsError;
 use super::conv::{Conv2d, ConvImpl};
 use super::pool::max_pool_2x2;
-use super::NetsError;
 
 /// Zero padding of a convolution.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
