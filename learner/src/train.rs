@@ -229,48 +229,63 @@ impl Run {
     }
 }
 
+impl Run {
+    /// A fresh run, or the one checkpointed in `cfg.run.out_dir` when
+    /// `resume` is set and a checkpoint is there.
+    fn open(cfg: TrainConfig, resume: bool) -> Result<Run> {
+        cfg.validate()?;
+        let lay = layout(&cfg);
+        let hw = (cfg.env.size as usize, cfg.env.size as usize);
+        let mut trainer = Trainer::new(&cfg.model, &cfg.mixer, lay, hw, cfg.train.clone())?;
+        let mut curriculum = Curriculum::new(cfg.curriculum.clone());
+        let mut progress = Progress::default();
+        let ckpt = checkpoint_path(&cfg.run.out_dir);
+        if resume && ckpt.exists() {
+            let sidecar = read_sidecar(&ckpt)?;
+            let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
+                .with_context(|| format!("{}: learner state", ckpt.display()))?;
+            let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
+            let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+                .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
+            curriculum = state.curriculum;
+            progress = state.progress;
+            trainer
+                .restore(&tensors, curriculum.stage(), progress.updates)
+                .with_context(|| format!("restoring {}", ckpt.display()))?;
+            tracing::info!(
+                episodes = progress.episodes,
+                updates = progress.updates,
+                stage = curriculum.stage(),
+                "resumed"
+            );
+        } else {
+            trainer.begin_stage(curriculum.stage())?;
+        }
+        std::fs::create_dir_all(&cfg.run.out_dir)
+            .with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
+        Ok(Run {
+            rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
+            replay: Replay::new(cfg.replay.capacity),
+            batch: Batch::default(),
+            last: UpdateStats::default(),
+            recent: VecDeque::new(),
+            curve: String::new(),
+            started: Instant::now(),
+            seconds_before: progress.seconds,
+            cfg,
+            trainer,
+            curriculum,
+            progress,
+        })
+    }
+}
+
 /// Trains per `cfg`, resuming from `out_dir`'s checkpoint when `resume` is
 /// set, until the curriculum ends, the time limit passes or `shutdown` is
 /// raised. Always leaves a checkpoint behind.
 pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Result<TrainSummary> {
-    cfg.validate()?;
-    let lay = layout(&cfg);
-    let hw = (cfg.env.size as usize, cfg.env.size as usize);
-    let mut trainer = Trainer::new(&cfg.model, &cfg.mixer, lay, hw, cfg.train.clone())?;
-    let mut curriculum = Curriculum::new(cfg.curriculum.clone());
-    let mut progress = Progress::default();
-    let ckpt = checkpoint_path(&cfg.run.out_dir);
-    if resume && ckpt.exists() {
-        let sidecar = read_sidecar(&ckpt)?;
-        let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
-            .with_context(|| format!("{}: learner state", ckpt.display()))?;
-        let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
-        let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
-            .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
-        curriculum = state.curriculum;
-        progress = state.progress;
-        trainer.restore(&tensors, curriculum.stage(), progress.updates)?;
-        tracing::info!(episodes = progress.episodes, updates = progress.updates, stage = curriculum.stage(), "resumed");
-    } else {
-        trainer.begin_stage(curriculum.stage())?;
-    }
-    std::fs::create_dir_all(&cfg.run.out_dir).with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
-
-    let seconds_before = progress.seconds;
-    let mut run = Run {
-        rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
-        replay: Replay::new(cfg.replay.capacity),
-        batch: Batch::default(),
-        last: UpdateStats::default(),
-        recent: VecDeque::new(),
-        curve: String::new(),
-        started: Instant::now(),
-        seconds_before,
-        cfg,
-        trainer,
-        curriculum,
-        progress,
-    };
+    let mut run = Run::open(cfg, resume)?;
+    let lay = layout(&run.cfg);
     let mut link = in_process(2 * run.cfg.run.actors.max(1));
     let mut actors = Vec::new();
     for id in 0..run.cfg.run.actors {
@@ -362,4 +377,118 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
         finished: run.curriculum.finished(),
         checkpoint,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cpl_common::episode::EpisodeRecorder;
+    use cpl_common::{Action, Env, WorldSpec};
+
+    fn config(dir: &str) -> TrainConfig {
+        let mut cfg = TrainConfig::default();
+        cfg.env.size = 8;
+        cfg.env.agents = 3;
+        cfg.env.max_steps = 12;
+        cfg.replay.batch = 2;
+        cfg.replay.seq_len = 4;
+        cfg.replay.burn_in = 2;
+        cfg.replay.warmup_steps = 1;
+        cfg.curriculum.stage1_episodes = 2;
+        cfg.curriculum.stage2_episodes = 3;
+        cfg.curriculum.stage3_episodes = 100;
+        cfg.run.out_dir = std::env::temp_dir().join(format!("cpl-train-test-{}-{dir}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&cfg.run.out_dir);
+        cfg
+    }
+
+    /// An episode of random legal moves, as an actor in `stage` would send.
+    fn episode(stage: u8, agents: usize, seed: u64) -> Episode {
+        let mut rng = Rng::new(seed);
+        let spec = WorldSpec { width: 8, height: 8, density: 0.1, agents };
+        let inst = spec.generate(&mut rng).unwrap();
+        let mut env = Env::new(&inst, 12);
+        let mut rec = EpisodeRecorder::new(&env, 1, stage);
+        let mut actions = vec![Action::Stay; agents];
+        while !env.is_done() {
+            for (i, a) in actions.iter_mut().enumerate() {
+                let legal = env.legal_actions(i);
+                *a = Action::ALL[rng.below(5) as usize];
+                if !legal[a.index()] {
+                    *a = Action::Stay;
+                }
+            }
+            let step = env.step(&actions);
+            rec.record(&actions, &env, step.team_reward);
+        }
+        rec.finish(&env)
+    }
+
+    #[test]
+    fn stage_hand_overs_keep_weights_and_stage_two_replay() {
+        let mut run = Run::open(config("handover"), false).unwrap();
+        assert_eq!(run.curriculum.stage(), 1);
+        assert!(!run.accept(episode(1, 1, 1)).unwrap());
+        run.update().unwrap();
+        let before = run.trainer.agent_safetensors().unwrap();
+        assert!(run.accept(episode(1, 1, 2)).unwrap(), "second stage-1 episode ends stage 1");
+        assert_eq!(run.curriculum.stage(), 2);
+        assert_eq!(run.trainer.agent_safetensors().unwrap(), before, "stage 2 starts from stage 1's network");
+        assert_eq!(run.replay.len(), 0, "one-agent episodes cannot feed k-agent batches");
+        assert!(!run.accept(episode(1, 1, 3)).unwrap(), "late stage-1 episodes are dropped");
+        assert_eq!(run.replay.len(), 0);
+        for seed in 4..6 {
+            assert!(!run.accept(episode(2, 3, seed)).unwrap());
+        }
+        run.update().unwrap();
+        let before = run.trainer.agent_safetensors().unwrap();
+        assert!(run.accept(episode(2, 3, 6)).unwrap(), "third stage-2 episode ends stage 2");
+        assert_eq!(run.curriculum.stage(), 3);
+        assert_eq!(run.replay.len(), 3, "stage 3 takes over stage 2's replay");
+        assert_eq!(run.trainer.agent_safetensors().unwrap(), before, "stage 3 starts from stage 2's network");
+        // Stage 3 trains the mixer too, on the inherited replay.
+        let mixer = |run: &Run| {
+            // Deep copies: the checkpoint tensors share storage with the
+            // variables, which Adam updates in place.
+            let all = run.trainer.checkpoint_tensors().unwrap().into_iter();
+            all.filter(|(n, _)| n.starts_with("mixer.")).map(|(n, t)| (n, t.copy().unwrap())).collect::<Vec<_>>()
+        };
+        let m0 = mixer(&run);
+        run.update().unwrap();
+        let m1 = mixer(&run);
+        let changed = m0.iter().zip(&m1).any(|((_, a), (_, b))| {
+            (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0
+        });
+        assert!(changed, "a stage-3 update moves the mixer");
+        assert!(run.accept(episode(2, 3, 7)).is_ok() && run.replay.len() == 4, "stage-2 episodes still in flight are used");
+    }
+
+    #[test]
+    fn a_checkpoint_resumes_exactly() {
+        let cfg = config("resume");
+        let mut run = Run::open(cfg.clone(), false).unwrap();
+        for seed in 0..2 {
+            run.accept(episode(1, 1, seed)).unwrap();
+        }
+        for seed in 2..4 {
+            run.accept(episode(2, 3, seed)).unwrap();
+        }
+        for _ in 0..3 {
+            run.update().unwrap();
+        }
+        run.checkpoint().unwrap();
+        let saved = run.trainer.checkpoint_tensors().unwrap();
+        let back = Run::open(cfg.clone(), true).unwrap();
+        assert_eq!(back.progress.updates, 3);
+        assert_eq!(back.progress.episodes, run.progress.episodes);
+        assert_eq!(back.curriculum, run.curriculum);
+        let restored = back.trainer.checkpoint_tensors().unwrap();
+        assert_eq!(saved.len(), restored.len());
+        for ((na, a), (nb, b)) in saved.iter().zip(&restored) {
+            assert_eq!(na, nb);
+            assert_eq!(a.flatten_all().unwrap().to_vec1::<f32>().ok(), b.flatten_all().unwrap().to_vec1::<f32>().ok(), "{na}");
+        }
+        // Without --resume the same directory starts over.
+        assert_eq!(Run::open(cfg, false).unwrap().progress.updates, 0);
+    }
 }
