@@ -121,6 +121,9 @@ pub struct CurriculumConfig {
     /// Stage to start in: 1 for CPL, 3 for the non-CPL ablation (QMIX from
     /// scratch).
     pub start_stage: u8,
+    /// Stage after which the run ends (3 runs the whole curriculum; 1 or 2
+    /// stop early, for pre-training or tests).
+    pub last_stage: u8,
     /// Episodes of stage 1, one agent (paper: 5,000).
     pub stage1_episodes: u64,
     /// Episodes of stage 2, k agents, individual rewards (paper: 5,000).
@@ -139,6 +142,7 @@ impl Default for CurriculumConfig {
     fn default() -> Self {
         CurriculumConfig {
             start_stage: 1,
+            last_stage: 3,
             stage1_episodes: 5000,
             stage2_episodes: 5000,
             stage3_episodes: 5000,
@@ -237,6 +241,12 @@ impl TrainConfig {
             return bad(format!(
                 "curriculum.start_stage = {}: expected 1 (CPL) or 3 (the non-CPL ablation)",
                 c.start_stage
+            ));
+        }
+        if !(c.start_stage..=3).contains(&c.last_stage) {
+            return bad(format!(
+                "curriculum.last_stage = {}: expected a stage from start_stage ({}) to 3",
+                c.last_stage, c.start_stage
             ));
         }
         if !(0.0..=1.0).contains(&c.success_threshold) || c.success_window == 0 {

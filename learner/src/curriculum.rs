@@ -78,7 +78,7 @@ impl Curriculum {
         if !(by_budget || by_success) {
             return None;
         }
-        if self.stage == 3 {
+        if self.stage >= self.cfg.last_stage {
             self.finished = true;
             return None;
         }
@@ -121,6 +121,16 @@ mod tests {
             assert_eq!(c.on_episode(1, s), None);
         }
         assert_eq!(c.on_episode(1, true), Some(2), "3 of the last 4 is 75 %");
+    }
+
+    #[test]
+    fn last_stage_ends_the_run_early() {
+        let mut c = Curriculum::new(CurriculumConfig { last_stage: 1, ..cfg() });
+        for _ in 0..3 {
+            assert_eq!(c.on_episode(1, true), None);
+        }
+        assert!(c.finished());
+        assert_eq!(c.stage(), 1);
     }
 
     #[test]

@@ -1,0 +1,118 @@
+//! Learning, not just running: short CI-sized trainings on small worlds,
+//! each evaluated greedily on fresh worlds by the harness, against the same
+//! network untrained. Budgets are in episodes, so a slow machine takes
+//! longer but trains as much.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+
+use cpl_actor::eval::{EvalOptions, evaluate};
+use cpl_actor::generate::generate;
+use cpl_actor::instances::{Filter, discover};
+use cpl_actor::policy::PolicySpec;
+use cpl_common::{MetricMeans, WorldSpec};
+use cpl_learner::config::TrainConfig;
+use cpl_learner::train::train;
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cpl-learning-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// Small worlds, a small batch, a fast update-to-data ratio.
+fn small(out: &Path, agents: usize) -> TrainConfig {
+    cpl_common::nets::single_threaded_candle_pool();
+    let mut c = TrainConfig::default();
+    c.env.size = 10;
+    c.env.density_min = 0.0;
+    c.env.density_max = 0.2;
+    c.env.agents = agents;
+    c.env.max_steps = 40;
+    c.replay.capacity = 2000;
+    c.replay.batch = 16;
+    c.replay.seq_len = 8;
+    c.replay.burn_in = 4;
+    c.replay.warmup_steps = 300;
+    c.train.updates_per_step = 0.1;
+    c.train.target_update_every = 100;
+    c.train.lr = 1e-3;
+    c.train.epsilon = 0.05;
+    c.train.epsilon_start = 0.5;
+    c.train.epsilon_anneal_episodes = 150;
+    c.run.out_dir = out.to_path_buf();
+    c.run.checkpoint_every = 10_000;
+    c
+}
+
+/// The network exactly as initialised: a run that stops before updating.
+fn untrained(mut c: TrainConfig, stage: u8) -> PathBuf {
+    c.replay.warmup_steps = usize::MAX / 2;
+    // Stage 2's untrained self is the stage-3 start (same one-hot index):
+    // a run that starts in stage 3 and stops after one episode.
+    c.curriculum.start_stage = if stage == 1 { 1 } else { 3 };
+    c.curriculum.last_stage = c.curriculum.start_stage;
+    c.curriculum.stage1_episodes = 1;
+    c.curriculum.stage3_episodes = 1;
+    train(c, false, Arc::new(AtomicBool::new(false))).unwrap().checkpoint
+}
+
+/// Greedy SR (percent) and MS of a checkpoint on `worlds`.
+fn evaluate_on(checkpoint: &Path, worlds: &Path, out: &Path) -> MetricMeans {
+    let files = discover(worlds, &Filter::default()).unwrap();
+    let opts = EvalOptions {
+        policy: PolicySpec::Checkpoint(checkpoint.to_path_buf()),
+        max_steps: 40,
+        seed: 0,
+        epsilon: 0.0,
+        progress: false,
+    };
+    let results = evaluate(&files, &opts, out).unwrap();
+    MetricMeans::of(results.iter().map(|r| &r.metrics))
+}
+
+fn fresh_worlds(name: &str, agents: usize) -> PathBuf {
+    let d = dir(name);
+    let spec = WorldSpec { width: 10, height: 10, density: 0.1, agents };
+    // A seed no actor uses: these worlds were never trained on.
+    generate(&spec, 100, 0xE7A1, &d).unwrap();
+    d
+}
+
+#[test]
+fn stage_one_learns_single_agent_path_finding() {
+    let out = dir("stage1");
+    let mut cfg = small(&out, 2);
+    cfg.curriculum.stage1_episodes = 600;
+    cfg.curriculum.last_stage = 1;
+    let base = untrained(small(&dir("stage1-untrained"), 2), 1);
+    let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+    assert!(summary.progress.updates > 500, "{summary:?}");
+    let worlds = fresh_worlds("stage1-worlds", 1);
+    let before = evaluate_on(&base, &worlds, &dir("stage1-eval-before"));
+    let after = evaluate_on(&summary.checkpoint, &worlds, &dir("stage1-eval-after"));
+    eprintln!("stage 1, greedy SR on 100 fresh 10x10 worlds: untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
+    assert!(after.sr >= 75.0, "trained stage 1 solves only {:.0} % (untrained {:.0} %)", after.sr, before.sr);
+    assert!(after.sr >= before.sr + 30.0, "untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
+}
+
+#[test]
+fn stage_two_beats_its_untrained_self() {
+    let out = dir("stage2");
+    let mut cfg = small(&out, 3);
+    cfg.replay.batch = 8;
+    cfg.curriculum.stage1_episodes = 400;
+    cfg.curriculum.stage2_episodes = 300;
+    cfg.curriculum.last_stage = 2;
+    let base = untrained(small(&dir("stage2-untrained"), 3), 2);
+    let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+    let worlds = fresh_worlds("stage2-worlds", 3);
+    let before = evaluate_on(&base, &worlds, &dir("stage2-eval-before"));
+    let after = evaluate_on(&summary.checkpoint, &worlds, &dir("stage2-eval-after"));
+    eprintln!(
+        "stage 2, 3 agents, greedy SR on 100 fresh 10x10 worlds: untrained {:.0} % (MS {:.1}), trained {:.0} % (MS {:.1}, CA {:.1})",
+        before.sr, before.ms, after.sr, after.ms, after.ca
+    );
+    assert!(after.sr >= before.sr + 25.0, "untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
+}
