@@ -70,8 +70,8 @@ pub fn evaluate(files: &[InstanceFile], opts: &EvalOptions, out: &Path) -> Resul
     // Build one policy up front, so a bad checkpoint or a team too large for
     // it is reported before any work is spent.
     let probe = opts.policy.build(opts.epsilon).map_err(|e| policy_err(&e))?;
-    if let Some(max) = probe.max_agents() {
-        if let Some(f) = files.iter().find(|f| f.agents > max) {
+    if let Some(max) = probe.max_agents()
+        && let Some(f) = files.iter().find(|f| f.agents > max) {
             return Err(EvalError::TeamTooLarge {
                 policy: opts.policy.to_string(),
                 max,
@@ -79,7 +79,6 @@ pub fn evaluate(files: &[InstanceFile], opts: &EvalOptions, out: &Path) -> Resul
                 agents: f.agents,
             });
         }
-    }
     drop(probe);
     std::fs::create_dir_all(out).map_err(|source| EvalError::Write { path: out.to_path_buf(), source })?;
     let bar = if opts.progress { ProgressBar::new(files.len() as u64) } else { ProgressBar::hidden() };

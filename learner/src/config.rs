@@ -211,7 +211,7 @@ impl TrainConfig {
         if e.max_steps == 0 {
             return bad("env.max_steps = 0: expected at least 1".into());
         }
-        if e.fov % 2 == 0 || e.fov > 63 {
+        if e.fov.is_multiple_of(2) || e.fov > 63 {
             return bad(format!("env.fov = {}: expected an odd number up to 63", e.fov));
         }
         let r = &self.replay;

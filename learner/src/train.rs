@@ -129,7 +129,7 @@ impl Run {
         }
         let (ep_stage, success) = (ep.stage, ep.success);
         self.replay.push(ep)?;
-        if self.progress.episodes % 50 == 0 {
+        if self.progress.episodes.is_multiple_of(50) {
             self.log_curve();
         }
         match self.curriculum.on_episode(ep_stage, success) {
@@ -338,12 +338,11 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
                 }
                 continue;
             }
-            if let Some(ep) = link.recv(Duration::from_millis(50)) {
-                if run.accept(ep)? {
+            if let Some(ep) = link.recv(Duration::from_millis(50))
+                && run.accept(ep)? {
                     let w = run.weights()?;
                     link.publish(w);
                 }
-            }
             if last_log.elapsed() >= Duration::from_secs(10) {
                 last_log = Instant::now();
                 tracing::info!(

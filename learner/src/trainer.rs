@@ -199,7 +199,7 @@ impl Trainer {
         let grad_norm = clip_grad_norm(&mut grads, &vars, self.learn.grad_clip)?;
         self.adam.step(&grads)?;
         self.updates += 1;
-        if self.updates % self.learn.target_update_every == 0 {
+        if self.updates.is_multiple_of(self.learn.target_update_every) {
             self.sync_targets()?;
         }
         let mask_bk = loss_mask.unsqueeze(1)?.broadcast_as((b, k, t))?.reshape((b * k, t))?;

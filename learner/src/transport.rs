@@ -6,7 +6,7 @@
 //! weights are a latest-wins slot, since an actor only ever wants the newest.
 
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, TrySendError, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, TrySendError, sync_channel};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
@@ -59,10 +59,7 @@ impl InProcessLearner {
 
 impl LearnerLink for InProcessLearner {
     fn recv(&mut self, timeout: Duration) -> Option<Episode> {
-        match self.episodes.recv_timeout(timeout) {
-            Ok(e) => Some(e),
-            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-        }
+        self.episodes.recv_timeout(timeout).ok()
     }
 
     fn publish(&mut self, weights: Weights) {
