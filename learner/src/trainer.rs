@@ -222,8 +222,10 @@ impl Trainer {
         safetensors::serialize(tensors, None).map_err(|e| candle_core::Error::Msg(e.to_string()))
     }
 
-    /// Every tensor a resume needs, named by prefix.
-    pub fn checkpoint_tensors(&self) -> Result<Vec<(String, Tensor)>> {
+    /// Every network variable under its checkpoint key. Var names already
+    /// start with `agent.` or `mixer.`; the targets' get their own prefix
+    /// in front of that (`target_agent/agent.fc.weight`).
+    fn keyed_vars(&self) -> Vec<(String, Var)> {
         let mut out = Vec::new();
         for (prefix, map) in [
             (AGENT, &self.agent.vars),
@@ -232,12 +234,17 @@ impl Trainer {
             (TARGET_MIXER, &self.target_mixer.vars),
         ] {
             for (name, var) in sorted_vars(map) {
-                // Var names already start with `agent.` or `mixer.`; targets
-                // get their own prefix in front of that.
                 let key = if prefix.starts_with("target") { format!("{prefix}/{name}") } else { name };
-                out.push((key, var.as_tensor().clone()));
+                out.push((key, var));
             }
         }
+        out
+    }
+
+    /// Every tensor a resume needs, named by prefix.
+    pub fn checkpoint_tensors(&self) -> Result<Vec<(String, Tensor)>> {
+        let mut out: Vec<(String, Tensor)> =
+            self.keyed_vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect();
         for (name, t) in self.adam.state_tensors()? {
             out.push((format!("{ADAM}/{name}"), t));
         }
@@ -247,19 +254,11 @@ impl Trainer {
     /// Restores what [`Trainer::checkpoint_tensors`] saved; `adam_with_mixer`
     /// must match the stage the checkpoint was taken in (see `begin_stage`).
     pub fn restore(&mut self, tensors: &HashMap<String, Tensor>, stage: u8, updates: u64) -> Result<()> {
-        for (prefix, map) in [
-            (AGENT, &self.agent.vars),
-            (TARGET_AGENT, &self.target_agent.vars),
-            (MIXER, &self.mixer.vars),
-            (TARGET_MIXER, &self.target_mixer.vars),
-        ] {
-            for (name, var) in sorted_vars(map) {
-                let key = if prefix.starts_with("target") { format!("{prefix}/{name}") } else { name.clone() };
-                let t = tensors
-                    .get(&key)
-                    .ok_or_else(|| candle_core::Error::Msg(format!("checkpoint has no tensor '{key}'")))?;
-                var.set(t)?;
-            }
+        for (key, var) in self.keyed_vars() {
+            let t = tensors
+                .get(&key)
+                .ok_or_else(|| candle_core::Error::Msg(format!("checkpoint has no tensor '{key}'")))?;
+            var.set(t)?;
         }
         self.begin_stage(stage)?;
         let adam: HashMap<String, Tensor> = tensors
