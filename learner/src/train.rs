@@ -326,6 +326,20 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
             if actors.iter().any(|a| a.is_finished()) {
                 bail!("an actor thread stopped unexpectedly");
             }
+            // Progress every 10 s, whether the loop is updating or collecting.
+            if last_log.elapsed() >= Duration::from_secs(10) {
+                last_log = Instant::now();
+                tracing::info!(
+                    stage = run.curriculum.stage(),
+                    episodes = run.progress.episodes,
+                    success = format!("{:.2}", run.success_rate()),
+                    updates = run.progress.updates,
+                    loss = format!("{:.4}", run.last.loss),
+                    q = format!("{:.2}", run.last.q_mean),
+                    updates_per_s = format!("{:.1}", run.progress.updates as f64 / run.seconds().max(1e-9)),
+                    "training"
+                );
+            }
             if run.owed() {
                 run.update()?;
                 if run.progress.updates % run.cfg.train.publish_every == 0 {
@@ -343,19 +357,6 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
                     let w = run.weights()?;
                     link.publish(w);
                 }
-            if last_log.elapsed() >= Duration::from_secs(10) {
-                last_log = Instant::now();
-                tracing::info!(
-                    stage = run.curriculum.stage(),
-                    episodes = run.progress.episodes,
-                    success = format!("{:.2}", run.success_rate()),
-                    updates = run.progress.updates,
-                    loss = format!("{:.4}", run.last.loss),
-                    q = format!("{:.2}", run.last.q_mean),
-                    updates_per_s = format!("{:.1}", run.progress.updates as f64 / run.seconds().max(1e-9)),
-                    "training"
-                );
-            }
         }
         Ok(())
     })();
