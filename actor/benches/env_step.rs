@@ -76,7 +76,7 @@ impl Bench {
 
     fn encode(&mut self) {
         self.observer
-            .encode(self.env.positions(), self.env.goals(), AgentIndex::OneHot, &mut self.windows, &mut self.vectors)
+            .encode(self.env.positions(), self.env.goals(), self.env.arrived(), AgentIndex::OneHot, &mut self.windows, &mut self.vectors)
             .unwrap();
         black_box(&self.windows);
     }

@@ -208,6 +208,13 @@ impl Env {
         &self.goals
     }
 
+    /// Per agent: has it stood on its goal at any step of this episode
+    /// (from the start position on)? It decides whether reaching the goal
+    /// still pays the first-arrival reward, so the observation carries it.
+    pub fn arrived(&self) -> &[bool] {
+        &self.arrived
+    }
+
     pub fn num_agents(&self) -> usize {
         self.pos.len()
     }

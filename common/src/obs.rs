@@ -21,10 +21,18 @@
 //! `m = max(|dx|, |dy|) > r` is drawn at `(round(dx * r / m), round(dy * r / m))`, halves rounded away
 //! from zero. Projection applies to channel 2 and channel 3 alike.
 //!
-//! The vector input is `[ux, uy, dist, index...]`: the unit vector from the
-//! agent to its goal (`x` right, `y` down; zero on the goal), the Euclidean
-//! distance to it in cells, and a one-hot agent index of width
+//! The vector input is `[ux, uy, dist, arrived, index...]`: the unit vector
+//! from the agent to its goal (`x` right, `y` down; zero on the goal), the
+//! Euclidean distance to it in cells, 1.0 once the agent has stood on its goal
+//! this episode ([`crate::Env::arrived`]), and a one-hot agent index of width
 //! `index_width` (all zeros in single-agent training).
+//!
+//! The `arrived` entry is not in the paper's list. Table I pays +20 only for
+//! the *first* arrival, so without it an agent next to its goal cannot tell
+//! a +20 step from a -0.3 one: its value is not a function of what it sees.
+//! With k agents most steps come after an agent's arrival, and a network
+//! from stage 1 (where episodes end at the arrival) valued them near +20;
+//! measured in docs/learning.md.
 //!
 //! # Global state
 //!
@@ -37,7 +45,7 @@ pub const OBS_CHANNELS: usize = 4;
 /// Channels of the global state.
 pub const STATE_CHANNELS: usize = 3;
 /// Entries of the vector input before the one-hot index.
-pub const VECTOR_BASE: usize = 3;
+pub const VECTOR_BASE: usize = 4;
 
 /// Shapes of the agent observation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -90,6 +98,8 @@ pub enum ObsError {
     Buffer { what: &'static str, got: usize, expected: usize },
     #[error("{agents} agents do not fit a one-hot agent index of width {width}")]
     IndexWidth { agents: usize, width: usize },
+    #[error("{positions} positions but {arrived} arrived flags")]
+    Arrived { positions: usize, arrived: usize },
     #[error("{positions} positions but {goals} goals")]
     Agents { positions: usize, goals: usize },
 }
@@ -197,22 +207,26 @@ impl Observer {
     }
 
     /// Renders every agent's window into `windows` (`k * window_len`) and
-    /// vector input into `vectors` (`k * vector_len`).
+    /// vector input into `vectors` (`k * vector_len`); `arrived[i]` says
+    /// whether agent `i` has stood on its goal yet this episode.
     pub fn encode(
         &mut self,
         positions: &[Cell],
         goals: &[Cell],
+        arrived: &[bool],
         index: AgentIndex,
         windows: &mut [f32],
         vectors: &mut [f32],
     ) -> Result<(), ObsError> {
-        self.encode_with(positions, goals, index, windows, vectors, DIRECT_GOALS_MAX_AGENTS)
+        self.encode_with(positions, goals, arrived, index, windows, vectors, DIRECT_GOALS_MAX_AGENTS)
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn encode_with(
         &mut self,
         positions: &[Cell],
         goals: &[Cell],
+        arrived: &[bool],
         index: AgentIndex,
         windows: &mut [f32],
         vectors: &mut [f32],
@@ -224,6 +238,9 @@ impl Observer {
         check_len("vector", vectors.len(), k * lay.vector_len())?;
         if goals.len() != k {
             return Err(ObsError::Agents { positions: k, goals: goals.len() });
+        }
+        if arrived.len() != k {
+            return Err(ObsError::Arrived { positions: k, arrived: arrived.len() });
         }
         if index == AgentIndex::OneHot && k > lay.index_width {
             return Err(ObsError::IndexWidth { agents: k, width: lay.index_width });
@@ -333,6 +350,7 @@ impl Observer {
             v[0] = ux;
             v[1] = uy;
             v[2] = dist;
+            v[3] = if arrived[i] { 1.0 } else { 0.0 };
             let onehot = &mut v[VECTOR_BASE..];
             onehot.fill(0.0);
             if index == AgentIndex::OneHot {
@@ -423,7 +441,8 @@ mod tests {
             let mut out = [vec![0.0; k * layout.window_len()], vec![0.0; k * layout.window_len()]];
             let mut vec_out = [vec![0.0; k * layout.vector_len()], vec![0.0; k * layout.vector_len()]];
             for (n, limit) in [usize::MAX, 0].into_iter().enumerate() {
-                obs.encode_with(&w.starts, &w.goals, AgentIndex::OneHot, &mut out[n], &mut vec_out[n], limit)
+                let arrived: Vec<bool> = (0..k).map(|i| i % 3 == 0).collect();
+                obs.encode_with(&w.starts, &w.goals, &arrived, AgentIndex::OneHot, &mut out[n], &mut vec_out[n], limit)
                     .unwrap();
             }
             assert_eq!(out[0], out[1], "seed {seed}");

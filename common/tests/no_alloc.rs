@@ -53,7 +53,7 @@ fn step_and_encode_do_not_allocate() {
                     *a = if m[pick] { Action::ALL[pick] } else { Action::Stay };
                 }
                 env.step(&actions);
-                obs.encode(env.positions(), env.goals(), AgentIndex::OneHot, &mut windows, &mut vectors).unwrap();
+                obs.encode(env.positions(), env.goals(), env.arrived(), AgentIndex::OneHot, &mut windows, &mut vectors).unwrap();
                 obs.encode_state(env.positions(), env.goals(), &mut state).unwrap();
                 if env.is_done() {
                     break;

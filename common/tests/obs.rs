@@ -64,8 +64,13 @@ fn encode(grid: &Grid, layout: ObsLayout, pos: &[Cell], goals: &[Cell], index: A
     let k = pos.len();
     let mut windows = vec![f32::NAN; k * layout.window_len()];
     let mut vectors = vec![f32::NAN; k * layout.vector_len()];
-    obs.encode(pos, goals, index, &mut windows, &mut vectors).unwrap();
+    obs.encode(pos, goals, &none(pos.len()), index, &mut windows, &mut vectors).unwrap();
     Encoded { fov: layout.fov, windows, vectors, layout }
+}
+
+/// No agent has reached its goal yet.
+fn none(k: usize) -> Vec<bool> {
+    vec![false; k]
 }
 
 #[track_caller]
@@ -82,9 +87,9 @@ fn layout_sizes() {
     assert_eq!((d.fov, d.index_width), (11, 8));
     assert_eq!(d.window_len(), OBS_CHANNELS * 121);
     assert_eq!(d.vector_len(), VECTOR_BASE + 8);
-    assert_eq!((OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE), (4, 3, 3));
+    assert_eq!((OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE), (4, 3, 4));
     let l = ObsLayout { fov: 3, index_width: 0 };
-    assert_eq!((l.window_len(), l.vector_len()), (36, 3));
+    assert_eq!((l.window_len(), l.vector_len()), (36, 4));
 }
 
 // ---------------------------------------------------------------- channel 0, channel 1
@@ -173,7 +178,7 @@ fn every_channel_of_four_agents() {
     // Agent 3 is out of sight, so its goal (4,3), inside the window, is not drawn.
     e.assert_channel(0, 2, &[".....", ".....", "#....", ".....", "....#"]);
     e.assert_channel(0, 3, &[".....", ".....", ".....", "..#..", "....."]);
-    assert_vec_close(e.vector(0), &[0.0, 1.0, 1.0, 1.0, 0.0, 0.0, 0.0]);
+    assert_vec_close(e.vector(0), &[0.0, 1.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0]);
 
     // Agent 1 at (5,4), goal (8,8).
     e.assert_channel(1, 0, &[".....", ".....", "...#.", ".....", "#...."]);
@@ -182,7 +187,7 @@ fn every_channel_of_four_agents() {
     e.assert_channel(1, 2, &[".....", ".....", "#....", ".#...", "....."]);
     // Own goal offset (3,4): (round(1.5), 2) = (2, 2).
     e.assert_channel(1, 3, &[".....", ".....", ".....", ".....", "....#"]);
-    assert_vec_close(e.vector(1), &[0.6, 0.8, 5.0, 0.0, 1.0, 0.0, 0.0]);
+    assert_vec_close(e.vector(1), &[0.6, 0.8, 5.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
 
     // Agent 2 at (3,3), goal (0,4).
     e.assert_channel(2, 0, &empty);
@@ -192,7 +197,7 @@ fn every_channel_of_four_agents() {
     // Own goal offset (-3,1): (-2, round(0.67)) = (-2, 1).
     e.assert_channel(2, 3, &[".....", ".....", ".....", "#....", "....."]);
     let s10 = 10f32.sqrt();
-    assert_vec_close(e.vector(2), &[-3.0 / s10, 1.0 / s10, s10, 0.0, 0.0, 1.0, 0.0]);
+    assert_vec_close(e.vector(2), &[-3.0 / s10, 1.0 / s10, s10, 0.0, 0.0, 0.0, 1.0, 0.0]);
 
     // Agent 3 at (8,0), in the top-right corner, alone.
     e.assert_channel(3, 0, &["#####", "#####", "...##", "...##", "...##"]);
@@ -200,7 +205,7 @@ fn every_channel_of_four_agents() {
     e.assert_channel(3, 2, &empty);
     // Own goal offset (-4,3): (-2, round(1.5)) = (-2, 2).
     e.assert_channel(3, 3, &[".....", ".....", ".....", ".....", "#...."]);
-    assert_vec_close(e.vector(3), &[-0.8, 0.6, 5.0, 0.0, 0.0, 0.0, 1.0]);
+    assert_vec_close(e.vector(3), &[-0.8, 0.6, 5.0, 0.0, 0.0, 0.0, 0.0, 1.0]);
 }
 
 #[test]
@@ -364,7 +369,7 @@ fn own_goal_projected_in_many_directions() {
         assert_eq!(((px + r as i32) as usize, (py + r as i32) as usize), (wx, wy), "project agrees");
         // The vector input keeps the true direction and distance.
         let d = ((dx * dx + dy * dy) as f32).sqrt();
-        assert_vec_close(e.vector(0), &[dx as f32 / d, dy as f32 / d, d, 0.0]);
+        assert_vec_close(e.vector(0), &[dx as f32 / d, dy as f32 / d, d, 0.0, 0.0]);
     }
 }
 
@@ -377,10 +382,28 @@ fn vector_input_on_the_goal_is_zero() {
     let p = cells(&g, &[(2, 2), (0, 0)]);
     let goals = cells(&g, &[(2, 2), (4, 0)]);
     let e = encode(&g, lay, &p, &goals, AgentIndex::OneHot);
-    assert_eq!(e.vector(0), &[0.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
-    assert_eq!(e.vector(1), &[1.0, 0.0, 4.0, 0.0, 1.0, 0.0]);
+    assert_eq!(e.vector(0), &[0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0]);
+    assert_eq!(e.vector(1), &[1.0, 0.0, 4.0, 0.0, 0.0, 1.0, 0.0]);
     e.assert_channel(0, 3, &["...", ".#.", "..."]);
     e.assert_channel(1, 3, &["...", "..#", "..."]);
+}
+
+#[test]
+fn the_arrived_flag_follows_the_caller_not_the_position() {
+    // The flag is history: an agent back off its goal stays arrived, one
+    // standing on it for the first time is whatever the caller says.
+    let g = Grid::open(5, 5);
+    let lay = ObsLayout { fov: 3, index_width: 2 };
+    let p = cells(&g, &[(1, 2), (2, 2)]);
+    let goals = cells(&g, &[(2, 2), (4, 4)]);
+    let mut obs = Observer::new(&g, lay).unwrap();
+    let (mut w, mut v) = (vec![0.0; 2 * lay.window_len()], vec![0.0; 2 * lay.vector_len()]);
+    for arrived in [[false, false], [true, false], [false, true], [true, true]] {
+        obs.encode(&p, &goals, &arrived, AgentIndex::Zeros, &mut w, &mut v).unwrap();
+        let flags: Vec<bool> = v.chunks(lay.vector_len()).map(|v| v[VECTOR_BASE - 1] == 1.0).collect();
+        assert_eq!(flags, arrived);
+        assert!(v.chunks(lay.vector_len()).all(|v| v[VECTOR_BASE - 1] == 0.0 || v[VECTOR_BASE - 1] == 1.0));
+    }
 }
 
 // ---------------------------------------------------------------- global state
@@ -424,30 +447,34 @@ fn buffer_size_and_index_width_errors() {
     let pos = cells(&g, &[(0, 0), (1, 1), (2, 2)]);
     let goals = cells(&g, &[(3, 3), (0, 3), (3, 0)]);
     let (wl, vl) = (lay.window_len(), lay.vector_len());
-    assert_eq!((wl, vl), (36, 5));
+    assert_eq!((wl, vl), (36, 6));
 
     let mut w = vec![0.0; 3 * wl];
     let mut v = vec![0.0; 3 * vl];
-    let err = obs.encode(&pos, &goals, AgentIndex::Zeros, &mut w[1..], &mut v).unwrap_err();
+    let err = obs.encode(&pos, &goals, &none(pos.len()), AgentIndex::Zeros, &mut w[1..], &mut v).unwrap_err();
     assert_eq!(err, ObsError::Buffer { what: "window", got: 107, expected: 108 });
     assert_eq!(err.to_string(), "window buffer holds 107 floats, expected 108");
 
     let mut v_long = vec![0.0; 3 * vl + 1];
-    let err = obs.encode(&pos, &goals, AgentIndex::Zeros, &mut w, &mut v_long).unwrap_err();
-    assert_eq!(err, ObsError::Buffer { what: "vector", got: 16, expected: 15 });
-    assert_eq!(err.to_string(), "vector buffer holds 16 floats, expected 15");
+    let err = obs.encode(&pos, &goals, &none(pos.len()), AgentIndex::Zeros, &mut w, &mut v_long).unwrap_err();
+    assert_eq!(err, ObsError::Buffer { what: "vector", got: 19, expected: 18 });
+    assert_eq!(err.to_string(), "vector buffer holds 19 floats, expected 18");
 
-    let err = obs.encode(&pos, &goals[..2], AgentIndex::Zeros, &mut w, &mut v).unwrap_err();
+    let err = obs.encode(&pos, &goals[..2], &none(pos.len()), AgentIndex::Zeros, &mut w, &mut v).unwrap_err();
     assert_eq!(err, ObsError::Agents { positions: 3, goals: 2 });
     assert_eq!(err.to_string(), "3 positions but 2 goals");
 
+    let err = obs.encode(&pos, &goals, &none(2), AgentIndex::Zeros, &mut w, &mut v).unwrap_err();
+    assert_eq!(err, ObsError::Arrived { positions: 3, arrived: 2 });
+    assert_eq!(err.to_string(), "3 positions but 2 arrived flags");
+
     // Three agents do not fit a one-hot index of width 2...
-    let err = obs.encode(&pos, &goals, AgentIndex::OneHot, &mut w, &mut v).unwrap_err();
+    let err = obs.encode(&pos, &goals, &none(pos.len()), AgentIndex::OneHot, &mut w, &mut v).unwrap_err();
     assert_eq!(err, ObsError::IndexWidth { agents: 3, width: 2 });
     assert_eq!(err.to_string(), "3 agents do not fit a one-hot agent index of width 2");
     // ...but do with all-zero indices, and two agents fit exactly.
-    obs.encode(&pos, &goals, AgentIndex::Zeros, &mut w, &mut v).unwrap();
-    obs.encode(&pos[..2], &goals[..2], AgentIndex::OneHot, &mut w[..2 * wl], &mut v[..2 * vl]).unwrap();
+    obs.encode(&pos, &goals, &none(pos.len()), AgentIndex::Zeros, &mut w, &mut v).unwrap();
+    obs.encode(&pos[..2], &goals[..2], &none(pos[..2].len()), AgentIndex::OneHot, &mut w[..2 * wl], &mut v[..2 * vl]).unwrap();
     assert_eq!(&v[VECTOR_BASE..vl], &[1.0, 0.0]);
     assert_eq!(&v[vl + VECTOR_BASE..2 * vl], &[0.0, 1.0]);
 
@@ -457,7 +484,7 @@ fn buffer_size_and_index_width_errors() {
     assert_eq!(err.to_string(), "state buffer holds 47 floats, expected 48");
 
     // No agents: empty buffers are fine.
-    obs.encode(&[], &[], AgentIndex::OneHot, &mut [], &mut []).unwrap();
+    obs.encode(&[], &[], &none(0), AgentIndex::OneHot, &mut [], &mut []).unwrap();
 }
 
 // ---------------------------------------------------------------- purity
@@ -472,10 +499,10 @@ fn encode_is_pure_and_leaves_the_observer_clean() {
     // Garbage in the buffers does not leak through: every entry is written.
     let mut w1 = vec![f32::NAN; wl];
     let mut v1 = vec![f32::NAN; vl];
-    obs.encode(&pos, &goals, AgentIndex::OneHot, &mut w1, &mut v1).unwrap();
+    obs.encode(&pos, &goals, &none(pos.len()), AgentIndex::OneHot, &mut w1, &mut v1).unwrap();
     let mut w2 = vec![7.0; wl];
     let mut v2 = vec![-3.0; vl];
-    obs.encode(&pos, &goals, AgentIndex::OneHot, &mut w2, &mut v2).unwrap();
+    obs.encode(&pos, &goals, &none(pos.len()), AgentIndex::OneHot, &mut w2, &mut v2).unwrap();
     assert_eq!(w1, w2);
     assert_eq!(v1, v2);
     assert!(w1.iter().chain(&v1).all(|x| x.is_finite()));
@@ -487,7 +514,7 @@ fn encode_is_pure_and_leaves_the_observer_clean() {
     let fresh = encode(&g, lay, &pos_b, &goals_b, AgentIndex::Zeros);
     let mut wb = vec![0.0; wl];
     let mut vb = vec![0.0; vl];
-    obs.encode(&pos_b, &goals_b, AgentIndex::Zeros, &mut wb, &mut vb).unwrap();
+    obs.encode(&pos_b, &goals_b, &none(pos_b.len()), AgentIndex::Zeros, &mut wb, &mut vb).unwrap();
     assert_eq!(wb, fresh.windows);
     assert_eq!(vb, fresh.vectors);
     // Fewer agents than before, on the cells the first crowd used.
@@ -496,7 +523,7 @@ fn encode_is_pure_and_leaves_the_observer_clean() {
     let fresh_c = encode(&g, lay, &pos_c, &goals_c, AgentIndex::OneHot);
     let mut wc = vec![0.0; lay.window_len()];
     let mut vc = vec![0.0; lay.vector_len()];
-    obs.encode(&pos_c, &goals_c, AgentIndex::OneHot, &mut wc, &mut vc).unwrap();
+    obs.encode(&pos_c, &goals_c, &none(pos_c.len()), AgentIndex::OneHot, &mut wc, &mut vc).unwrap();
     assert_eq!(wc, fresh_c.windows);
     assert_eq!(vc, fresh_c.vectors);
     fresh_c.assert_channel(0, 1, &["....."; 5]);
@@ -507,9 +534,9 @@ fn encode_is_pure_and_leaves_the_observer_clean() {
     let mut obs2 = Observer::new(&g, small).unwrap();
     let mut w3 = vec![0.0; 4 * small.window_len()];
     let mut v3 = vec![0.0; 4 * small.vector_len()];
-    assert!(obs2.encode(&pos, &goals, AgentIndex::OneHot, &mut w3, &mut v3).is_err());
-    assert!(obs2.encode(&pos, &goals[..3], AgentIndex::Zeros, &mut w3, &mut v3).is_err());
-    obs2.encode(&pos_c, &goals_c, AgentIndex::OneHot, &mut wc, &mut vc[..small.vector_len()]).unwrap();
+    assert!(obs2.encode(&pos, &goals, &none(pos.len()), AgentIndex::OneHot, &mut w3, &mut v3).is_err());
+    assert!(obs2.encode(&pos, &goals[..3], &none(pos.len()), AgentIndex::Zeros, &mut w3, &mut v3).is_err());
+    obs2.encode(&pos_c, &goals_c, &none(pos_c.len()), AgentIndex::OneHot, &mut wc, &mut vc[..small.vector_len()]).unwrap();
     assert_eq!(wc, fresh_c.windows);
     assert_eq!(obs2.layout(), small);
 
@@ -528,6 +555,7 @@ fn reference_encode(
     lay: ObsLayout,
     pos: &[Cell],
     goals: &[Cell],
+    arrived: &[bool],
     index: AgentIndex,
 ) -> (Vec<f32>, Vec<f32>) {
     let (fov, r) = (lay.fov, (lay.fov / 2) as i32);
@@ -571,6 +599,7 @@ fn reference_encode(
             v[1] = dy as f32 / d;
         }
         v[2] = d;
+        v[3] = if arrived[i] { 1.0 } else { 0.0 };
         if index == AgentIndex::OneHot {
             v[VECTOR_BASE + i] = 1.0;
         }
@@ -602,10 +631,11 @@ fn encode_matches_a_naive_reference_on_random_worlds() {
                         free.truncate(agents);
                         free
                     };
-                    let (want_w, want_v) = reference_encode(&w.grid, lay, &pos, &w.goals, index);
+                    let arrived: Vec<bool> = pos.iter().map(|_| rng.below(2) == 1).collect();
+                    let (want_w, want_v) = reference_encode(&w.grid, lay, &pos, &w.goals, &arrived, index);
                     let mut got_w = vec![f32::NAN; want_w.len()];
                     let mut got_v = vec![f32::NAN; want_v.len()];
-                    obs.encode(&pos, &w.goals, index, &mut got_w, &mut got_v).unwrap();
+                    obs.encode(&pos, &w.goals, &arrived, index, &mut got_w, &mut got_v).unwrap();
                     assert_eq!(got_w, want_w, "spec {n}, fov {fov}, {index:?}, round {round}");
                     for (g, e) in got_v.iter().zip(&want_v) {
                         assert!((g - e).abs() < 1e-6, "spec {n}, fov {fov}: vector");

@@ -50,8 +50,13 @@ impl Default for EnvConfig {
 pub struct ReplayConfig {
     /// Episodes kept (paper: 5,000).
     pub capacity: usize,
-    /// Sequences per batch (paper: 32).
+    /// Sequences per batch in stage 1 (paper: 32).
     pub batch: usize,
+    /// Team sequences per batch in stages 2 and 3, each holding all k agents'
+    /// sequences, so a batch is `team_batch * k` agent sequences. The
+    /// default 4 gives 32 with 8 agents: stage 1's update cost. (32 teams
+    /// of 8 would be 256 sequences, about 8x slower per update.)
+    pub team_batch: usize,
     /// Steps per sequence that carry a loss.
     pub seq_len: usize,
     /// Steps before them that only warm up the LSTM state.
@@ -62,7 +67,7 @@ pub struct ReplayConfig {
 
 impl Default for ReplayConfig {
     fn default() -> Self {
-        ReplayConfig { capacity: 5000, batch: 32, seq_len: 16, burn_in: 8, warmup_steps: 2000 }
+        ReplayConfig { capacity: 5000, batch: 32, team_batch: 4, seq_len: 16, burn_in: 8, warmup_steps: 2000 }
     }
 }
 
@@ -215,8 +220,8 @@ impl TrainConfig {
             return bad(format!("env.fov = {}: expected an odd number up to 63", e.fov));
         }
         let r = &self.replay;
-        if r.capacity == 0 || r.batch == 0 || r.seq_len == 0 {
-            return bad("replay.capacity, replay.batch and replay.seq_len must be at least 1".into());
+        if r.capacity == 0 || r.batch == 0 || r.team_batch == 0 || r.seq_len == 0 {
+            return bad("replay.capacity, replay.batch, replay.team_batch and replay.seq_len must be at least 1".into());
         }
         let t = &self.train;
         if !(0.0..1.0).contains(&t.gamma) {

@@ -46,7 +46,7 @@ use std::collections::VecDeque;
 
 use cpl_common::episode::{Episode, EpisodeError};
 use cpl_common::obs::{ObsError, STATE_CHANNELS};
-use cpl_common::{Action, AgentIndex, ObsLayout, Observer, Rng};
+use cpl_common::{Action, AgentIndex, Cell, ObsLayout, Observer, Rng};
 
 /// What one batch has in common: its tensors' agent and grid dimensions.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -374,6 +374,13 @@ impl Replay {
         // One observer per call, switched to each row's grid.
         let oldest = &self.episodes[(group.entries[0].1 - self.first_seq) as usize];
         let mut observer = Observer::new(&oldest.grid, lay)?;
+        // Which agents have stood on their goal by the timestep rendered.
+        let mut arrived = vec![false; k];
+        let mark = |arrived: &mut [bool], positions: &[Cell], goals: &[Cell]| {
+            for ((done, p), g) in arrived.iter_mut().zip(positions).zip(goals) {
+                *done |= p == g;
+            }
+        };
         for row in 0..b {
             let u = match (row, first) {
                 (0, Some(u)) => u,
@@ -389,6 +396,10 @@ impl Replay {
                 start: a,
             });
             let len = episode.len();
+            arrived.fill(false);
+            for time in 0..a {
+                mark(&mut arrived, episode.positions_at(time), &episode.goals);
+            }
             for j in 0..=t {
                 let slot = row * (t + 1) + j;
                 let time = (a + j).min(len);
@@ -401,9 +412,11 @@ impl Replay {
                     copy_slot(&mut out.states, state, prev);
                 } else {
                     let positions = episode.positions_at(time);
+                    mark(&mut arrived, positions, &episode.goals);
                     observer.encode(
                         positions,
                         &episode.goals,
+                        &arrived,
                         spec.index,
                         &mut out.windows[slot * k * win..(slot + 1) * k * win],
                         &mut out.vectors[slot * k * vec..(slot + 1) * k * vec],

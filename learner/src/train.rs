@@ -62,6 +62,11 @@ pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
     out_dir.join("checkpoint.safetensors")
 }
 
+/// Where a run keeps the network it had at the end of `stage`.
+pub fn stage_snapshot_path(out_dir: &Path, stage: u8) -> PathBuf {
+    out_dir.join(format!("stage{stage}.safetensors"))
+}
+
 fn layout(cfg: &TrainConfig) -> ObsLayout {
     ObsLayout { fov: cfg.env.fov, index_width: cfg.env.agents }
 }
@@ -134,7 +139,11 @@ impl Run {
         }
         match self.curriculum.on_episode(ep_stage, success) {
             Some(next) => {
-                tracing::info!(stage = next, episodes = self.progress.episodes, "next curriculum stage");
+                // Keep each stage's final network for evaluation beside the
+                // run's checkpoint (the weights do not change at the switch).
+                let snapshot = stage_snapshot_path(&self.cfg.run.out_dir, stage);
+                self.save(&snapshot, stage)?;
+                tracing::info!(stage = next, episodes = self.progress.episodes, snapshot = %snapshot.display(), "next curriculum stage");
                 if next == 2 {
                     // Stage 1's one-agent episodes cannot feed k-agent batches.
                     self.replay.clear();
@@ -185,7 +194,7 @@ impl Run {
     fn update(&mut self) -> Result<()> {
         let stage = self.curriculum.stage();
         let spec = SampleSpec {
-            batch: self.cfg.replay.batch,
+            batch: if stage == 1 { self.cfg.replay.batch } else { self.cfg.replay.team_batch },
             burn_in: self.cfg.replay.burn_in,
             seq_len: self.cfg.replay.seq_len,
             index: if stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot },
@@ -202,6 +211,19 @@ impl Run {
 
     fn checkpoint(&mut self) -> Result<PathBuf> {
         let path = checkpoint_path(&self.cfg.run.out_dir);
+        self.save(&path, self.curriculum.stage())?;
+        let header = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
+        let curve_path = self.cfg.run.out_dir.join("curve.csv");
+        let mut text = std::fs::read_to_string(&curve_path).unwrap_or_else(|_| header.to_string());
+        text.push_str(&self.curve);
+        write_atomic(&curve_path, text.as_bytes())?;
+        self.curve.clear();
+        Ok(path)
+    }
+
+    /// Writes the whole learner state to `path`, its sidecar naming `stage`
+    /// as the one the agent network is for.
+    fn save(&mut self, path: &Path, stage: u8) -> Result<()> {
         self.progress.seconds = self.seconds();
         let tensors = self.trainer.checkpoint_tensors()?;
         let bytes = safetensors::serialize(tensors, None).context("serializing the checkpoint")?;
@@ -212,20 +234,14 @@ impl Run {
         };
         let sidecar = Sidecar {
             format: FORMAT,
-            stage: self.curriculum.stage(),
+            stage,
             agents: self.cfg.env.agents,
             fov: self.cfg.env.fov,
             model: self.cfg.model.clone(),
             learner: serde_json::to_value(&state).context("learner state to JSON")?,
         };
-        write_checkpoint(&path, &bytes, &sidecar)?;
-        let header = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
-        let curve_path = self.cfg.run.out_dir.join("curve.csv");
-        let mut text = std::fs::read_to_string(&curve_path).unwrap_or_else(|_| header.to_string());
-        text.push_str(&self.curve);
-        write_atomic(&curve_path, text.as_bytes())?;
-        self.curve.clear();
-        Ok(path)
+        write_checkpoint(path, &bytes, &sidecar)?;
+        Ok(())
     }
 }
 
@@ -391,6 +407,7 @@ mod tests {
         cfg.env.agents = 3;
         cfg.env.max_steps = 12;
         cfg.replay.batch = 2;
+        cfg.replay.team_batch = 2;
         cfg.replay.seq_len = 4;
         cfg.replay.burn_in = 2;
         cfg.replay.warmup_steps = 1;
@@ -446,6 +463,19 @@ mod tests {
         assert_eq!(run.curriculum.stage(), 3);
         assert_eq!(run.replay.len(), 3, "stage 3 takes over stage 2's replay");
         assert_eq!(run.trainer.agent_safetensors().unwrap(), before, "stage 3 starts from stage 2's network");
+        for stage in [1, 2] {
+            let snapshot = stage_snapshot_path(&run.cfg.run.out_dir, stage);
+            assert_eq!(read_sidecar(&snapshot).unwrap().stage, stage, "stage {stage} leaves its network behind");
+        }
+        let snapshot = std::fs::read(stage_snapshot_path(&run.cfg.run.out_dir, 2)).unwrap();
+        let tensors = candle_core::safetensors::load_buffer(&snapshot, &candle_core::Device::Cpu).unwrap();
+        let agent_bytes = |all: &HashMap<String, candle_core::Tensor>| {
+            let mut names: Vec<_> = all.keys().filter(|n| n.starts_with("agent.")).cloned().collect();
+            names.sort();
+            names.iter().map(|n| all[n].flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
+        };
+        let now: HashMap<_, _> = run.trainer.checkpoint_tensors().unwrap().into_iter().collect();
+        assert_eq!(agent_bytes(&tensors), agent_bytes(&now), "the stage-2 snapshot holds the network stage 3 starts from");
         // Stage 3 trains the mixer too, on the inherited replay.
         let mixer = |run: &Run| {
             // Deep copies: the checkpoint tensors share storage with the

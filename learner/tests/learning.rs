@@ -108,7 +108,7 @@ fn stage_two_beats_its_untrained_self() {
     let with_cap = |c: TrainConfig| TrainConfig { env: cpl_learner::config::EnvConfig { max_steps: 64, ..c.env }, ..c };
     let out = dir("stage2");
     let mut cfg = with_cap(small(&out, 3));
-    cfg.replay.batch = 8;
+    cfg.replay.team_batch = 8;
     cfg.curriculum.stage1_episodes = 400;
     cfg.curriculum.stage2_episodes = 300;
     cfg.curriculum.last_stage = 2;

@@ -82,7 +82,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
         let mut v = vec![0.0; k * lay.vector_len()];
         let mut s = vec![0.0; STATE_CHANNELS * env.grid().num_cells()];
         let mut m = vec![false; k * Action::COUNT];
-        observer.encode(env.positions(), env.goals(), spec.index, &mut w, &mut v).unwrap();
+        observer.encode(env.positions(), env.goals(), env.arrived(), spec.index, &mut w, &mut v).unwrap();
         observer.encode_state(env.positions(), env.goals(), &mut s).unwrap();
         env.legal_actions_into(&mut m);
         played.windows.push(w);

@@ -355,8 +355,8 @@ mod tests {
             "agent.q.weight",
         ];
         assert_eq!(names, expected);
-        // 7 -> conv 7 -> pool 3 -> conv2x2 valid 2: 2 * 2 * 5 features + 7 vector entries.
-        assert_eq!(vm.data().lock().unwrap()["agent.fc.weight"].dims(), &[12, 27]);
+        // 7 -> conv 7 -> pool 3 -> conv2x2 valid 2: 2 * 2 * 5 features + 8 vector entries.
+        assert_eq!(vm.data().lock().unwrap()["agent.fc.weight"].dims(), &[12, 28]);
         assert!(net.step(&w, &v, &net.initial_state(5, &dev).unwrap()).is_err(), "state for 5 agents, 6 windows");
         assert!(net.forward_seq(&w, &v, 2, 2, &net.initial_state(2, &dev).unwrap()).is_err(), "6 rows, 2 x 2");
         let (w8, _) = inputs(6, ObsLayout { fov: 9, index_width: 4 }, &dev);
