@@ -68,6 +68,13 @@ fn run(cli: Cli) -> Result<()> {
             }
             cfg.validate()?;
             let shutdown = Arc::new(AtomicBool::new(false));
+            // The first SIGINT or SIGTERM stops the loop, which checkpoints
+            // on its way out; a second one exits at once.
+            for signal in signal_hook::consts::TERM_SIGNALS {
+                signal_hook::flag::register_conditional_shutdown(*signal, 130, Arc::clone(&shutdown))
+                    .context("installing the signal handler")?;
+                signal_hook::flag::register(*signal, Arc::clone(&shutdown)).context("installing the signal handler")?;
+            }
             let summary = train(cfg, resume, shutdown).context("training")?;
             tracing::info!(
                 episodes = summary.progress.episodes,

@@ -82,3 +82,38 @@ fn a_tiny_run_checkpoints_and_resumes() {
         serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
     assert_eq!(again["learner"]["progress"]["episodes"].as_u64().unwrap(), episodes);
 }
+
+#[test]
+fn sigterm_stops_the_run_with_a_checkpoint() {
+    let d = tmp("sigterm");
+    let cfg = d.join("long.toml");
+    let out = d.join("run");
+    std::fs::write(
+        &cfg,
+        format!(
+            "[env]\nsize = 8\nagents = 2\nmax_steps = 16\n[replay]\nbatch = 4\nseq_len = 4\nburn_in = 2\nwarmup_steps = 20\n\
+             [curriculum]\nstage1_episodes = 1000000\n[run]\nout_dir = {:?}\ncheckpoint_every = 1000000\n",
+            out
+        ),
+    )
+    .unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
+        .args(["train", "--config", cfg.to_str().unwrap()])
+        .env("RUST_LOG", "warn")
+        .spawn()
+        .unwrap();
+    // Wait until it is training (its output directory exists), then stop it
+    // the way docker and systemd do.
+    let start = std::time::Instant::now();
+    while !out.exists() && start.elapsed() < std::time::Duration::from_secs(60) {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let status = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(status.success());
+    let status = child.wait().unwrap();
+    assert!(status.success(), "a stopped run exits cleanly: {status:?}");
+    let sidecar: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
+    assert_eq!(sidecar["stage"], 1, "{sidecar}");
+}
