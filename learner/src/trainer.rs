@@ -10,7 +10,7 @@ use std::collections::HashMap;
 use candle_core::{DType, Device, Result, Shape, Tensor, Var, WithDType};
 use candle_nn::{VarBuilder, VarMap};
 use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm};
-use cpl_common::obs::{OBS_CHANNELS, STATE_CHANNELS};
+use cpl_common::obs::{OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE};
 use cpl_common::ObsLayout;
 
 use crate::config::LearnConfig;
@@ -79,6 +79,25 @@ fn mixer_net(cfg: &MixerConfig, hw: (usize, usize), agents: usize, device: &Devi
     Ok(Net { vars, net })
 }
 
+/// Zeroes the first-layer weights of the inputs stage 1 holds at zero: the
+/// `arrived` flag (its episodes end at the arrival) and the one-hot index
+/// (all zeros for one agent). Random weights there would change the
+/// network's output the moment stage 2 sets them, so the network stage 2
+/// inherits would not act as stage 1's did; from zero, stage 2 learns their
+/// use (the gradient of a weight is its input times the upstream gradient,
+/// nonzero once the inputs are).
+fn zero_stage_two_inputs(vars: &VarMap, layout: ObsLayout) -> Result<()> {
+    let data = vars.data().lock().expect("var map");
+    let name = format!("{AGENT}.fc.weight");
+    let w = data.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("agent net has no '{name}'")))?;
+    let (_, inputs) = w.dims2()?;
+    // The vector input comes last: [features..., ux, uy, dist, arrived, index...].
+    let first = inputs - layout.vector_len() + VECTOR_BASE - 1;
+    let keep: Vec<f32> = (0..inputs).map(|i| if i < first { 1.0 } else { 0.0 }).collect();
+    let keep = Tensor::from_vec(keep, (1, inputs), w.device())?;
+    w.set(&w.as_tensor().broadcast_mul(&keep)?)
+}
+
 /// Copies every variable of `from` into the same-named one of `to`.
 fn copy_vars(from: &VarMap, to: &VarMap) -> Result<()> {
     let src = from.data().lock().expect("var map");
@@ -108,6 +127,7 @@ impl Trainer {
         let device = Device::Cpu;
         let agents = layout.index_width;
         let agent = agent_net(model, layout, &device)?;
+        zero_stage_two_inputs(&agent.vars, layout)?;
         let target_agent = agent_net(model, layout, &device)?;
         copy_vars(&agent.vars, &target_agent.vars)?;
         let mixer_n = mixer_net(mixer, grid_hw, agents, &device)?;
@@ -268,5 +288,43 @@ impl Trainer {
         self.adam.load_state(&adam)?;
         self.updates = updates;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fresh_network_ignores_the_inputs_stage_one_never_sets() {
+        let layout = ObsLayout { fov: 5, index_width: 3 };
+        let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
+        let trainer = Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), LearnConfig::default()).unwrap();
+        let dev = Device::Cpu;
+        let n = 4;
+        let windows: Vec<f32> = (0..n * layout.window_len()).map(|i| ((i * 7919) % 13) as f32 / 13.0).collect();
+        let windows = Tensor::from_vec(windows, (n, OBS_CHANNELS, 5, 5), &dev).unwrap();
+        let q = |arrived: f32, index: bool| {
+            let mut v = vec![0.0f32; n * layout.vector_len()];
+            for (a, v) in v.chunks_mut(layout.vector_len()).enumerate() {
+                v[..3].copy_from_slice(&[0.6, -0.8, 3.0 + a as f32]);
+                v[VECTOR_BASE - 1] = arrived;
+                if index {
+                    v[VECTOR_BASE + a % 3] = 1.0;
+                }
+            }
+            let v = Tensor::from_vec(v, (n, layout.vector_len()), &dev).unwrap();
+            let state = trainer.agent.net.initial_state(n, &dev).unwrap();
+            trainer.agent.net.step(&windows, &v, &state).unwrap().0.to_vec2::<f32>().unwrap()
+        };
+        let base = q(0.0, false);
+        assert_eq!(q(1.0, false), base, "the arrived flag starts without effect");
+        assert_eq!(q(1.0, true), base, "so does the one-hot index");
+        // The other inputs do matter (the test would pass on a dead network otherwise).
+        let mut moved = vec![0.0f32; n * layout.vector_len()];
+        moved.chunks_mut(layout.vector_len()).for_each(|v| v[2] = 9.0);
+        let moved = Tensor::from_vec(moved, (n, layout.vector_len()), &dev).unwrap();
+        let state = trainer.agent.net.initial_state(n, &dev).unwrap();
+        assert_ne!(trainer.agent.net.step(&windows, &moved, &state).unwrap().0.to_vec2::<f32>().unwrap(), base);
     }
 }

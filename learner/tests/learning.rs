@@ -97,20 +97,22 @@ fn stage_one_learns_single_agent_path_finding() {
     assert!(after.sr >= before.sr + 30.0, "untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
 }
 
-// Flaky, so not run by default (`cargo nextest run --run-ignored all`):
-// one run reached 42 % greedy from 0 %, another collapsed to 0 % after a
-// slower stage 1 (47 % training SR at episode 400 instead of 81 %). Stage 2
-// has to become robust before this can gate CI; see docs/learning.md.
+// Stage 2 starts from a stage 1 that has learned: the stage ends on 80 %
+// training success over 100 episodes (or at 1,500). With a fixed 400
+// episodes, one run's stage 1 reached 81 % and the next only 47 % (the
+// acting thread's weights lag the learner by a timing-dependent amount), and
+// that run's stage 2 learned nothing.
 #[test]
-#[ignore = "stage-2 training is not yet robust across runs (42 % once, 0 % once)"]
 fn stage_two_beats_its_untrained_self() {
     // Three agents need more room in time than one: a 64-step cap.
     let with_cap = |c: TrainConfig| TrainConfig { env: cpl_learner::config::EnvConfig { max_steps: 64, ..c.env }, ..c };
     let out = dir("stage2");
     let mut cfg = with_cap(small(&out, 3));
     cfg.replay.team_batch = 8;
-    cfg.curriculum.stage1_episodes = 400;
+    cfg.curriculum.stage1_episodes = 1500;
     cfg.curriculum.stage2_episodes = 300;
+    cfg.curriculum.success_threshold = 0.8;
+    cfg.curriculum.success_window = 100;
     cfg.curriculum.last_stage = 2;
     let base = untrained(with_cap(small(&dir("stage2-untrained"), 3)), 2);
     let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
