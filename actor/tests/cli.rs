@@ -218,3 +218,29 @@ fn checker_self_tests_pass() {
         .expect("python3 is needed for the independent result checker");
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
+
+/// The shipped model still loads and acts as measured with today's code (a
+/// change to the observation or the network would break it): greedy on the
+/// 100 8-agent worlds at 0 % of the benchmark, where it solved 74 %
+/// (docs/learning.md). Greedy evaluation is deterministic, so this is an
+/// exact reproduction of the recorded figure.
+#[test]
+fn the_shipped_model_reproduces_its_recorded_figure() {
+    let instances = shared_benchmarks().join("pico-20x20");
+    let model = repo().join("models/cpl-8.safetensors");
+    let out = tmp("shipped-model");
+    let policy = format!("checkpoint:{}", s(&model));
+    ok(&["eval", "--policy", &policy, "--instances", s(&instances), "--agents", "8", "--density", "0", "--out", s(&out), "--quiet"]);
+    // The independent checker, over the result files there are (not all 1,600).
+    let checked = Command::new("python3")
+        .arg(repo().join("tools/check_results.py"))
+        .args(["--instances", s(&instances), "--results", s(&out)])
+        .output()
+        .expect("python3 is needed for the independent result checker");
+    let stdout = String::from_utf8_lossy(&checked.stdout);
+    assert!(checked.status.success() && stdout.contains("checked 100 files: 0 violations"), "{stdout}");
+    let cells = summary(&out);
+    assert_eq!(cells.len(), 1);
+    let (sr, ms) = (cells[0].2[3], cells[0].2[4]);
+    assert_eq!((sr, ms), (74.0, 92.45), "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}");
+}
