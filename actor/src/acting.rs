@@ -33,6 +33,8 @@ pub enum ActingError {
     Network { version: u64, source: NetworkError },
     #[error(transparent)]
     World(#[from] cpl_common::world::WorldError),
+    #[error("no weights yet: an episode needs the learner's first broadcast")]
+    NoWeights,
 }
 
 /// Counters an actor reports when it stops.
@@ -85,22 +87,31 @@ impl Actor {
     fn refresh(&mut self, link: &mut dyn ActorLink) -> Result<(), ActingError> {
         let have = self.weights.as_ref().map(|w| w.version);
         if let Some(w) = link.latest_weights(have)? {
-            let driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.model, self.cfg.layout)
-                .map_err(|source| ActingError::Network { version: w.version, source })?;
-            self.driver = Some(driver);
-            self.weights = Some(w);
+            self.set_weights(w)?;
         }
         Ok(())
     }
 
-    /// One episode with the current weights.
+    /// Acts with `w` from the next episode on (what [`Actor::run`] does
+    /// with each new broadcast; a caller that drives [`Actor::episode`]
+    /// itself hands weights over here).
+    pub fn set_weights(&mut self, w: Arc<Weights>) -> Result<(), ActingError> {
+        let driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.model, self.cfg.layout)
+            .map_err(|source| ActingError::Network { version: w.version, source })?;
+        self.driver = Some(driver);
+        self.weights = Some(w);
+        Ok(())
+    }
+
+    /// One episode with the current weights (see [`Actor::set_weights`]).
     pub fn episode(&mut self) -> Result<Episode, ActingError> {
-        let w = self.weights.clone().expect("refresh before episode");
+        let (Some(w), Some(driver)) = (self.weights.clone(), self.driver.as_mut()) else {
+            return Err(ActingError::NoWeights);
+        };
         let density = self.cfg.density_min + (self.cfg.density_max - self.cfg.density_min) * self.rng.unit_f64();
         let spec = WorldSpec { width: self.cfg.size, height: self.cfg.size, density, agents: w.agents };
         let instance = spec.generate(&mut self.rng)?;
         let mut env = Env::new(&instance, self.cfg.max_steps);
-        let driver = self.driver.as_mut().expect("refresh before episode");
         let net_err = |source| ActingError::Network { version: w.version, source };
         driver.reset(&env).map_err(net_err)?;
         let index = if w.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };

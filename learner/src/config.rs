@@ -163,6 +163,10 @@ impl Default for CurriculumConfig {
 pub struct RunConfig {
     /// Acting threads beside the learner.
     pub actors: usize,
+    /// Act in the learner's thread instead, one episode at a time with the
+    /// newest weights (the actors take turns): slower, but a fixed seed then
+    /// gives the same run, update for update. For tests and experiments.
+    pub lockstep: bool,
     /// Directory for checkpoints and the learning curve.
     pub out_dir: PathBuf,
     /// Updates between checkpoints.
@@ -174,7 +178,13 @@ pub struct RunConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        RunConfig { actors: 1, out_dir: PathBuf::from("runs/default"), checkpoint_every: 500, time_limit_secs: 0 }
+        RunConfig {
+            actors: 1,
+            lockstep: false,
+            out_dir: PathBuf::from("runs/default"),
+            checkpoint_every: 500,
+            time_limit_secs: 0,
+        }
     }
 }
 
@@ -192,8 +202,8 @@ impl TrainConfig {
     pub fn load(path: &Path) -> Result<TrainConfig, ConfigError> {
         let text =
             std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
-        let cfg: TrainConfig =
-            toml::from_str(&text).map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
+        let cfg: TrainConfig = toml::from_str(&text)
+            .map_err(|e| ConfigError::Parse { path: path.to_path_buf(), message: e.to_string() })?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -3,17 +3,20 @@
 //! checkpoints and the learning curve.
 //!
 //! The loop never asks where an episode came from: it reads a
-//! [`LearnerLink`]. Here that is the in-process channel.
+//! [`LearnerLink`] (here the in-process channel) or, in lock-step mode,
+//! plays the episode itself with the newest weights, so that a fixed seed
+//! gives the same run.
 
 use std::collections::{HashMap, VecDeque};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use cpl_actor::acting::{ActingConfig, Actor};
+use cpl_actor::acting::{ActingConfig, ActingError, Actor, ActorStats};
 use cpl_actor::checkpoint::{FORMAT, Sidecar, read_sidecar, write_atomic, write_checkpoint};
 use cpl_actor::transport::Weights;
 use cpl_common::episode::Episode;
@@ -157,7 +160,11 @@ impl Run {
     }
 
     fn success_rate(&self) -> f64 {
-        if self.recent.is_empty() { 0.0 } else { self.recent.iter().filter(|r| r.0).count() as f64 / self.recent.len() as f64 }
+        if self.recent.is_empty() {
+            0.0
+        } else {
+            self.recent.iter().filter(|r| r.0).count() as f64 / self.recent.len() as f64
+        }
     }
 
     fn log_curve(&mut self) {
@@ -277,8 +284,7 @@ impl Run {
         } else {
             trainer.begin_stage(curriculum.stage())?;
         }
-        std::fs::create_dir_all(&cfg.run.out_dir)
-            .with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
+        std::fs::create_dir_all(&cfg.run.out_dir).with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
         Ok(Run {
             rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
             replay: Replay::new(cfg.replay.capacity),
@@ -296,37 +302,102 @@ impl Run {
     }
 }
 
+/// Where episodes come from.
+enum Acting {
+    /// Actor threads behind a transport (here the in-process channel).
+    Threads { link: Box<dyn LearnerLink>, handles: Vec<JoinHandle<Result<ActorStats, ActingError>>> },
+    /// Actors driven in the learner's thread, taking turns.
+    LockStep { actors: Vec<Actor>, next: usize },
+}
+
+impl Acting {
+    fn start(run: &Run) -> Result<Acting> {
+        let configs: Vec<ActingConfig> = (0..run.cfg.run.actors)
+            .map(|id| ActingConfig {
+                size: run.cfg.env.size,
+                density_min: run.cfg.env.density_min,
+                density_max: run.cfg.env.density_max,
+                max_steps: run.cfg.env.max_steps,
+                layout: layout(&run.cfg),
+                model: run.cfg.model.clone(),
+                // A resumed run draws new worlds rather than replaying old ones.
+                seed: Rng::derive(run.cfg.train.seed, (run.progress.episodes << 16) | id as u64).next_u64(),
+            })
+            .collect();
+        if run.cfg.run.lockstep {
+            return Ok(Acting::LockStep { actors: configs.into_iter().map(Actor::new).collect(), next: 0 });
+        }
+        let link = in_process(2 * configs.len());
+        let mut handles = Vec::new();
+        for (id, acting) in configs.into_iter().enumerate() {
+            let mut end = link.actor();
+            // Each actor runs its network inside a one-thread pool of its
+            // own: candle's matmuls go to the current rayon pool, and an
+            // actor's small per-step products queued behind the learner's
+            // large ones in the global pool made acting several times slower.
+            let pool =
+                rayon::ThreadPoolBuilder::new().num_threads(1).thread_name(move |_| format!("actor-{id}")).build()?;
+            handles.push(
+                std::thread::Builder::new()
+                    .name(format!("actor-{id}-main"))
+                    .spawn(move || pool.install(|| Actor::new(acting).run(&mut end)))?,
+            );
+        }
+        Ok(Acting::Threads { link: Box::new(link), handles })
+    }
+
+    /// Makes `w` the weights of every episode started from now on.
+    fn publish(&mut self, w: Weights) -> Result<()> {
+        match self {
+            Acting::Threads { link, .. } => link.publish(w),
+            Acting::LockStep { actors, .. } => {
+                let w = Arc::new(w);
+                for a in actors {
+                    a.set_weights(w.clone())?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The next episode: one played now (lock-step), or one that arrives
+    /// within 50 ms; `None` if none did.
+    fn next_episode(&mut self) -> Result<Option<Episode>> {
+        match self {
+            Acting::Threads { link, handles } => {
+                if handles.iter().any(|h| h.is_finished()) {
+                    bail!("an actor thread stopped unexpectedly");
+                }
+                Ok(link.recv(Duration::from_millis(50)))
+            }
+            Acting::LockStep { actors, next } => {
+                let i = *next;
+                *next = (i + 1) % actors.len();
+                Ok(Some(actors[i].episode()?))
+            }
+        }
+    }
+
+    fn stop(self) {
+        if let Acting::Threads { mut link, handles } = self {
+            link.stop();
+            for h in handles {
+                match h.join() {
+                    Ok(Ok(_)) => {}
+                    Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
+                    Err(_) => tracing::warn!("actor thread panicked"),
+                }
+            }
+        }
+    }
+}
+
 /// Trains per `cfg`, resuming from `out_dir`'s checkpoint when `resume` is
 /// set, until the curriculum ends, the time limit passes or `shutdown` is
 /// raised. Always leaves a checkpoint behind.
 pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Result<TrainSummary> {
     let mut run = Run::open(cfg, resume)?;
-    let lay = layout(&run.cfg);
-    let mut link = in_process(2 * run.cfg.run.actors.max(1));
-    let mut actors = Vec::new();
-    for id in 0..run.cfg.run.actors {
-        let acting = ActingConfig {
-            size: run.cfg.env.size,
-            density_min: run.cfg.env.density_min,
-            density_max: run.cfg.env.density_max,
-            max_steps: run.cfg.env.max_steps,
-            layout: lay,
-            model: run.cfg.model.clone(),
-            // A resumed run draws new worlds rather than replaying old ones.
-            seed: Rng::derive(run.cfg.train.seed, ((run.progress.episodes) << 16) | id as u64).next_u64(),
-        };
-        let mut end = link.actor();
-        // Each actor runs its network inside a one-thread pool of its own:
-        // candle's matmuls go to the current rayon pool, and an actor's small
-        // per-step products queued behind the learner's large ones in the
-        // global pool made acting several times slower.
-        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).thread_name(move |_| format!("actor-{id}")).build()?;
-        actors.push(std::thread::Builder::new().name(format!("actor-{id}-main")).spawn(move || {
-            pool.install(|| Actor::new(acting).run(&mut end))
-        })?);
-    }
-    link.publish(run.weights()?);
-
+    let mut acting = Acting::start(&run)?;
     let limit = match run.cfg.run.time_limit_secs {
         0 => None,
         s => Some(Duration::from_secs(s)),
@@ -334,13 +405,11 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
     let mut last_log = Instant::now();
     let mut last_checkpoint = run.progress.updates;
     let result = (|| -> Result<()> {
+        acting.publish(run.weights()?)?;
         while !run.curriculum.finished() && !shutdown.load(Ordering::SeqCst) {
             if limit.is_some_and(|l| run.started.elapsed() >= l) {
                 tracing::info!("time limit reached");
                 break;
-            }
-            if actors.iter().any(|a| a.is_finished()) {
-                bail!("an actor thread stopped unexpectedly");
             }
             // Progress every 10 s, whether the loop is updating or collecting.
             if last_log.elapsed() >= Duration::from_secs(10) {
@@ -359,8 +428,7 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
             if run.owed() {
                 run.update()?;
                 if run.progress.updates % run.cfg.train.publish_every == 0 {
-                    let w = run.weights()?;
-                    link.publish(w);
+                    acting.publish(run.weights()?)?;
                 }
                 if run.progress.updates - last_checkpoint >= run.cfg.run.checkpoint_every {
                     run.checkpoint()?;
@@ -368,22 +436,15 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
                 }
                 continue;
             }
-            if let Some(ep) = link.recv(Duration::from_millis(50))
-                && run.accept(ep)? {
-                    let w = run.weights()?;
-                    link.publish(w);
-                }
+            if let Some(ep) = acting.next_episode()?
+                && run.accept(ep)?
+            {
+                acting.publish(run.weights()?)?;
+            }
         }
         Ok(())
     })();
-    link.stop();
-    for a in actors {
-        match a.join() {
-            Ok(Ok(_)) => {}
-            Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
-            Err(_) => tracing::warn!("actor thread panicked"),
-        }
-    }
+    acting.stop();
     // Checkpoint even after an error: whatever was learned is kept.
     let checkpoint = run.checkpoint()?;
     result?;
@@ -475,7 +536,11 @@ mod tests {
             names.iter().map(|n| all[n].flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
         };
         let now: HashMap<_, _> = run.trainer.checkpoint_tensors().unwrap().into_iter().collect();
-        assert_eq!(agent_bytes(&tensors), agent_bytes(&now), "the stage-2 snapshot holds the network stage 3 starts from");
+        assert_eq!(
+            agent_bytes(&tensors),
+            agent_bytes(&now),
+            "the stage-2 snapshot holds the network stage 3 starts from"
+        );
         // Stage 3 trains the mixer too, on the inherited replay.
         let mixer = |run: &Run| {
             // Deep copies: the checkpoint tensors share storage with the
@@ -490,7 +555,31 @@ mod tests {
             (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0
         });
         assert!(changed, "a stage-3 update moves the mixer");
-        assert!(run.accept(episode(2, 3, 7)).is_ok() && run.replay.len() == 4, "stage-2 episodes still in flight are used");
+        assert!(
+            run.accept(episode(2, 3, 7)).is_ok() && run.replay.len() == 4,
+            "stage-2 episodes still in flight are used"
+        );
+    }
+
+    #[test]
+    fn lock_step_runs_repeat_exactly() {
+        let run = |name: &str| {
+            let mut cfg = config(name);
+            cfg.run.lockstep = true;
+            cfg.run.actors = 2;
+            cfg.curriculum.stage3_episodes = 4;
+            cfg.train.updates_per_step = 0.5;
+            let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+            let bytes = std::fs::read(&summary.checkpoint).unwrap();
+            (summary, bytes)
+        };
+        let (a, bytes_a) = run("lockstep-a");
+        let (b, bytes_b) = run("lockstep-b");
+        assert!(a.finished && a.stage == 3, "{a:?}");
+        assert!(a.progress.updates >= 10, "the runs must train to show anything: {a:?}");
+        let counters = |p: &Progress| (p.episodes, p.env_steps, p.updates, p.weights_version);
+        assert_eq!(counters(&a.progress), counters(&b.progress));
+        assert!(bytes_a == bytes_b, "same seed, same networks, same Adam state");
     }
 
     #[test]
@@ -516,7 +605,11 @@ mod tests {
         assert_eq!(saved.len(), restored.len());
         for ((na, a), (nb, b)) in saved.iter().zip(&restored) {
             assert_eq!(na, nb);
-            assert_eq!(a.flatten_all().unwrap().to_vec1::<f32>().ok(), b.flatten_all().unwrap().to_vec1::<f32>().ok(), "{na}");
+            assert_eq!(
+                a.flatten_all().unwrap().to_vec1::<f32>().ok(),
+                b.flatten_all().unwrap().to_vec1::<f32>().ok(),
+                "{na}"
+            );
         }
         // Without --resume the same directory starts over.
         assert_eq!(Run::open(cfg, false).unwrap().progress.updates, 0);

@@ -8,10 +8,10 @@
 use std::collections::HashMap;
 
 use candle_core::{DType, Device, Result, Shape, Tensor, Var, WithDType};
-use candle_nn::{VarBuilder, VarMap};
-use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm};
-use cpl_common::obs::{OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE};
+use candle_nn::VarMap;
 use cpl_common::ObsLayout;
+use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm, seeded};
+use cpl_common::obs::{OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE};
 
 use crate::config::LearnConfig;
 use crate::losses::{chosen, masked_td_loss, next_values, td_target};
@@ -66,15 +66,15 @@ pub struct UpdateStats {
     pub q_mean: f32,
 }
 
-fn agent_net(cfg: &AgentNetConfig, layout: ObsLayout, device: &Device) -> Result<Net<AgentNet>> {
+fn agent_net(cfg: &AgentNetConfig, layout: ObsLayout, seed: u64, device: &Device) -> Result<Net<AgentNet>> {
     let vars = VarMap::new();
-    let net = AgentNet::new(VarBuilder::from_varmap(&vars, DType::F32, device).pp(AGENT), cfg, layout)?;
+    let net = AgentNet::new(seeded(&vars, seed, DType::F32, device).pp(AGENT), cfg, layout)?;
     Ok(Net { vars, net })
 }
 
-fn mixer_net(cfg: &MixerConfig, hw: (usize, usize), agents: usize, device: &Device) -> Result<Net<Mixer>> {
+fn mixer_net(cfg: &MixerConfig, hw: (usize, usize), agents: usize, seed: u64, device: &Device) -> Result<Net<Mixer>> {
     let vars = VarMap::new();
-    let vb = VarBuilder::from_varmap(&vars, DType::F32, device).pp(MIXER);
+    let vb = seeded(&vars, seed, DType::F32, device).pp(MIXER);
     let net = Mixer::new(vb, cfg, STATE_CHANNELS, hw.0, hw.1, agents)?;
     Ok(Net { vars, net })
 }
@@ -126,12 +126,14 @@ impl Trainer {
     ) -> Result<Trainer> {
         let device = Device::Cpu;
         let agents = layout.index_width;
-        let agent = agent_net(model, layout, &device)?;
+        // The seed fixes the initial weights (targets start as copies).
+        let seed = |net: u64| cpl_common::Rng::derive(learn.seed, net).next_u64();
+        let agent = agent_net(model, layout, seed(1), &device)?;
         zero_stage_two_inputs(&agent.vars, layout)?;
-        let target_agent = agent_net(model, layout, &device)?;
+        let target_agent = agent_net(model, layout, seed(1), &device)?;
         copy_vars(&agent.vars, &target_agent.vars)?;
-        let mixer_n = mixer_net(mixer, grid_hw, agents, &device)?;
-        let target_mixer = mixer_net(mixer, grid_hw, agents, &device)?;
+        let mixer_n = mixer_net(mixer, grid_hw, agents, seed(2), &device)?;
+        let target_mixer = mixer_net(mixer, grid_hw, agents, seed(2), &device)?;
         copy_vars(&mixer_n.vars, &target_mixer.vars)?;
         let adam = Adam::new(sorted_vars(&agent.vars), AdamConfig { lr: learn.lr, ..AdamConfig::default() })?;
         Ok(Trainer {

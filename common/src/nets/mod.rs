@@ -13,6 +13,8 @@
 //!   over the flattened features and the vector input, an LSTM, Q-values.
 //! - [`mixer`]: [`Mixer`], QMIX's monotonic mixing network with
 //!   hypernetworks that read the global state.
+//! - [`init`]: [`seeded`], a `VarBuilder` whose initial values follow a
+//!   seed (candle's CPU RNG cannot be seeded).
 //! - [`optim`]: [`Adam`] with state that a checkpoint can save, and
 //!   [`clip_grad_norm`].
 //!
@@ -23,6 +25,7 @@
 
 pub mod agent;
 pub mod conv;
+pub mod init;
 pub mod mixer;
 pub mod optim;
 pub mod pool;
@@ -30,6 +33,7 @@ pub mod stack;
 
 pub use agent::{ACTIONS, AgentNet, AgentNetConfig, LstmState};
 pub use conv::{Conv2d, ConvImpl};
+pub use init::seeded;
 pub use mixer::{Mixer, MixerConfig, Readout, Trunks};
 pub use optim::{Adam, AdamConfig, clip_grad_norm};
 pub use pool::max_pool_2x2;
