@@ -97,6 +97,16 @@ pub struct LearnConfig {
     pub updates_per_step: f64,
     /// Updates between weight broadcasts to the actors.
     pub publish_every: u64,
+    /// Stages 1-2: bootstrap an agent's individual target from a next
+    /// state where it stands on its own goal, as Eq. 1/2 are written. Off
+    /// by default: under Table I that state is worth exactly 0 to the agent
+    /// (staying there earns 0 and is never a collision, the +20 is paid
+    /// once), so the target uses 0. The network's own estimate there is
+    /// untrained when stage 2 starts (stage 1's episodes end on arrival),
+    /// starts near the +20 of the states around the goal, and, bootstrapped
+    /// from itself, decays by only gamma per target copy; see
+    /// docs/learning.md for what it did to stage 2.
+    pub bootstrap_on_goal: bool,
     /// Seed of everything random in the run.
     pub seed: u64,
 }
@@ -114,6 +124,7 @@ impl Default for LearnConfig {
             epsilon_anneal_episodes: 0,
             updates_per_step: 0.05,
             publish_every: 10,
+            bootstrap_on_goal: false,
             seed: 0,
         }
     }

@@ -36,6 +36,9 @@
 //! - `terminal` is 1 on step `T - 1` of an episode that ended with success,
 //!   the only true terminal. A cut episode's last step bootstraps from
 //!   timestep `T`, which is always in the batch.
+//! - `on_goal` is 1 where an agent stands on its own goal after the step
+//!   (the trainer's individual targets may use the known value there, see
+//!   `LearnConfig::bootstrap_on_goal`); 0 on padding.
 //!
 //! One batch has one shape (agent count and grid size), since its tensors
 //! do. [`Replay::sample`] draws the first row over all stored steps and the
@@ -115,6 +118,9 @@ pub struct Batch {
     pub terminal: Vec<f32>,
     /// `[b, t]`: 1.0 where the step is real and not burn-in.
     pub loss_mask: Vec<f32>,
+    /// `[b, t, k]`: 1.0 where the agent stands on its own goal at the end
+    /// of the (real) step.
+    pub on_goal: Vec<f32>,
     /// `(H, W)`.
     pub grid_hw: (usize, usize),
     /// `[b]`: which episode and start each row is.
@@ -362,6 +368,7 @@ impl Replay {
         grow(&mut out.team_rewards, b * t, 0.0).ok_or_else(too_large)?;
         grow(&mut out.terminal, b * t, 0.0).ok_or_else(too_large)?;
         grow(&mut out.loss_mask, b * t, 0.0).ok_or_else(too_large)?;
+        grow(&mut out.on_goal, b * t * k, 0.0).ok_or_else(too_large)?;
         out.origins.clear();
         out.origins.try_reserve(b).ok().ok_or_else(too_large)?;
         out.b = b;
@@ -444,13 +451,18 @@ impl Replay {
                     for (dst, action) in out.actions[agents.clone()].iter_mut().zip(episode.actions_at(step)) {
                         *dst = action.index() as u32;
                     }
-                    out.rewards[agents].copy_from_slice(episode.rewards_at(step));
+                    out.rewards[agents.clone()].copy_from_slice(episode.rewards_at(step));
+                    let next = episode.positions_at(step + 1).iter().zip(&episode.goals);
+                    for (dst, (p, g)) in out.on_goal[agents].iter_mut().zip(next) {
+                        *dst = if p == g { 1.0 } else { 0.0 };
+                    }
                     out.team_rewards[at] = episode.team_rewards[step];
                     out.terminal[at] = if episode.success && step + 1 == len { 1.0 } else { 0.0 };
                     out.loss_mask[at] = if a == 0 || j >= spec.burn_in { 1.0 } else { 0.0 };
                 } else {
                     out.actions[agents.clone()].fill(Action::Stay.index() as u32);
-                    out.rewards[agents].fill(0.0);
+                    out.rewards[agents.clone()].fill(0.0);
+                    out.on_goal[agents].fill(0.0);
                     out.team_rewards[at] = 0.0;
                     out.terminal[at] = 0.0;
                     out.loss_mask[at] = 0.0;

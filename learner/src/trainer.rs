@@ -200,7 +200,15 @@ impl Trainer {
         let loss = if stage < 3 {
             let rewards = tensor(&batch.rewards, (b, t, k), dev)?.permute((0, 2, 1))?.reshape((b * k, t))?;
             let per_agent = |x: &Tensor| x.unsqueeze(1)?.broadcast_as((b, k, t))?.reshape((b * k, t));
-            let y = td_target(&rewards, &per_agent(&terminal)?, &next, self.learn.gamma)?;
+            let mut done = per_agent(&terminal)?;
+            if !self.learn.bootstrap_on_goal {
+                // An agent on its goal after the step is worth exactly 0
+                // from there on (see `LearnConfig::bootstrap_on_goal`):
+                // done = 1 - (1 - terminal) (1 - on_goal).
+                let on_goal = tensor(&batch.on_goal, (b, t, k), dev)?.permute((0, 2, 1))?.reshape((b * k, t))?;
+                done = (((done.neg()? + 1.0)? * (on_goal.neg()? + 1.0)?)?.neg()? + 1.0)?;
+            }
+            let y = td_target(&rewards, &done, &next, self.learn.gamma)?;
             // Eq. 2 sums the agents' squared TD errors; average over steps.
             masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted)?
         } else {

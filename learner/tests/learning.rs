@@ -13,7 +13,7 @@ use cpl_actor::instances::{Filter, discover};
 use cpl_actor::policy::PolicySpec;
 use cpl_common::{MetricMeans, WorldSpec};
 use cpl_learner::config::TrainConfig;
-use cpl_learner::train::train;
+use cpl_learner::train::{stage_snapshot_path, train};
 
 fn dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("cpl-learning-{}-{name}", std::process::id()));
@@ -43,6 +43,8 @@ fn small(out: &Path, agents: usize) -> TrainConfig {
     c.train.epsilon_anneal_episodes = 150;
     c.run.out_dir = out.to_path_buf();
     c.run.checkpoint_every = 10_000;
+    // Repeatable: the same seed gives the same run.
+    c.run.lockstep = true;
     c
 }
 
@@ -98,17 +100,13 @@ fn stage_one_learns_single_agent_path_finding() {
 }
 
 // Stage 2 starts from a stage 1 that has learned: the stage ends on 80 %
-// training success over 100 episodes (or at 1,500). Still not robust, so
-// not run by default (`cargo nextest run --run-ignored all`); measured
-// greedy / epsilon-0.05 SR, untrained 0 / 0 % each time:
-// - 400 stage-1 episodes, 300 stage-2, no arrived flag: 42 / 43 %, then 0 / 0 %;
-// - threshold, arrived flag with random first-layer weights: 5 / 6 %;
-// - threshold, flag with zeroed weights, 300 stage-2 episodes: 24 / 18 %;
-// - the same with 500 stage-2 episodes: 5 / 3 %.
-// See docs/learning.md.
+// training success over 100 episodes (or at 1,500). Lock-step acting makes
+// the run repeatable; measured over train seeds 0 / 1 / 2 (greedy and
+// epsilon-0.05 SR on these worlds; untrained 0 / 0 for all): stage 1's
+// network 15 / 39, 8 / 21, 13 / 39; after 300 stage-2 episodes 64 / 73,
+// 34 / 42, 31 / 40. See docs/learning.md.
 #[test]
-#[ignore = "stage-2 training is not yet robust across runs (24 % once, 5 % once)"]
-fn stage_two_beats_its_untrained_self() {
+fn stage_two_beats_its_untrained_self_and_stage_one() {
     // Three agents need more room in time than one: a 64-step cap.
     let with_cap = |c: TrainConfig| TrainConfig { env: cpl_learner::config::EnvConfig { max_steps: 64, ..c.env }, ..c };
     let out = dir("stage2");
@@ -121,19 +119,23 @@ fn stage_two_beats_its_untrained_self() {
     cfg.curriculum.last_stage = 2;
     let base = untrained(with_cap(small(&dir("stage2-untrained"), 3)), 2);
     let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+    assert_eq!(summary.stage, 2, "{summary:?}");
+    let stage1 = stage_snapshot_path(&out, 1);
     let worlds = fresh_worlds("stage2-worlds", 3);
     // Both the greedy figure and the one at epsilon 0.05 (the paper acts
     // with 0.05; a little exploration breaks deadlocks between greedy
     // agents) must clear the untrained network's by 10 points.
-    let mut figures = Vec::new();
-    for (name, ckpt) in [("untrained", &base), ("trained", &summary.checkpoint)] {
-        for eps in [0.0, 0.05] {
-            let m = evaluate_on(ckpt, &worlds, &dir(&format!("stage2-eval-{name}-{eps}")), 64, eps);
-            eprintln!("stage 2, 3 agents, 100 fresh 10x10 worlds, {name}, epsilon {eps}: SR {:.0} %, MS {:.1}, CA {:.1}", m.sr, m.ms, m.ca);
-            figures.push(m.sr);
-        }
-    }
-    for (eps, before, after) in [(0.0, figures[0], figures[2]), (0.05, figures[1], figures[3])] {
+    let sr = |name: &str, ckpt: &Path, eps: f64| {
+        let m = evaluate_on(ckpt, &worlds, &dir(&format!("stage2-eval-{name}-{eps}")), 64, eps);
+        eprintln!("3 agents, 100 fresh 10x10 worlds, {name}, epsilon {eps}: SR {:.0} %, MS {:.1}, CA {:.1}", m.sr, m.ms, m.ca);
+        m.sr
+    };
+    for eps in [0.0, 0.05] {
+        let (before, after) = (sr("untrained", &base, eps), sr("stage 2", &summary.checkpoint, eps));
         assert!(after >= before + 10.0, "epsilon {eps}: untrained {before:.0} %, trained {after:.0} %");
     }
+    // And stage 2 adds to what stage 1 learned alone (greedy, where
+    // stage 1's agents deadlock most).
+    let (s1, s2) = (sr("stage 1", &stage1, 0.0), sr("stage 2", &summary.checkpoint, 0.0));
+    assert!(s2 >= s1 + 10.0, "greedy: stage 1's network {s1:.0} %, after stage 2 {s2:.0} %");
 }

@@ -47,6 +47,8 @@ struct Played {
     actions: Vec<Vec<u32>>,
     rewards: Vec<Vec<f32>>,
     team: Vec<f32>,
+    /// Per step: which agents stand on their goals after it.
+    on_goal: Vec<Vec<f32>>,
 }
 
 fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &SampleSpec) -> Played {
@@ -76,6 +78,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
         actions: vec![],
         rewards: vec![],
         team: vec![],
+        on_goal: vec![],
     };
     let mut see = |env: &Env, played: &mut Played| {
         let mut w = vec![0.0; k * lay.window_len()];
@@ -99,6 +102,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
         played.actions.push(actions.iter().map(|a| a.index() as u32).collect());
         played.rewards.push(env.rewards().to_vec());
         played.team.push(step.team_reward);
+        played.on_goal.push(env.positions().iter().zip(env.goals()).map(|(p, g)| if p == g { 1.0 } else { 0.0 }).collect());
         see(&env, &mut played);
     }
     played.episode = recorder.finish(&env);
@@ -174,7 +178,8 @@ fn sampled_rows_are_what_the_actor_saw() {
                 let agents = at * k..(at + 1) * k;
                 if step < len {
                     assert_eq!(&out.actions[agents.clone()], &p.actions[step][..]);
-                    assert_eq!(&out.rewards[agents], &p.rewards[step][..]);
+                    assert_eq!(&out.rewards[agents.clone()], &p.rewards[step][..]);
+                    assert_eq!(&out.on_goal[agents], &p.on_goal[step][..], "on goal after step {step}");
                     assert_eq!(out.team_rewards[at], p.team[step]);
                     let ends = step + 1 == len && p.episode.success;
                     assert_eq!(out.terminal[at], if ends { 1.0 } else { 0.0 });
@@ -187,6 +192,7 @@ fn sampled_rows_are_what_the_actor_saw() {
                     assert_eq!(out.loss_mask[at], 0.0);
                     assert_eq!(out.terminal[at], 0.0);
                     assert_eq!((out.rewards[at * k], out.team_rewards[at], out.actions[at * k]), (0.0, 0.0, 0));
+                    assert_eq!(out.on_goal[at * k], 0.0);
                 }
             }
         }

@@ -306,56 +306,62 @@ fn conv_forward(x: &[f32], g: &Geometry, wr: &[f32], o: usize, bias: Option<&[f3
     out
 }
 
+/// Partial sums a reduction over many items is split into. Fixed, not the
+/// thread count, and added up in order: the result is then the same on
+/// every run and machine (rayon's `fold`/`reduce` groups by work stealing,
+/// so float sums differed from run to run).
+const PARTIALS: usize = 8;
+
+/// `sum_i f(i)` over `0..items`, each `f` adding into a zeroed `[len]`
+/// buffer, in [`PARTIALS`] fixed groups run in parallel; `S` is per-group
+/// scratch.
+fn deterministic_sum<S: Default + Send>(
+    items: usize,
+    len: usize,
+    f: impl Fn(usize, &mut [f32], &mut S) + Sync,
+) -> Vec<f32> {
+    let per = items.div_ceil(PARTIALS).max(1);
+    let partials: Vec<Vec<f32>> = (0..items.div_ceil(per))
+        .into_par_iter()
+        .map(|p| {
+            let (mut acc, mut scratch) = (vec![0f32; len], S::default());
+            for i in p * per..((p + 1) * per).min(items) {
+                f(i, &mut acc, &mut scratch);
+            }
+            acc
+        })
+        .collect();
+    let mut total = vec![0f32; len];
+    for part in &partials {
+        total.iter_mut().zip(part).for_each(|(t, v)| *t += v);
+    }
+    total
+}
+
 /// `[(dy, dx, c), o]` = sum over images of im2col(`x`)ᵀ @ `grad`.
 fn conv_weight_grad(x: &[f32], g: &Geometry, grad: &[f32], o: usize) -> Vec<f32> {
     let rows = g.rows();
     let kc = g.cols();
     let tile = g.tile(WEIGHT_GRAD_TILE);
-    let tiles = g.n.div_ceil(tile);
-    (0..tiles)
-        .into_par_iter()
-        .fold(
-            || (vec![0f32; kc * o], Vec::new()),
-            |(mut acc, mut cols), t| {
-                let n0 = t * tile;
-                let nb = tile.min(g.n - n0);
-                cols.resize(nb * rows * kc, 0.0);
-                im2col(&x[n0 * g.image_len()..(n0 + nb) * g.image_len()], g, &mut cols);
-                let grad = &grad[n0 * rows * o..(n0 + nb) * rows * o];
-                matmul(kc, o, nb * rows, &mut acc, true, &cols, true, grad);
-                (acc, cols)
-            },
-        )
-        .map(|(acc, _)| acc)
-        .reduce(
-            || vec![0f32; kc * o],
-            |mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                a
-            },
-        )
+    deterministic_sum(g.n.div_ceil(tile), kc * o, |t, acc, cols: &mut Vec<f32>| {
+        let n0 = t * tile;
+        let nb = tile.min(g.n - n0);
+        cols.resize(nb * rows * kc, 0.0);
+        im2col(&x[n0 * g.image_len()..(n0 + nb) * g.image_len()], g, cols);
+        let grad = &grad[n0 * rows * o..(n0 + nb) * rows * o];
+        matmul(kc, o, nb * rows, acc, true, cols, true, grad);
+    })
 }
 
 /// Column sums of `grad` `[rows, o]`.
 fn column_sums(grad: &[f32], o: usize) -> Vec<f32> {
     const ROWS: usize = 4096;
-    grad.par_chunks(ROWS * o)
-        .fold(
-            || vec![0f32; o],
-            |mut acc, chunk| {
-                for row in chunk.chunks_exact(o) {
-                    acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
-                }
-                acc
-            },
-        )
-        .reduce(
-            || vec![0f32; o],
-            |mut a, b| {
-                a.iter_mut().zip(&b).for_each(|(a, b)| *a += b);
-                a
-            },
-        )
+    let rows = grad.len() / o.max(1);
+    deterministic_sum(rows.div_ceil(ROWS), o, |c, acc, _: &mut ()| {
+        for row in grad[c * ROWS * o..((c + 1) * ROWS * o).min(grad.len())].chunks_exact(o) {
+            acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+        }
+    })
 }
 
 /// Weight `[o, c, k, k]` as `[(dy, dx, c), o]`, the forward's right factor.
@@ -599,6 +605,23 @@ mod tests {
                 close(&ours.2, &theirs.2, 1e-3, &format!("bias grad {what}"));
             }
         }
+    }
+
+    #[test]
+    fn gradients_do_not_depend_on_the_thread_count() {
+        // Enough images for many weight-gradient tiles and column-sum chunks,
+        // so the reductions are split; the sums must still be bit-identical.
+        let dev = Device::Cpu;
+        let x = Tensor::randn(0f32, 1.0, (600, 8, 11, 11), &dev).unwrap();
+        let wt = Tensor::randn(0f32, 1.0, (16, 8, 3, 3), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, 16, &dev).unwrap();
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let (_, w, b) = pool.install(|| grads(ConvImpl::Im2col, &x, &wt, &b, 1, true));
+            (w.flatten_all().unwrap().to_vec1::<f32>().unwrap(), b.to_vec1::<f32>().unwrap())
+        };
+        let one = run(1);
+        assert!(one == run(2) && one == run(3), "weight and bias gradients differ with the thread count");
     }
 
     #[test]
