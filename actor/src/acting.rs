@@ -21,6 +21,10 @@ pub struct ActingConfig {
     /// Observation shapes; `index_width` is the stage-2/3 team size.
     pub layout: ObsLayout,
     pub model: AgentNetConfig,
+    /// Stage 1: steps an episode runs on after the agent's arrival (see
+    /// `Env::linger`), so the network learns there what the arrived flag
+    /// means and that the goal is the place to stay.
+    pub stage1_linger: u32,
     /// Seed of this actor's worlds and exploration.
     pub seed: u64,
 }
@@ -117,7 +121,15 @@ impl Actor {
         let index = if w.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
         let mut recorder = EpisodeRecorder::new(&env, w.version, w.stage);
         self.actions.resize(w.agents, Action::Stay);
-        while !env.is_done() {
+        let mut lingered = false;
+        loop {
+            if env.is_done() && w.stage == 1 && env.solved() && !lingered {
+                env.linger(self.cfg.stage1_linger);
+                lingered = true;
+            }
+            if env.is_done() {
+                break;
+            }
             let q = driver.q_values(&env, index).map_err(net_err)?;
             for (i, a) in self.actions.iter_mut().enumerate() {
                 let legal = env.legal_actions(i);

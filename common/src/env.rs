@@ -113,6 +113,10 @@ pub struct Env {
     rewards_cfg: Rewards,
     t: u32,
     done: bool,
+    /// All agents have stood on their goals at once at some step.
+    solved: bool,
+    /// Whether that ends the episode (false while lingering).
+    ends_on_success: bool,
     on_goal: usize,
     ca: u32,
     co: u32,
@@ -138,6 +142,8 @@ impl Env {
             rewards_cfg: Rewards::default(),
             t: 0,
             done: false,
+            solved: false,
+            ends_on_success: true,
             on_goal: 0,
             ca: 0,
             co: 0,
@@ -179,6 +185,8 @@ impl Env {
         self.arrived.extend(self.pos.iter().zip(&self.goals).map(|(p, g)| p == g));
         self.on_goal = self.arrived.iter().filter(|&&a| a).count();
         self.done = self.on_goal == k;
+        self.solved = self.done;
+        self.ends_on_success = true;
         self.rewards.clear();
         self.rewards.resize(k, 0.0);
         self.outcomes.clear();
@@ -234,6 +242,32 @@ impl Env {
 
     pub fn all_on_goal(&self) -> bool {
         self.on_goal == self.pos.len()
+    }
+
+    /// All agents have stood on their goals at the same time at some step
+    /// of this episode (for an episode that did not linger: at its end).
+    pub fn solved(&self) -> bool {
+        self.solved
+    }
+
+    /// The episode was solved and runs on ([`Env::linger`]).
+    pub fn lingering(&self) -> bool {
+        !self.ends_on_success
+    }
+
+    /// Training only: runs a solved episode on for `steps` more steps, so a
+    /// learner sees what agents do once they have arrived. The episode is
+    /// no longer done, ends only at the new cap `t + steps`, and pays no
+    /// further team bonus (the team task is complete); individual rewards
+    /// follow Table I as always (no second +20). Does nothing unless the
+    /// episode is done with success. [`Env::metrics`] then describes the
+    /// lingering steps too, so evaluation never lingers.
+    pub fn linger(&mut self, steps: u32) {
+        if self.done && self.solved && self.all_on_goal() && steps > 0 {
+            self.done = false;
+            self.ends_on_success = false;
+            self.max_steps = self.t + steps;
+        }
     }
 
     /// The individual rewards of the last step.
@@ -323,10 +357,11 @@ impl Env {
         }
         self.t += 1;
         let success = self.all_on_goal();
-        if success {
+        if success && self.ends_on_success {
             team += r.team_success_per_agent * k as f32;
         }
-        self.done = success || self.t >= self.max_steps;
+        self.solved |= success;
+        self.done = (success && self.ends_on_success) || self.t >= self.max_steps;
         Step { team_reward: team, done: self.done, success }
     }
 

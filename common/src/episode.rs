@@ -44,10 +44,16 @@ pub struct Episode {
     pub rewards: Vec<f32>,
     /// `T` team rewards.
     pub team_rewards: Vec<f32>,
-    /// The episode ended with every agent on its goal, a true terminal.
-    /// `false`: it was cut (at the step cap, or by the actor stopping), and
-    /// the last transition must bootstrap.
+    /// Every agent stood on its goal at once: the episode ended there, a
+    /// true terminal, unless it lingered on (stage 1, see [`Env::linger`]);
+    /// its last step is terminal only if they all still do. `false`: it was
+    /// cut (at the step cap, or by the actor stopping), and the last
+    /// transition must bootstrap.
     pub success: bool,
+    /// The episode ran on after it was solved ([`Env::linger`], stage 1
+    /// only): solved at the first timestep with every agent on its goal,
+    /// the steps after that show what the agents did once arrived.
+    pub lingered: bool,
 }
 
 /// Where an [`Episode`] is inconsistent. Each message names the field, and
@@ -103,6 +109,11 @@ pub enum EpisodeError {
          but it goes on to T = {steps}"
     )]
     EarlyEnd { step: usize, steps: usize },
+    #[error(
+        "the episode lingered after it was solved, which only a solved stage-1 episode does, but its stage is \
+         {stage} and {solved}"
+    )]
+    Linger { stage: u8, solved: &'static str },
 }
 
 const NONE: u32 = u32::MAX;
@@ -180,6 +191,13 @@ impl Episode {
             return Err(EpisodeError::NoAgents);
         }
         let steps = self.len();
+        if self.lingered && (self.stage != 1 || !self.success) {
+            let solved = if self.success { "it was solved" } else { "it is not marked solved" };
+            return Err(EpisodeError::Linger { stage: self.stage, solved });
+        }
+        // A lingering episode ends where it was first solved; what follows
+        // is checked like any other step.
+        let mut solved_at = None;
         let length = |field, got, expected, shape| {
             if got == expected {
                 Ok(())
@@ -256,13 +274,21 @@ impl Episode {
                     prev[c as usize] = NONE;
                 }
             }
-            if step < steps && on_goal == k {
-                return Err(EpisodeError::EarlyEnd { step, steps });
+            if on_goal == k && solved_at.is_none() {
+                solved_at = Some(step);
             }
-            if step == steps && self.success != (on_goal == k) {
-                return Err(EpisodeError::Success { success: self.success, steps, on_goal, agents: k });
+            if !self.lingered {
+                if step < steps && on_goal == k {
+                    return Err(EpisodeError::EarlyEnd { step, steps });
+                }
+                if step == steps && self.success != (on_goal == k) {
+                    return Err(EpisodeError::Success { success: self.success, steps, on_goal, agents: k });
+                }
             }
             std::mem::swap(&mut prev, &mut cur);
+        }
+        if self.lingered && solved_at.is_none() {
+            return Err(EpisodeError::Linger { stage: self.stage, solved: "no timestep has every agent on its goal" });
         }
 
         for (i, &value) in self.rewards.iter().enumerate() {
@@ -323,6 +349,7 @@ impl EpisodeRecorder {
                 rewards: Vec::with_capacity(steps * k),
                 team_rewards: Vec::with_capacity(steps),
                 success: false,
+                lingered: false,
             },
         }
     }
@@ -347,11 +374,12 @@ impl EpisodeRecorder {
         self.episode.is_empty()
     }
 
-    /// The episode, with `success` read from `env` (all agents on their
-    /// goals) and spare capacity released.
+    /// The episode, with `success` read from `env` (all agents stood on
+    /// their goals at once; see [`Env::solved`]) and spare capacity released.
     pub fn finish(mut self, env: &Env) -> Episode {
         debug_assert_eq!(env.t() as usize, self.episode.len(), "every step was recorded");
-        self.episode.success = env.all_on_goal();
+        self.episode.success = env.solved();
+        self.episode.lingered = env.lingering();
         self.episode.shrink_to_fit();
         self.episode
     }

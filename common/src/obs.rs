@@ -42,6 +42,10 @@ use crate::grid::{Cell, Grid};
 
 /// Channels of the agent window.
 pub const OBS_CHANNELS: usize = 4;
+/// Window channel of the other agents.
+pub const OTHER_AGENTS_CHANNEL: usize = 1;
+/// Window channel of the other agents' goals.
+pub const OTHER_GOALS_CHANNEL: usize = 2;
 /// Channels of the global state.
 pub const STATE_CHANNELS: usize = 3;
 /// Entries of the vector input before the one-hot index.

@@ -1097,3 +1097,36 @@ fn legal_actions_into_a_wrong_buffer_panics() {
     let env = Env::new(&inst, 10);
     env.legal_actions_into(&mut [false; 4]);
 }
+
+#[test]
+fn a_lingering_episode_runs_on_without_a_second_arrival_or_team_bonus() {
+    let inst = instance(&["...."], &[(0, 0)], &[(1, 0)]);
+    let mut env = Env::new(&inst, 10);
+    let first = env.step(&[Right]);
+    assert!(first.done && first.success && env.solved());
+    assert_eq!((env.rewards()[0], first.team_reward), (20.0, 20.0), "arrival, and the team bonus 20 * 1");
+    env.linger(3);
+    assert!(!env.is_done() && env.solved(), "solved, and running on");
+    let mut walk = |action, at: Xy, reward: f32, on_goal: bool| {
+        let step = env.step(&[action]);
+        assert_eq!(xy_positions(&env), [at]);
+        assert_eq!(env.rewards(), [reward]);
+        assert!(close(step.team_reward, reward), "no team bonus while lingering: {}", step.team_reward);
+        assert_eq!(step.success, on_goal);
+        assert!(env.solved());
+        step.done
+    };
+    assert!(!walk(Right, (2, 0), MOVE, false));
+    assert!(!walk(Left, (1, 0), MOVE, true), "back on the goal: no second +20, and it does not end");
+    assert!(walk(Stay, (1, 0), STAY_ON, true), "ends three steps after the arrival");
+    assert_eq!(env.t(), 4);
+}
+
+#[test]
+fn only_a_solved_episode_lingers() {
+    let inst = instance(&["...."], &[(0, 0)], &[(3, 0)]);
+    let mut env = Env::new(&inst, 1);
+    assert!(env.step(&[Right]).done && !env.solved());
+    env.linger(5);
+    assert!(env.is_done(), "cut at the cap: no lingering");
+}

@@ -275,6 +275,7 @@ fn validate_refuses_an_episode_with_a_swap() {
         rewards: vec![-0.3, -0.3],
         team_rewards: vec![-0.6],
         success: false,
+        lingered: false,
     };
     assert!(matches!(
         refused(&e, &["step 0", "agents 0 and 1", "swap"]),
@@ -310,4 +311,32 @@ fn episode_bytes_for_the_replay_docs() {
             rendered as f64 / bytes as f64
         );
     }
+}
+
+#[test]
+fn a_lingering_stage_one_episode_is_valid_and_nothing_else_lingers() {
+    // Walk onto the goal at x = 1, linger two steps: off it and back.
+    let inst = Instance::from_xy(Grid::open(3, 1), &[(0, 0)], &[(1, 0)]);
+    let mut env = Env::new(&inst, 10);
+    let mut rec = EpisodeRecorder::new(&env, 0, 1);
+    for (i, a) in [Action::Right, Action::Right, Action::Left].into_iter().enumerate() {
+        if i == 1 {
+            env.linger(2);
+        }
+        let step = env.step(&[a]);
+        rec.record(&[a], &env, step.team_reward);
+    }
+    let e = rec.finish(&env);
+    assert!(e.lingered && e.success && e.len() == 3);
+    e.validate().unwrap();
+    let mut bad = e.clone();
+    bad.stage = 2;
+    assert!(matches!(refused(&bad, &["lingered", "stage is 2"]), EpisodeError::Linger { stage: 2, .. }));
+    let mut bad = e.clone();
+    bad.success = false;
+    refused(&bad, &["not marked solved"]);
+    // Without the flag, the same steps end too early.
+    let mut bad = e;
+    bad.lingered = false;
+    assert!(matches!(refused(&bad, &["timestep 1"]), EpisodeError::EarlyEnd { step: 1, steps: 3 }));
 }

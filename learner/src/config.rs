@@ -152,6 +152,13 @@ pub struct CurriculumConfig {
     pub success_threshold: f64,
     /// Episodes the success rate is measured over.
     pub success_window: usize,
+    /// Steps a solved stage-1 episode runs on after the arrival (0: it ends
+    /// there, as in the paper). Stage 2's agents stay in the world once
+    /// arrived and are paid nothing more for returning to their goals;
+    /// lingering teaches stage 1 the arrived flag and to stay on the goal,
+    /// which stage 2 otherwise had to learn while its agents stepped off
+    /// their goals to collect a +20 they were no longer owed.
+    pub stage1_linger_steps: u32,
 }
 
 impl Default for CurriculumConfig {
@@ -164,6 +171,7 @@ impl Default for CurriculumConfig {
             stage3_episodes: 5000,
             success_threshold: 0.0,
             success_window: 200,
+            stage1_linger_steps: 8,
         }
     }
 }

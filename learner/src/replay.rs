@@ -33,8 +33,8 @@
 //! - The first `burn_in` steps only warm up the LSTM (`loss_mask` 0), unless
 //!   `a == 0`: the LSTM's zero initial state is then exactly the actor's, and
 //!   every real step counts.
-//! - `terminal` is 1 on step `T - 1` of an episode that ended with success,
-//!   the only true terminal. A cut episode's last step bootstraps from
+//! - `terminal` is 1 on step `T - 1` of an episode that ended with success
+//!   (every agent on its goal at timestep `T`), the only true terminal. A cut episode's last step bootstraps from
 //!   timestep `T`, which is always in the batch.
 //! - `on_goal` is 1 where an agent stands on its own goal after the step
 //!   (the trainer's individual targets may use the known value there, see
@@ -457,7 +457,11 @@ impl Replay {
                         *dst = if p == g { 1.0 } else { 0.0 };
                     }
                     out.team_rewards[at] = episode.team_rewards[step];
-                    out.terminal[at] = if episode.success && step + 1 == len { 1.0 } else { 0.0 };
+                    let ends_solved = step + 1 == len && episode.success && {
+                        // A lingering episode may end with an agent off its goal.
+                        episode.positions_at(len).iter().zip(&episode.goals).all(|(p, g)| p == g)
+                    };
+                    out.terminal[at] = if ends_solved { 1.0 } else { 0.0 };
                     out.loss_mask[at] = if a == 0 || j >= spec.burn_in { 1.0 } else { 0.0 };
                 } else {
                     out.actions[agents.clone()].fill(Action::Stay.index() as u32);

@@ -320,6 +320,7 @@ impl Acting {
                 max_steps: run.cfg.env.max_steps,
                 layout: layout(&run.cfg),
                 model: run.cfg.model.clone(),
+                stage1_linger: run.cfg.curriculum.stage1_linger_steps,
                 // A resumed run draws new worlds rather than replaying old ones.
                 seed: Rng::derive(run.cfg.train.seed, (run.progress.episodes << 16) | id as u64).next_u64(),
             })

@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Result, Shape, Tensor, Var, WithDType};
 use candle_nn::VarMap;
 use cpl_common::ObsLayout;
 use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm, seeded};
-use cpl_common::obs::{OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE};
+use cpl_common::obs::{OBS_CHANNELS, OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL, STATE_CHANNELS, VECTOR_BASE};
 
 use crate::config::LearnConfig;
 use crate::losses::{chosen, masked_td_loss, next_values, td_target};
@@ -80,22 +80,36 @@ fn mixer_net(cfg: &MixerConfig, hw: (usize, usize), agents: usize, seed: u64, de
 }
 
 /// Zeroes the first-layer weights of the inputs stage 1 holds at zero: the
-/// `arrived` flag (its episodes end at the arrival) and the one-hot index
-/// (all zeros for one agent). Random weights there would change the
-/// network's output the moment stage 2 sets them, so the network stage 2
-/// inherits would not act as stage 1's did; from zero, stage 2 learns their
-/// use (the gradient of a weight is its input times the upstream gradient,
-/// nonzero once the inputs are).
+/// window channels of the other agents and their goals (stage 1 has one
+/// agent), the `arrived` flag (its episodes end at the arrival) and the
+/// one-hot index (all zeros for one agent). Stage 1 cannot train those
+/// weights (their gradient is their input times the upstream gradient), so
+/// random values there would stay random and change the network's output
+/// the moment stage 2 sets the inputs: the network stage 2 inherits would
+/// not act as stage 1's did. From zero, stage 2 learns their use.
 fn zero_stage_two_inputs(vars: &VarMap, layout: ObsLayout) -> Result<()> {
     let data = vars.data().lock().expect("var map");
-    let name = format!("{AGENT}.fc.weight");
-    let w = data.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("agent net has no '{name}'")))?;
-    let (_, inputs) = w.dims2()?;
+    let get = |name: String| {
+        data.get(&name).ok_or_else(|| candle_core::Error::Msg(format!("agent net has no '{name}'")))
+    };
+    let keep_where = |w: &Var, keep: Vec<f32>, shape: &[usize]| -> Result<()> {
+        let keep = Tensor::from_vec(keep, shape, w.device())?;
+        w.set(&w.as_tensor().broadcast_mul(&keep)?)
+    };
     // The vector input comes last: [features..., ux, uy, dist, arrived, index...].
+    let fc = get(format!("{AGENT}.fc.weight"))?;
+    let (_, inputs) = fc.dims2()?;
     let first = inputs - layout.vector_len() + VECTOR_BASE - 1;
-    let keep: Vec<f32> = (0..inputs).map(|i| if i < first { 1.0 } else { 0.0 }).collect();
-    let keep = Tensor::from_vec(keep, (1, inputs), w.device())?;
-    w.set(&w.as_tensor().broadcast_mul(&keep)?)
+    keep_where(fc, (0..inputs).map(|i| if i < first { 1.0 } else { 0.0 }).collect(), &[1, inputs])?;
+    // Window channels 1 and 2 in the first convolution, [out, channel, k, k].
+    let conv = get(format!("{AGENT}.conv1.weight"))?;
+    let channels = conv.dim(1)?;
+    if channels != OBS_CHANNELS {
+        candle_core::bail!("agent net: conv1 reads {channels} channels, expected {OBS_CHANNELS}");
+    }
+    let others = [OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL];
+    let keep = (0..channels).map(|c| if others.contains(&c) { 0.0 } else { 1.0 }).collect();
+    keep_where(conv, keep, &[1, channels, 1, 1])
 }
 
 /// Copies every variable of `from` into the same-named one of `to`.
@@ -312,9 +326,21 @@ mod tests {
         let trainer = Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), LearnConfig::default()).unwrap();
         let dev = Device::Cpu;
         let n = 4;
-        let windows: Vec<f32> = (0..n * layout.window_len()).map(|i| ((i * 7919) % 13) as f32 / 13.0).collect();
-        let windows = Tensor::from_vec(windows, (n, OBS_CHANNELS, 5, 5), &dev).unwrap();
-        let q = |arrived: f32, index: bool| {
+        let area = layout.fov * layout.fov;
+        // Obstacles and own goal only, as in stage 1; `others` adds agents
+        // and their goals to channels 1 and 2.
+        let window = |others: bool| {
+            let w: Vec<f32> = (0..n * layout.window_len())
+                .map(|i| {
+                    let c = (i / area) % OBS_CHANNELS;
+                    let stage_one = c == 0 || c == OBS_CHANNELS - 1;
+                    if stage_one || others { ((i * 7919) % 13) as f32 / 13.0 } else { 0.0 }
+                })
+                .collect();
+            Tensor::from_vec(w, (n, OBS_CHANNELS, 5, 5), &dev).unwrap()
+        };
+        let windows = window(false);
+        let q_with = |windows: &Tensor, arrived: f32, index: bool| {
             let mut v = vec![0.0f32; n * layout.vector_len()];
             for (a, v) in v.chunks_mut(layout.vector_len()).enumerate() {
                 v[..3].copy_from_slice(&[0.6, -0.8, 3.0 + a as f32]);
@@ -325,11 +351,13 @@ mod tests {
             }
             let v = Tensor::from_vec(v, (n, layout.vector_len()), &dev).unwrap();
             let state = trainer.agent.net.initial_state(n, &dev).unwrap();
-            trainer.agent.net.step(&windows, &v, &state).unwrap().0.to_vec2::<f32>().unwrap()
+            trainer.agent.net.step(windows, &v, &state).unwrap().0.to_vec2::<f32>().unwrap()
         };
+        let q = |arrived, index| q_with(&windows, arrived, index);
         let base = q(0.0, false);
         assert_eq!(q(1.0, false), base, "the arrived flag starts without effect");
         assert_eq!(q(1.0, true), base, "so does the one-hot index");
+        assert_eq!(q_with(&window(true), 1.0, true), base, "and so do other agents and their goals in view");
         // The other inputs do matter (the test would pass on a dead network otherwise).
         let mut moved = vec![0.0f32; n * layout.vector_len()];
         moved.chunks_mut(layout.vector_len()).for_each(|v| v[2] = 9.0);

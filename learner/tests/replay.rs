@@ -70,6 +70,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
             rewards: vec![],
             team_rewards: vec![],
             success: false,
+            lingered: false,
         },
         windows: vec![],
         vectors: vec![],
@@ -304,6 +305,48 @@ fn padding_burn_in_and_terminal_at_the_ends_of_an_episode() {
     assert_eq!(r.cells, [0, 1, 2, 2, 2]);
     assert_eq!(rows[&1].term, [0.0; 4]);
     assert_eq!(rows[&1].mask, [0.0; 4], "its one real step is burn-in");
+}
+
+/// The corridor walked to the goal at x = 3, then lingering: one step on
+/// (`Right`, off the goal) or two (`Right`, `Left`, back on it).
+fn lingering_corridor(back: bool) -> Episode {
+    let instance = Instance::from_xy(Grid::open(5, 1), &[(0, 0)], &[(3, 0)]);
+    let mut env = Env::new(&instance, 10);
+    let mut recorder = EpisodeRecorder::new(&env, 0, 1);
+    let mut plan = vec![Action::Right; 4];
+    if back {
+        plan.push(Action::Left);
+    }
+    for (i, &a) in plan.iter().enumerate() {
+        if i == 3 {
+            env.linger(plan.len() as u32 - 3);
+        }
+        let step = env.step(&[a]);
+        recorder.record(&[a], &env, step.team_reward);
+    }
+    assert!(env.is_done());
+    recorder.finish(&env)
+}
+
+#[test]
+fn a_lingering_episode_is_terminal_only_if_it_ends_on_the_goal() {
+    let spec = SampleSpec { index: AgentIndex::Zeros, ..spec(64, 0, 6) };
+    let mut out = Batch::default();
+    for (back, last_term) in [(false, 0.0), (true, 1.0)] {
+        let episode = lingering_corridor(back);
+        assert!(episode.success, "it was solved at step 3");
+        let mut replay = Replay::new(10);
+        replay.push(episode.clone()).unwrap();
+        replay.sample(&spec, &mut Rng::new(3), &mut out).unwrap();
+        let r = &rows_by_start(&out)[&0];
+        let len = episode.len();
+        let mut want = vec![0.0; 6];
+        want[len - 1] = last_term;
+        assert_eq!(r.term, want, "back on the goal: {back}");
+        assert_eq!(r.rewards[..len], [-0.3, -0.3, 20.0, -0.3, -0.3][..len], "no second +20");
+        let on_goal: Vec<f32> = out.on_goal[..len].to_vec();
+        assert_eq!(on_goal, [0.0, 0.0, 1.0, 0.0, 1.0][..len]);
+    }
 }
 
 #[test]
