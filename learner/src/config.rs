@@ -86,6 +86,9 @@ pub struct LearnConfig {
     pub target_update_every: u64,
     /// Global gradient-norm clip.
     pub grad_clip: f64,
+    /// TD loss: 0 for the paper's squared error, else the Huber loss with
+    /// this threshold (quadratic within it, linear beyond).
+    pub huber: f64,
     /// Exploration epsilon of the actors once annealed (paper: 0.05).
     pub epsilon: f64,
     /// Epsilon at the start of training; equal to `epsilon` for no anneal.
@@ -119,6 +122,7 @@ impl Default for LearnConfig {
             double_q: true,
             target_update_every: 500,
             grad_clip: 10.0,
+            huber: 0.0,
             epsilon: 0.05,
             epsilon_start: 0.05,
             epsilon_anneal_episodes: 0,

@@ -42,10 +42,20 @@ pub fn next_values(q_online: &Tensor, q_target: &Tensor, masks: &Tensor, double_
     }
 }
 
-/// `sum(mask * (prediction - target)^2) / divisor`, the target held fixed.
-pub fn masked_td_loss(prediction: &Tensor, target: &Tensor, mask: &Tensor, divisor: f64) -> Result<Tensor> {
+/// `sum(mask * rho(prediction - target)) / divisor`, the target held fixed,
+/// with `rho(x) = x^2` (the paper's squared TD error) when `huber` is 0,
+/// else the Huber function `x^2 / 2` for `|x| <= huber`, linear beyond
+/// (DQN's error clipping: gradients bounded by `huber` per term).
+pub fn masked_td_loss(prediction: &Tensor, target: &Tensor, mask: &Tensor, divisor: f64, huber: f64) -> Result<Tensor> {
     let td = (prediction - target.detach())?;
-    ((td.sqr()? * mask)?.sum_all()? / divisor.max(1.0))?.to_dtype(DType::F32)
+    let rho = if huber > 0.0 {
+        let a = td.abs()?;
+        let quad = a.clamp(0.0, huber)?;
+        ((quad.sqr()? * 0.5)? + ((a - &quad)? * huber)?)?
+    } else {
+        td.sqr()?
+    };
+    ((rho * mask)?.sum_all()? / divisor.max(1.0))?.to_dtype(DType::F32)
 }
 
 /// `r + gamma (1 - terminal) next`.
@@ -88,8 +98,14 @@ mod tests {
         let pred = Tensor::new(&[[11.5f32, 0.7]], &dev).unwrap();
         let y = Tensor::new(&[[10.5f32, -0.3]], &dev).unwrap();
         let mask = Tensor::new(&[[1f32, 0.]], &dev).unwrap();
-        let l = masked_td_loss(&pred, &y, &mask, 1.0).unwrap().to_scalar::<f32>().unwrap();
+        let l = masked_td_loss(&pred, &y, &mask, 1.0, 0.0).unwrap().to_scalar::<f32>().unwrap();
         assert!((l - 1.0).abs() < 1e-6, "only the unmasked step counts: (11.5 - 10.5)^2");
+        // Huber with delta 0.5 on |td| = 1: 0.5^2 / 2 + 0.5 * (1 - 0.5).
+        let h = masked_td_loss(&pred, &y, &mask, 1.0, 0.5).unwrap().to_scalar::<f32>().unwrap();
+        assert!((h - 0.375).abs() < 1e-6, "huber {h}");
+        let small = Tensor::new(&[[10.8f32, 0.7]], &dev).unwrap();
+        let h = masked_td_loss(&small, &y, &mask, 1.0, 0.5).unwrap().to_scalar::<f32>().unwrap();
+        assert!((h - 0.045).abs() < 1e-5, "inside delta it is td^2 / 2: {h}");
         let c = chosen(&Tensor::new(&[[[0f32, 1., 2., 3., 4.], [5., 6., 7., 8., 9.]]], &dev).unwrap(),
             &Tensor::new(&[[3u32]], &dev).unwrap()).unwrap().to_vec2::<f32>().unwrap();
         assert_eq!(c, [[3.0]]);

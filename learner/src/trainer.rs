@@ -224,7 +224,7 @@ impl Trainer {
             }
             let y = td_target(&rewards, &done, &next, self.learn.gamma)?;
             // Eq. 2 sums the agents' squared TD errors; average over steps.
-            masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted)?
+            masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted, self.learn.huber)?
         } else {
             let (hh, ww) = batch.grid_hw;
             let states = tensor(&batch.states, (b, t1, STATE_CHANNELS, hh, ww), dev)?;
@@ -235,7 +235,7 @@ impl Trainer {
             let next_tot = self.target_mixer.net.forward(&by_step(&next)?, &s_next)?.detach();
             let team = tensor(&batch.team_rewards, (b * t,), dev)?;
             let y = td_target(&team, &terminal.reshape((b * t,))?, &next_tot, self.learn.gamma)?;
-            masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted)?
+            masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted, self.learn.huber)?
         };
 
         let mut grads = loss.backward()?;

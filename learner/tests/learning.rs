@@ -101,10 +101,11 @@ fn stage_one_learns_single_agent_path_finding() {
 
 // Stage 2 starts from a stage 1 that has learned: the stage ends on 80 %
 // training success over 100 episodes (or at 1,500). Lock-step acting makes
-// the run repeatable; measured over train seeds 0 / 1 / 2 (greedy and
-// epsilon-0.05 SR on these worlds; untrained 0 / 0 for all): stage 1's
-// network 15 / 39, 8 / 21, 13 / 39; after 300 stage-2 episodes 64 / 73,
-// 34 / 42, 31 / 40. See docs/learning.md.
+// the run repeatable. Measured over train seeds 0 / 1 / 2, greedy and
+// epsilon-0.05 SR on these worlds, untrained 0 / 0: stage 1's network
+// 4 / 6, 6 / 6, 2 / 5; after 300 stage-2 episodes 51 / 44, 61 / 80,
+// 68 / 83. At lr 1e-3 (the stage-1 test's) one seed in three collapsed
+// (4 / 3 %). See docs/learning.md.
 #[test]
 fn stage_two_beats_its_untrained_self_and_stage_one() {
     // Three agents need more room in time than one: a 64-step cap.
@@ -112,6 +113,7 @@ fn stage_two_beats_its_untrained_self_and_stage_one() {
     let out = dir("stage2");
     let mut cfg = with_cap(small(&out, 3));
     cfg.replay.team_batch = 8;
+    cfg.train.lr = 5e-4;
     cfg.curriculum.stage1_episodes = 1500;
     cfg.curriculum.stage2_episodes = 300;
     cfg.curriculum.success_threshold = 0.8;
