@@ -4,6 +4,7 @@
 //!
 //! - [`config`]: the training config (TOML), validated.
 //! - [`replay`]: compact episodes, sampled as sequences and re-rendered.
+//! - [`replay_file`]: the replay on disk beside a checkpoint.
 //! - [`losses`]: Eq. 1/2 and Eq. 5 as tensor code.
 //! - [`trainer`]: online and target networks, the mixer, Adam, one update.
 //! - [`curriculum`]: the three stages and when to switch.
@@ -14,6 +15,7 @@ pub mod config;
 pub mod curriculum;
 pub mod losses;
 pub mod replay;
+pub mod replay_file;
 pub mod train;
 pub mod trainer;
 pub mod transport;

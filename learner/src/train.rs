@@ -26,6 +26,7 @@ use serde::{Deserialize, Serialize};
 use crate::config::TrainConfig;
 use crate::curriculum::Curriculum;
 use crate::replay::{Batch, Replay, SampleSpec};
+use crate::replay_file;
 use crate::trainer::{Trainer, UpdateStats};
 use crate::transport::{LearnerLink, in_process};
 
@@ -63,6 +64,11 @@ pub struct TrainSummary {
 /// Where a run keeps its files.
 pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
     out_dir.join("checkpoint.safetensors")
+}
+
+/// Where a run keeps its replay, written with each checkpoint.
+pub fn replay_path(out_dir: &Path) -> PathBuf {
+    out_dir.join("replay.bin")
 }
 
 /// Where a run keeps the network it had at the end of `stage`.
@@ -218,6 +224,9 @@ impl Run {
 
     fn checkpoint(&mut self) -> Result<PathBuf> {
         let path = checkpoint_path(&self.cfg.run.out_dir);
+        // The replay first: a checkpoint is only ever paired with a replay
+        // at least as new as itself.
+        write_atomic(&replay_path(&self.cfg.run.out_dir), &replay_file::encode(&self.replay))?;
         self.save(&path, self.curriculum.stage())?;
         let header = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
         let curve_path = self.cfg.run.out_dir.join("curve.csv");
@@ -262,6 +271,7 @@ impl Run {
         let mut trainer = Trainer::new(&cfg.model, &cfg.mixer, lay, hw, cfg.train.clone())?;
         let mut curriculum = Curriculum::new(cfg.curriculum.clone());
         let mut progress = Progress::default();
+        let mut replay = Replay::new(cfg.replay.capacity);
         let ckpt = checkpoint_path(&cfg.run.out_dir);
         if resume && ckpt.exists() {
             let sidecar = read_sidecar(&ckpt)?;
@@ -275,10 +285,19 @@ impl Run {
             trainer
                 .restore(&tensors, curriculum.stage(), progress.updates)
                 .with_context(|| format!("restoring {}", ckpt.display()))?;
+            let saved = replay_path(&cfg.run.out_dir);
+            if saved.exists() {
+                replay = replay_file::load(&saved, cfg.replay.capacity).with_context(|| {
+                    format!("resuming from {} (remove it to resume with an empty replay)", saved.display())
+                })?;
+            } else {
+                tracing::warn!(path = %saved.display(), "no replay file beside the checkpoint: resuming with an empty replay");
+            }
             tracing::info!(
                 episodes = progress.episodes,
                 updates = progress.updates,
                 stage = curriculum.stage(),
+                replay_episodes = replay.len(),
                 "resumed"
             );
         } else {
@@ -287,7 +306,7 @@ impl Run {
         std::fs::create_dir_all(&cfg.run.out_dir).with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
         Ok(Run {
             rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
-            replay: Replay::new(cfg.replay.capacity),
+            replay,
             batch: Batch::default(),
             last: UpdateStats::default(),
             recent: VecDeque::new(),
@@ -600,6 +619,7 @@ mod tests {
         let saved = run.trainer.checkpoint_tensors().unwrap();
         let back = Run::open(cfg.clone(), true).unwrap();
         assert_eq!(back.progress.updates, 3);
+        assert!(run.replay.len() == 2 && back.replay.iter().eq(run.replay.iter()), "the replay comes back, in order");
         assert_eq!(back.progress.episodes, run.progress.episodes);
         assert_eq!(back.curriculum, run.curriculum);
         let restored = back.trainer.checkpoint_tensors().unwrap();

@@ -506,3 +506,47 @@ fn steady_state_sampling_reuses_the_batch_buffers() {
     let after = (out.windows.as_ptr(), out.states.as_ptr(), out.masks.as_ptr(), out.loss_mask.as_ptr());
     assert_eq!(before, after);
 }
+
+#[test]
+fn the_replay_file_round_trips_and_names_what_is_wrong() {
+    use cpl_learner::replay_file::{ReplayFileError, decode, encode};
+    let path = std::path::Path::new("runs/x/replay.bin");
+    let spec = spec(4, 2, 4);
+    let mut replay = Replay::new(100);
+    for seed in 0..6u64 {
+        let world = WorldSpec { width: 9, height: 7, density: 0.2, agents: 3 };
+        let instance = world.generate(&mut Rng::derive(5, seed)).unwrap();
+        replay.push(play(&instance, 25, 0.8, seed, &spec).episode).unwrap();
+    }
+    replay.push(lingering_corridor(true)).unwrap();
+    let bytes = encode(&replay);
+    let back = decode(&bytes, path, 100).unwrap();
+    assert_eq!(back.len(), 7);
+    assert!(back.iter().eq(replay.iter()), "every field of every episode, in order");
+    assert_eq!(decode(&bytes, path, 3).unwrap().len(), 3, "the capacity applies on load");
+
+    let err = |bytes: &[u8]| decode(bytes, path, 100).unwrap_err();
+    assert!(matches!(err(b"PK\x03\x04 not a replay"), ReplayFileError::Magic { .. }));
+    let cut = err(&bytes[..bytes.len() - 5]);
+    assert!(matches!(cut, ReplayFileError::Corrupt { episode: 6, .. }), "{cut}");
+    assert!(cut.to_string().contains("runs/x/replay.bin: episode 6"), "{cut}");
+    let mut extra = bytes.clone();
+    extra.push(0);
+    assert!(err(&extra).to_string().contains("1 bytes after the last of 7 episodes"));
+    // The first episode's first action (after its 8-byte length, version,
+    // flags, grid, goals and step count) set to 9.
+    let first = &replay.iter().next().unwrap();
+    let (k, cells, t) = (first.num_agents(), first.grid.num_cells(), first.len());
+    let actions_at = 16 + 8 + 8 + 3 + 8 + cells + 4 + 4 * k + 4 + 4 * (t + 1) * k;
+    let mut bad = bytes.clone();
+    bad[actions_at] = 9;
+    let e = err(&bad);
+    assert!(e.to_string().contains("episode 0") && e.to_string().contains("action index 9"), "{e}");
+    // A position moved onto another agent's: decoded, then refused by validation.
+    let mut bad = bytes.clone();
+    let positions_at = actions_at - 4 * (t + 1) * k;
+    let second_agent = bad[positions_at + 4..positions_at + 8].to_vec();
+    bad[positions_at..positions_at + 4].copy_from_slice(&second_agent);
+    let e = err(&bad);
+    assert!(matches!(e, ReplayFileError::Refused { episode: 0, .. }), "{e}");
+}
