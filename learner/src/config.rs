@@ -194,8 +194,9 @@ pub struct RunConfig {
     pub out_dir: PathBuf,
     /// Updates between checkpoints.
     pub checkpoint_every: u64,
-    /// Stop after this many seconds of wall clock (0: no limit); a
-    /// checkpoint is written on the way out, so the run can resume.
+    /// Stop once the run has used this many seconds of wall clock in all,
+    /// over every session it was resumed in (0: no limit); a checkpoint is
+    /// written on the way out, so the run can resume.
     pub time_limit_secs: u64,
 }
 

@@ -427,7 +427,9 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
     let result = (|| -> Result<()> {
         acting.publish(run.weights()?)?;
         while !run.curriculum.finished() && !shutdown.load(Ordering::SeqCst) {
-            if limit.is_some_and(|l| run.started.elapsed() >= l) {
+            // The limit is on the run's total wall clock, over all its
+            // sessions: a resumed run gets what the budget has left.
+            if limit.is_some_and(|l| run.seconds() >= l.as_secs_f64()) {
                 tracing::info!("time limit reached");
                 break;
             }
