@@ -86,6 +86,11 @@ pub struct LearnConfig {
     pub target_update_every: u64,
     /// Global gradient-norm clip.
     pub grad_clip: f64,
+    /// Stage 3: updates at its start that train the mixer alone, the agent
+    /// network held fixed (0: none, as in the paper). Meant to keep a fresh
+    /// mixer's large early TD errors out of the inherited agent network; not
+    /// yet measured (docs/learning.md).
+    pub mixer_warmup_updates: u64,
     /// TD loss: 0 for the paper's squared error, else the Huber loss with
     /// this threshold (quadratic within it, linear beyond).
     pub huber: f64,
@@ -123,6 +128,7 @@ impl Default for LearnConfig {
             target_update_every: 500,
             grad_clip: 10.0,
             huber: 0.0,
+            mixer_warmup_updates: 0,
             epsilon: 0.05,
             epsilon_start: 0.05,
             epsilon_anneal_episodes: 0,

@@ -41,6 +41,9 @@ pub struct Progress {
     pub weights_version: u64,
     /// Wall-clock seconds over all sessions of the run.
     pub seconds: f64,
+    /// `updates` when the current stage began.
+    #[serde(default)]
+    pub stage_start_update: u64,
 }
 
 /// The learner part of a checkpoint sidecar.
@@ -158,6 +161,7 @@ impl Run {
                     self.replay.clear();
                 }
                 self.trainer.begin_stage(next)?;
+                self.progress.stage_start_update = self.progress.updates;
                 self.recent.clear();
                 Ok(true)
             }
@@ -214,7 +218,8 @@ impl Run {
             layout: layout(&self.cfg),
         };
         self.replay.sample(&spec, &mut self.rng, &mut self.batch)?;
-        self.last = self.trainer.update(&self.batch, stage)?;
+        let warming_up = self.progress.updates - self.progress.stage_start_update < self.cfg.train.mixer_warmup_updates;
+        self.last = self.trainer.update(&self.batch, stage, stage == 3 && warming_up)?;
         self.progress.updates += 1;
         if !self.last.loss.is_finite() {
             bail!("the loss diverged (update {}, loss {})", self.progress.updates, self.last.loss);
@@ -581,6 +586,32 @@ mod tests {
             run.accept(episode(2, 3, 7)).is_ok() && run.replay.len() == 4,
             "stage-2 episodes still in flight are used"
         );
+    }
+
+    #[test]
+    fn the_mixer_warm_up_holds_the_agent_network_still() {
+        let mut cfg = config("warmup");
+        cfg.curriculum.start_stage = 3;
+        cfg.train.mixer_warmup_updates = 2;
+        let mut run = Run::open(cfg, false).unwrap();
+        for seed in 0..3 {
+            run.accept(episode(3, 3, seed)).unwrap();
+        }
+        let agent = |run: &Run| run.trainer.agent_safetensors().unwrap();
+        let mixer = |run: &Run| {
+            let all = run.trainer.checkpoint_tensors().unwrap().into_iter();
+            let mixer: Vec<_> = all.filter(|(n, _)| n.starts_with("mixer.")).collect();
+            mixer.iter().map(|(_, t)| t.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
+        };
+        for _ in 0..2 {
+            let (a0, m0) = (agent(&run), mixer(&run));
+            run.update().unwrap();
+            assert_eq!(agent(&run), a0, "the agent network is frozen during the warm-up");
+            assert_ne!(mixer(&run), m0, "the mixer trains");
+        }
+        let a0 = agent(&run);
+        run.update().unwrap();
+        assert_ne!(agent(&run), a0, "after the warm-up both train");
     }
 
     #[test]

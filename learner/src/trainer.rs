@@ -183,8 +183,9 @@ impl Trainer {
         Ok(())
     }
 
-    /// One gradient step on `batch` with the loss of `stage`.
-    pub fn update(&mut self, batch: &Batch, stage: u8) -> Result<UpdateStats> {
+    /// One gradient step on `batch` with the loss of `stage`; with
+    /// `freeze_agent` (stage 3's mixer warm-up) only the mixer moves.
+    pub fn update(&mut self, batch: &Batch, stage: u8, freeze_agent: bool) -> Result<UpdateStats> {
         let (b, t, k) = (batch.b, batch.t, batch.k);
         let t1 = t + 1;
         let dev = &self.device;
@@ -239,6 +240,12 @@ impl Trainer {
         };
 
         let mut grads = loss.backward()?;
+        if freeze_agent {
+            // Adam leaves variables without a gradient (and their moments) alone.
+            for (_, var) in sorted_vars(&self.agent.vars) {
+                grads.remove(var.as_tensor());
+            }
+        }
         let vars = self.adam.vars();
         let grad_norm = clip_grad_norm(&mut grads, &vars, self.learn.grad_clip)?;
         self.adam.step(&grads)?;
