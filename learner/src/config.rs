@@ -115,6 +115,12 @@ pub struct LearnConfig {
     /// from itself, decays by only gamma per target copy; see
     /// docs/learning.md for what it did to stage 2.
     pub bootstrap_on_goal: bool,
+    /// Fresh agent networks give zero first-layer weight to the inputs
+    /// stage 1 holds at zero (the window channels of other agents and
+    /// their goals, the arrived flag, the one-hot index), so the network
+    /// stage 2 inherits acts as stage 1's did. Off: those weights keep
+    /// their random initial values (stage 1 cannot train them).
+    pub zero_unseen_inputs: bool,
     /// Seed of everything random in the run.
     pub seed: u64,
 }
@@ -135,6 +141,7 @@ impl Default for LearnConfig {
             updates_per_step: 0.05,
             publish_every: 10,
             bootstrap_on_goal: false,
+            zero_unseen_inputs: true,
             seed: 0,
         }
     }

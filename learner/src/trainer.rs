@@ -143,7 +143,9 @@ impl Trainer {
         // The seed fixes the initial weights (targets start as copies).
         let seed = |net: u64| cpl_common::Rng::derive(learn.seed, net).next_u64();
         let agent = agent_net(model, layout, seed(1), &device)?;
-        zero_stage_two_inputs(&agent.vars, layout)?;
+        if learn.zero_unseen_inputs {
+            zero_stage_two_inputs(&agent.vars, layout)?;
+        }
         let target_agent = agent_net(model, layout, seed(1), &device)?;
         copy_vars(&agent.vars, &target_agent.vars)?;
         let mixer_n = mixer_net(mixer, grid_hw, agents, seed(2), &device)?;
@@ -327,10 +329,14 @@ mod tests {
     use super::*;
 
     #[test]
-    fn a_fresh_network_ignores_the_inputs_stage_one_never_sets() {
+    fn a_fresh_network_ignores_the_inputs_stage_one_never_sets_unless_told_not_to() {
         let layout = ObsLayout { fov: 5, index_width: 3 };
         let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
-        let trainer = Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), LearnConfig::default()).unwrap();
+        let fresh = |zero_unseen_inputs| {
+            let learn = LearnConfig { zero_unseen_inputs, ..LearnConfig::default() };
+            Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), learn).unwrap()
+        };
+        let (trainer, random) = (fresh(true), fresh(false));
         let dev = Device::Cpu;
         let n = 4;
         let area = layout.fov * layout.fov;
@@ -347,7 +353,7 @@ mod tests {
             Tensor::from_vec(w, (n, OBS_CHANNELS, 5, 5), &dev).unwrap()
         };
         let windows = window(false);
-        let q_with = |windows: &Tensor, arrived: f32, index: bool| {
+        let q_of = |trainer: &Trainer, windows: &Tensor, arrived: f32, index: bool| {
             let mut v = vec![0.0f32; n * layout.vector_len()];
             for (a, v) in v.chunks_mut(layout.vector_len()).enumerate() {
                 v[..3].copy_from_slice(&[0.6, -0.8, 3.0 + a as f32]);
@@ -360,6 +366,7 @@ mod tests {
             let state = trainer.agent.net.initial_state(n, &dev).unwrap();
             trainer.agent.net.step(windows, &v, &state).unwrap().0.to_vec2::<f32>().unwrap()
         };
+        let q_with = |windows: &Tensor, arrived, index| q_of(&trainer, windows, arrived, index);
         let q = |arrived, index| q_with(&windows, arrived, index);
         let base = q(0.0, false);
         assert_eq!(q(1.0, false), base, "the arrived flag starts without effect");
@@ -371,5 +378,10 @@ mod tests {
         let moved = Tensor::from_vec(moved, (n, layout.vector_len()), &dev).unwrap();
         let state = trainer.agent.net.initial_state(n, &dev).unwrap();
         assert_ne!(trainer.agent.net.step(&windows, &moved, &state).unwrap().0.to_vec2::<f32>().unwrap(), base);
+        // With `zero_unseen_inputs` off, each of those inputs moves the output.
+        let base = q_of(&random, &windows, 0.0, false);
+        assert_ne!(q_of(&random, &windows, 1.0, false), base, "random weights for the arrived flag");
+        assert_ne!(q_of(&random, &windows, 0.0, true), base, "and for the index");
+        assert_ne!(q_of(&random, &window(true), 0.0, false), base, "and for other agents in view");
     }
 }
