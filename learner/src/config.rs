@@ -106,14 +106,14 @@ pub struct LearnConfig {
     /// Updates between weight broadcasts to the actors.
     pub publish_every: u64,
     /// Stages 1-2: bootstrap an agent's individual target from a next
-    /// state where it stands on its own goal, as Eq. 1/2 are written. Off
-    /// by default: under Table I that state is worth exactly 0 to the agent
-    /// (staying there earns 0 and is never a collision, the +20 is paid
-    /// once), so the target uses 0. The network's own estimate there is
-    /// untrained when stage 2 starts (stage 1's episodes end on arrival),
-    /// starts near the +20 of the states around the goal, and, bootstrapped
-    /// from itself, decays by only gamma per target copy; see
-    /// docs/learning.md for what it did to stage 2.
+    /// state where it stands on its own goal, as Eq. 1/2 are written (the
+    /// default). Off, the target uses the value Table I gives that state,
+    /// exactly 0 (staying earns 0 and is never a collision, the +20 is paid
+    /// once). Off helped 3 agents on 10x10 but stalled 8 agents on 20x20 at
+    /// 0 % success: the goal is then the one state valued exactly, below
+    /// the stage-1 estimates of the cells around it, so arrived agents
+    /// stepped off their goals and wandered (docs/learning.md, "Stage 2 at
+    /// 8 agents").
     pub bootstrap_on_goal: bool,
     /// Fresh agent networks give zero first-layer weight to the inputs
     /// stage 1 holds at zero (the window channels of other agents and
@@ -140,7 +140,7 @@ impl Default for LearnConfig {
             epsilon_anneal_episodes: 0,
             updates_per_step: 0.05,
             publish_every: 10,
-            bootstrap_on_goal: false,
+            bootstrap_on_goal: true,
             zero_unseen_inputs: true,
             seed: 0,
         }
@@ -169,12 +169,11 @@ pub struct CurriculumConfig {
     pub success_threshold: f64,
     /// Episodes the success rate is measured over.
     pub success_window: usize,
-    /// Steps a solved stage-1 episode runs on after the arrival (0: it ends
-    /// there, as in the paper). Stage 2's agents stay in the world once
-    /// arrived and are paid nothing more for returning to their goals;
-    /// lingering teaches stage 1 the arrived flag and to stay on the goal,
-    /// which stage 2 otherwise had to learn while its agents stepped off
-    /// their goals to collect a +20 they were no longer owed.
+    /// Steps a solved stage-1 episode runs on after the arrival (0, the
+    /// default: it ends there, as in the paper). Lingering teaches stage 1
+    /// the arrived flag and to stay on the goal: it helped 3 agents on
+    /// 10x10, and stage 2 with 8 agents on 20x20 then stayed at 0 % success
+    /// (docs/learning.md, "Stage 2 at 8 agents").
     pub stage1_linger_steps: u32,
 }
 
@@ -188,7 +187,7 @@ impl Default for CurriculumConfig {
             stage3_episodes: 5000,
             success_threshold: 0.0,
             success_window: 200,
-            stage1_linger_steps: 8,
+            stage1_linger_steps: 0,
         }
     }
 }

@@ -8,9 +8,9 @@
 //!   `V'` is the max of `Q'` over the legal next actions (double Q: `Q'` at the
 //!   online network's legal argmax). The loss sums `td^2` over agents (Eq. 2;
 //!   one agent in stage 1) and averages over the real, non-burn-in steps.
-//!   By default an agent standing on its goal after the step counts as
+//!   Optionally an agent standing on its goal after the step counts as
 //!   terminal for its own target: that state's value is exactly 0 under
-//!   Table I (`LearnConfig::bootstrap_on_goal`).
+//!   Table I (`LearnConfig::bootstrap_on_goal = false`).
 //! - Eq. 5 (stage 3): the same with `Q_tot = mixer(Q(o_t, a_t), s_t)` on the
 //!   team reward, the next value `mixer'(V'(o_{t+1}), s_{t+1})`, each agent's
 //!   max taken separately under its own mask (monotonic mixing makes the

@@ -105,7 +105,10 @@ fn stage_one_learns_single_agent_path_finding() {
 // epsilon-0.05 SR on these worlds, untrained 0 / 0: stage 1's network
 // 4 / 6, 6 / 6, 2 / 5; after 300 stage-2 episodes 51 / 44, 61 / 80,
 // 68 / 83. At lr 1e-3 (the stage-1 test's) one seed in three collapsed
-// (4 / 3 %). See docs/learning.md.
+// (4 / 3 %). Two settings depart from the defaults, measured to help
+// here (3 agents on 10x10) and to stall 8 agents on 20x20: the known value
+// 0 on the goal instead of bootstrapping there, and stage-1 episodes that
+// run on 8 steps after the arrival. See docs/learning.md.
 #[test]
 fn stage_two_beats_its_untrained_self_and_stage_one() {
     // Three agents need more room in time than one: a 64-step cap.
@@ -114,6 +117,8 @@ fn stage_two_beats_its_untrained_self_and_stage_one() {
     let mut cfg = with_cap(small(&out, 3));
     cfg.replay.team_batch = 8;
     cfg.train.lr = 5e-4;
+    cfg.train.bootstrap_on_goal = false;
+    cfg.curriculum.stage1_linger_steps = 8;
     cfg.curriculum.stage1_episodes = 1500;
     cfg.curriculum.stage2_episodes = 300;
     cfg.curriculum.success_threshold = 0.8;
