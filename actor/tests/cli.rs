@@ -221,7 +221,7 @@ fn checker_self_tests_pass() {
 
 /// The shipped model still loads and acts as measured with today's code (a
 /// change to the observation or the network would break it): greedy on the
-/// 100 8-agent worlds at 0 % of the benchmark, where it solved 74 %
+/// 100 8-agent worlds at 0 % of the benchmark, where it solved 83 %
 /// (docs/learning.md). Greedy evaluation is deterministic, so this is an
 /// exact reproduction of the recorded figure.
 #[test]
@@ -242,5 +242,5 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     let cells = summary(&out);
     assert_eq!(cells.len(), 1);
     let (sr, ms) = (cells[0].2[3], cells[0].2[4]);
-    assert_eq!((sr, ms), (74.0, 92.45), "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}");
+    assert_eq!((sr, ms), (83.0, 66.26), "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}");
 }
