@@ -287,9 +287,17 @@ impl Run {
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
             curriculum = state.curriculum;
             progress = state.progress;
+            // The optimizer state is that of the stage the sidecar names.
             trainer
-                .restore(&tensors, curriculum.stage(), progress.updates)
+                .restore(&tensors, sidecar.stage, progress.updates)
                 .with_context(|| format!("restoring {}", ckpt.display()))?;
+            if curriculum.stage() != sidecar.stage {
+                // A stage snapshot (`stage{N}.safetensors`), taken at the
+                // switch after the curriculum moved on: start the next
+                // stage as the switch does.
+                trainer.begin_stage(curriculum.stage())?;
+                progress.stage_start_update = progress.updates;
+            }
             let saved = replay_path(&cfg.run.out_dir);
             if saved.exists() {
                 replay = replay_file::load(&saved, cfg.replay.capacity).with_context(|| {
@@ -586,6 +594,23 @@ mod tests {
             run.accept(episode(2, 3, 7)).is_ok() && run.replay.len() == 4,
             "stage-2 episodes still in flight are used"
         );
+        // A stage snapshot resumes as a checkpoint: into stage 3, from
+        // stage 2's network, with stage 2's optimizer state and a fresh one
+        // for the mixer (the switch's own Adam), then it trains.
+        let cfg = config("handover-resume");
+        std::fs::create_dir_all(&cfg.run.out_dir).unwrap();
+        for ext in ["safetensors", "json"] {
+            let from = stage_snapshot_path(&run.cfg.run.out_dir, 2).with_extension(ext);
+            std::fs::copy(from, checkpoint_path(&cfg.run.out_dir).with_extension(ext)).unwrap();
+        }
+        let mut resumed = Run::open(cfg, true).unwrap();
+        assert_eq!(resumed.curriculum.stage(), 3);
+        let now: HashMap<_, _> = resumed.trainer.checkpoint_tensors().unwrap().into_iter().collect();
+        assert_eq!(agent_bytes(&tensors), agent_bytes(&now), "resumed from the stage-2 network");
+        for seed in 8..11 {
+            resumed.accept(episode(2, 3, seed)).unwrap();
+        }
+        resumed.update().unwrap();
     }
 
     #[test]
