@@ -6,10 +6,10 @@ use std::sync::Arc;
 
 use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::nets::AgentNetConfig;
+use cpl_common::transport::{EpisodeSink, LinkError, RunSpec, Shutdown, Weights, WeightsSource};
 use cpl_common::{Action, AgentIndex, Env, ObsLayout, Rng, WorldSpec};
 
 use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal};
-use crate::transport::{ActorLink, LinkError, Weights};
 
 /// What an actor needs to know besides the weights it is sent.
 #[derive(Clone, Debug)]
@@ -27,6 +27,22 @@ pub struct ActingConfig {
     pub stage1_linger: u32,
     /// Seed of this actor's worlds and exploration.
     pub seed: u64,
+}
+
+impl ActingConfig {
+    /// What the learner's run spec says, with this actor's own seed.
+    pub fn from_spec(spec: &RunSpec, seed: u64) -> ActingConfig {
+        ActingConfig {
+            size: spec.size,
+            density_min: spec.density_min,
+            density_max: spec.density_max,
+            max_steps: spec.max_steps,
+            layout: spec.layout,
+            model: spec.model.clone(),
+            stage1_linger: spec.stage1_linger,
+            seed,
+        }
+    }
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -64,23 +80,29 @@ impl Actor {
         Actor { cfg, rng, weights: None, driver: None, actions: Vec::new() }
     }
 
-    /// Runs until the link asks to stop. A learner that hangs up ends the
-    /// loop cleanly: episodes already sent were accepted, nothing is lost.
-    pub fn run(&mut self, link: &mut dyn ActorLink) -> Result<ActorStats, ActingError> {
+    /// Plays and sends episodes until `shutdown`. The sink keeps what the
+    /// learner has not answered, so stopping loses nothing it accepted.
+    pub fn run(
+        &mut self,
+        sink: &mut dyn EpisodeSink,
+        weights: &mut dyn WeightsSource,
+        shutdown: &Shutdown,
+    ) -> Result<ActorStats, ActingError> {
         let mut stats = ActorStats::default();
-        while !link.should_stop() {
-            match self.refresh(link) {
+        while !shutdown.is_triggered() {
+            match self.refresh(weights) {
                 Ok(()) => {}
-                Err(ActingError::Link(_)) if link.should_stop() => break,
+                Err(ActingError::Link(LinkError::Shutdown)) => break,
                 Err(e) => return Err(e),
             }
             let episode = self.episode()?;
             stats.episodes += 1;
             stats.steps += episode.len() as u64;
             stats.successes += episode.success as u64;
-            match link.send_episode(episode) {
+            sink.playing(episode.weights_version);
+            match sink.send(episode) {
                 Ok(()) => {}
-                Err(_) if link.should_stop() => break,
+                Err(LinkError::Shutdown) => break,
                 Err(e) => return Err(e.into()),
             }
         }
@@ -88,9 +110,9 @@ impl Actor {
     }
 
     /// Swaps in newer weights, if any (waiting for the first ones).
-    fn refresh(&mut self, link: &mut dyn ActorLink) -> Result<(), ActingError> {
+    fn refresh(&mut self, source: &mut dyn WeightsSource) -> Result<(), ActingError> {
         let have = self.weights.as_ref().map(|w| w.version);
-        if let Some(w) = link.latest_weights(have)? {
+        if let Some(w) = source.latest(have)? {
             self.set_weights(w)?;
         }
         Ok(())

@@ -6,8 +6,6 @@
 //! - [`policy`]: the [`policy::Policy`] trait, the rule-based policies
 //!   (random legal moves, independent greedy, PIBT) and the learned one.
 //! - [`acting`]: the acting loop that feeds a learner with episodes.
-//! - [`transport`]: what crosses to the learner and back; the actor's link.
-//! - [`checkpoint`]: safetensors weights plus a JSON sidecar.
 //! - [`rollout`]: one episode of a policy on an instance, with its trajectory.
 //! - [`instances`]: finding `{agents}_{density}_{id}` instance pairs on disk.
 //! - [`generate`]: writing seeded random instances as MovingAI files.
@@ -16,7 +14,6 @@
 //! - [`summary`]: Table II-style summaries, with a reference solver beside.
 
 pub mod acting;
-pub mod checkpoint;
 pub mod eval;
 pub mod generate;
 pub mod instances;
@@ -24,4 +21,3 @@ pub mod policy;
 pub mod result;
 pub mod rollout;
 pub mod summary;
-pub mod transport;

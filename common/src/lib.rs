@@ -15,7 +15,16 @@
 //!   Adam and gradient clipping.
 //! - [`episode`]: the compact episode record sent from actor to learner,
 //!   its recorder, and its boundary check.
+//! - [`codec`]: the one binary encoding of an episode (replay file, replay
+//!   log, transports).
+//! - [`checkpoint`]: safetensors weights plus a JSON sidecar, written
+//!   atomically.
+//! - [`transport`]: what crosses between actor and learner, the role
+//!   traits, and the transports (in-process; iceoryx2 and gRPC behind the
+//!   `shm` and `grpc` features).
 
+pub mod checkpoint;
+pub mod codec;
 pub mod env;
 pub mod episode;
 pub mod grid;
@@ -24,6 +33,7 @@ pub mod movingai;
 pub mod nets;
 pub mod obs;
 pub mod rng;
+pub mod transport;
 pub mod world;
 
 pub use env::{Env, Outcome, Rewards, Step, DEFAULT_MAX_STEPS};

@@ -42,6 +42,11 @@ use crate::grid::{Cell, Grid};
 
 /// Channels of the agent window.
 pub const OBS_CHANNELS: usize = 4;
+/// Version of what a rendered observation means (channels, their order,
+/// the vector entries). Actor and learner must render alike, so an actor
+/// process of another encoding is refused at join; bump it with any change
+/// to [`Observer`]'s output.
+pub const ENCODING_VERSION: u32 = 2;
 /// Window channel of the other agents.
 pub const OTHER_AGENTS_CHANNEL: usize = 1;
 /// Window channel of the other agents' goals.
@@ -52,7 +57,8 @@ pub const STATE_CHANNELS: usize = 3;
 pub const VECTOR_BASE: usize = 4;
 
 /// Shapes of the agent observation.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct ObsLayout {
     /// Window side, odd.
     pub fov: usize,

@@ -8,7 +8,7 @@ use cpl_common::{Action, AgentIndex, Env, Rng};
 
 use super::Policy;
 use super::network::{NetworkDriver, greedy_legal};
-use crate::checkpoint::{CheckpointError, read_sidecar, read_weights};
+use cpl_common::checkpoint::{CheckpointError, read_sidecar, read_weights};
 
 pub struct Learned {
     driver: NetworkDriver,

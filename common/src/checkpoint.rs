@@ -10,8 +10,8 @@
 
 use std::path::{Path, PathBuf};
 
-use cpl_common::ObsLayout;
-use cpl_common::nets::AgentNetConfig;
+use crate::ObsLayout;
+use crate::nets::AgentNetConfig;
 use serde::{Deserialize, Serialize};
 
 /// Bumped when the sidecar's meaning changes.

@@ -1,0 +1,356 @@
+//! What crosses between actors and the learner, and the small role traits
+//! every transport implements (DESIGN invariant 3: the training loop does
+//! not know which transport delivered an episode).
+//!
+//! An [`Envelope`] (an [`Episode`] stamped with its [`Origin`]) goes to the
+//! learner; [`Weights`] come back. Nothing else carries training data.
+//!
+//! # Roles
+//!
+//! - Actor side: an [`EpisodeSink`] takes episodes and keeps each one until
+//!   the learner acknowledged it; a [`WeightsSource`] hands out the newest
+//!   broadcast.
+//! - Learner side: every transport's receiving end hands what arrives to
+//!   the learner's [`Ingest`], which validates, deduplicates, logs durably
+//!   and only then lets the acknowledgement go; the training loop reads an
+//!   [`EpisodeSource`]; a [`WeightsPublisher`] broadcasts.
+//!
+//! # Transports
+//!
+//! - [`in_process`]: a direct call into [`Ingest`] and a latest-wins slot;
+//!   the reference the tests use.
+//! - `shm` (feature `shm`): iceoryx2 shared memory, one host.
+//! - `grpc` (feature `grpc`): tonic, any host.
+//!
+//! Every loop waits on one [`Shutdown`].
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use serde::{Deserialize, Serialize};
+
+use crate::codec::{Reader, encode_episode, encoded_len, read_episode};
+use crate::episode::Episode;
+use crate::nets::AgentNetConfig;
+use crate::obs::ObsLayout;
+
+#[cfg(feature = "grpc")]
+pub mod grpc;
+pub mod in_process;
+#[cfg(feature = "shm")]
+pub mod shm;
+mod shutdown;
+pub mod spool;
+pub mod stats;
+
+pub use shutdown::Shutdown;
+
+/// Bumped when what actor and learner exchange changes meaning; an actor
+/// of another version is refused at join.
+pub const PROTOCOL_VERSION: u32 = 1;
+
+/// Which transport carried something (for stats and logs).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransportKind {
+    InProcess,
+    Shm,
+    Grpc,
+}
+
+impl TransportKind {
+    pub const ALL: [TransportKind; 3] = [TransportKind::InProcess, TransportKind::Shm, TransportKind::Grpc];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            TransportKind::InProcess => "in_process",
+            TransportKind::Shm => "shm",
+            TransportKind::Grpc => "grpc",
+        }
+    }
+}
+
+impl std::fmt::Display for TransportKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Who played an episode, and which of its episodes it is.
+///
+/// `incarnation` is drawn at random when an actor process starts, so it
+/// names that process's life uniquely; `seq` counts its episodes from 0.
+/// The learner drops an episode whose `(incarnation, seq)` it has seen
+/// (a resend after a reconnect). `actor` is the id the learner assigned at
+/// join: a label for stats and logs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+pub struct Origin {
+    pub actor: u32,
+    pub incarnation: u64,
+    pub seq: u64,
+}
+
+/// An episode on its way to the learner.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Envelope {
+    pub origin: Origin,
+    pub episode: Episode,
+}
+
+impl Envelope {
+    /// Bytes of the origin header in front of the episode.
+    pub const HEADER: usize = 4 + 8 + 8;
+
+    /// Appends the origin, then the episode in [`crate::codec`]'s format.
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        out.reserve(Self::HEADER + encoded_len(&self.episode));
+        out.extend_from_slice(&self.origin.actor.to_le_bytes());
+        out.extend_from_slice(&self.origin.incarnation.to_le_bytes());
+        out.extend_from_slice(&self.origin.seq.to_le_bytes());
+        encode_episode(&self.episode, out);
+    }
+
+    pub fn encoded_len(&self) -> usize {
+        Self::HEADER + encoded_len(&self.episode)
+    }
+
+    /// Decodes an envelope that fills `bytes` exactly.
+    pub fn decode(bytes: &[u8]) -> Result<Envelope, String> {
+        let mut r = Reader::new(bytes);
+        let origin = Origin { actor: r.u32("actor")?, incarnation: r.u64("incarnation")?, seq: r.u64("seq")? };
+        let episode = read_episode(&mut r)?;
+        if r.remaining() != 0 {
+            return Err(format!("{} bytes left over after the episode", r.remaining()));
+        }
+        Ok(Envelope { origin, episode })
+    }
+}
+
+/// A broadcast of the learner's agent network.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Weights {
+    /// The learner's update count when they were taken; increases with
+    /// every broadcast.
+    pub version: u64,
+    /// Curriculum stage the actors should now produce episodes for.
+    pub stage: u8,
+    /// Agents per episode in this stage (1 in stage 1).
+    pub agents: usize,
+    /// Exploration rate the actors should use.
+    pub epsilon: f32,
+    /// The agent network as a safetensors file, weights named `agent.*`.
+    pub safetensors: Arc<Vec<u8>>,
+}
+
+/// What an actor needs to know to play for a run, besides the weights:
+/// the learner sends it at join, so an actor needs only an address.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSpec {
+    /// The run's name (iceoryx2 service names include it).
+    pub run: String,
+    /// Side of the square training worlds.
+    pub size: u32,
+    pub density_min: f64,
+    pub density_max: f64,
+    /// Step cap of an episode.
+    pub max_steps: u32,
+    /// Observation shapes; `index_width` is the stage-2/3 team size.
+    pub layout: ObsLayout,
+    pub model: AgentNetConfig,
+    /// Stage 1: steps an episode runs on after the arrival.
+    pub stage1_linger: u32,
+    /// The run's seed; an actor derives its worlds' seed from it, its id
+    /// and its incarnation.
+    pub seed: u64,
+    /// Episodes older than this many weight versions are dropped.
+    pub max_policy_lag: u64,
+}
+
+/// An actor asking to play.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JoinRequest {
+    /// Free text, for stats (a host name, a container name).
+    pub name: String,
+    pub incarnation: u64,
+    /// The actor's [`PROTOCOL_VERSION`].
+    pub protocol: u32,
+    /// The actor's [`crate::obs::ENCODING_VERSION`]: how it renders windows.
+    pub obs_encoding: u32,
+}
+
+/// The learner's answer to a join.
+#[derive(Clone, Debug, PartialEq)]
+pub struct JoinReply {
+    pub actor: u32,
+    pub spec: RunSpec,
+}
+
+/// Why the learner refused an actor.
+#[derive(Debug, thiserror::Error, PartialEq, Eq, Clone)]
+pub enum JoinError {
+    #[error("protocol version {actor} is not the learner's {learner}")]
+    Protocol { actor: u32, learner: u32 },
+    #[error("observation encoding {actor} is not the learner's {learner}")]
+    ObsEncoding { actor: u32, learner: u32 },
+    #[error("the learner is shutting down")]
+    ShuttingDown,
+}
+
+/// Why an episode was not taken into the replay.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RejectReason {
+    /// Did not decode, or fails [`Episode::validate`].
+    Malformed,
+    /// Decodes and is consistent, but not for this run: wrong agent count,
+    /// grid size, stage.
+    Mismatch,
+    /// Played with weights more than `max_policy_lag` versions old.
+    Stale,
+    /// `(incarnation, seq)` seen before: a resend.
+    Duplicate,
+    /// From an actor id the learner never assigned.
+    UnknownActor,
+    /// Larger than the transport's message limit.
+    Oversized,
+}
+
+impl RejectReason {
+    pub const ALL: [RejectReason; 6] = [
+        RejectReason::Malformed,
+        RejectReason::Mismatch,
+        RejectReason::Stale,
+        RejectReason::Duplicate,
+        RejectReason::UnknownActor,
+        RejectReason::Oversized,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RejectReason::Malformed => "malformed",
+            RejectReason::Mismatch => "mismatch",
+            RejectReason::Stale => "stale",
+            RejectReason::Duplicate => "duplicate",
+            RejectReason::UnknownActor => "unknown_actor",
+            RejectReason::Oversized => "oversized",
+        }
+    }
+
+    /// Whether the actor sent something broken (its fault, worth an error
+    /// status), rather than something merely late or repeated.
+    pub fn is_fault(self) -> bool {
+        matches!(self, RejectReason::Malformed | RejectReason::Mismatch | RejectReason::UnknownActor | RejectReason::Oversized)
+    }
+}
+
+/// The learner's answer to one episode. Every verdict is final: the actor
+/// forgets the episode either way.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Verdict {
+    /// On disk in the replay log, and queued for training.
+    Accepted,
+    Rejected { reason: RejectReason, detail: String },
+}
+
+impl Verdict {
+    pub fn rejected(reason: RejectReason, detail: impl Into<String>) -> Verdict {
+        Verdict::Rejected { reason, detail: detail.into() }
+    }
+}
+
+#[derive(Debug, thiserror::Error, PartialEq, Clone)]
+pub enum LinkError {
+    #[error("shutting down")]
+    Shutdown,
+    #[error("refused by the learner: {0}")]
+    Refused(String),
+    #[error("the learner is gone: {0}")]
+    Closed(String),
+}
+
+/// The actor's way out: takes episodes, stamps each with its [`Origin`],
+/// and keeps it (in a bounded [`spool::Spool`]) until the learner answered.
+pub trait EpisodeSink: Send {
+    /// Hands `episode` over. Returns once it is queued for sending; waits
+    /// while the spool is full, which is how a learner that is behind (or
+    /// away) slows its actors down. `Err` only on shutdown or a refusal.
+    fn send(&mut self, episode: Episode) -> Result<(), LinkError>;
+
+    /// Waits until every episode sent so far has its verdict, up to
+    /// `timeout`; returns how many are still waiting.
+    fn flush(&mut self, timeout: Duration) -> usize;
+
+    /// Tells the learner which weights version the actor now plays (stats).
+    fn playing(&mut self, _version: u64) {}
+}
+
+/// The actor's way in: the newest weights.
+pub trait WeightsSource: Send {
+    /// The newest weights if their version is above `have`, waiting for the
+    /// first broadcast when `have` is `None`. `Ok(None)`: nothing newer.
+    fn latest(&mut self, have: Option<u64>) -> Result<Option<Arc<Weights>>, LinkError>;
+}
+
+/// The learner's intake, shared by every transport's receiving end.
+/// Implemented by the learner; blocking calls (a transport running on an
+/// async runtime calls them from a blocking task).
+pub trait Ingest: Send + Sync {
+    /// Admits an actor: checks its versions, assigns (or, for a known
+    /// incarnation, returns) its id, and answers with the run's spec.
+    fn join(&self, request: &JoinRequest, via: TransportKind) -> Result<JoinReply, JoinError>;
+
+    /// Judges each episode and returns one verdict each, in order. An
+    /// accepted episode is in the replay log, flushed to disk, before this
+    /// returns. Blocks while the learner is behind (samples per insert).
+    fn submit(&self, via: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict>;
+
+    /// Counts something a transport refused before it could decode it into
+    /// an envelope (an oversized or undecodable message).
+    fn refuse(&self, via: TransportKind, actor: Option<u32>, reason: RejectReason, detail: &str);
+
+    /// The actor is alive and plays `version` (sent between episodes).
+    fn heartbeat(&self, actor: u32, version: u64);
+
+    /// The actor's connection ended (it may rejoin).
+    fn left(&self, actor: u32);
+}
+
+/// The training loop's intake: what [`Ingest`] accepted, in order.
+pub trait EpisodeSource: Send {
+    /// The next accepted episode, waiting up to `timeout`.
+    fn recv(&mut self, timeout: Duration) -> Option<Envelope>;
+}
+
+/// The learner's way out.
+pub trait WeightsPublisher: Send {
+    /// Makes `weights` the newest for every actor of this transport,
+    /// including those that join later.
+    fn publish(&mut self, weights: Arc<Weights>) -> Result<(), LinkError>;
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::episode::EpisodeRecorder;
+    use crate::{Env, Rng, WorldSpec};
+
+    #[test]
+    fn an_envelope_round_trips_and_refuses_trailing_bytes() {
+        let inst = WorldSpec { width: 6, height: 5, density: 0.2, agents: 2 }.generate(&mut Rng::new(3)).unwrap();
+        let mut env = Env::new(&inst, 4);
+        let mut rec = EpisodeRecorder::new(&env, 7, 2);
+        while !env.is_done() {
+            let step = env.step(&[crate::Action::Stay, crate::Action::Stay]);
+            rec.record(&[crate::Action::Stay, crate::Action::Stay], &env, step.team_reward);
+        }
+        let e = Envelope { origin: Origin { actor: 3, incarnation: 99, seq: 12 }, episode: rec.finish(&env) };
+        let mut bytes = Vec::new();
+        e.encode(&mut bytes);
+        assert_eq!(bytes.len(), e.encoded_len());
+        assert_eq!(Envelope::decode(&bytes).unwrap(), e);
+        bytes.push(0);
+        assert!(Envelope::decode(&bytes).unwrap_err().contains("1 bytes left over"));
+        assert!(Envelope::decode(&bytes[..10]).unwrap_err().contains("incarnation"));
+    }
+}

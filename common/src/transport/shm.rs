@@ -1,0 +1,1 @@
+//! iceoryx2 transport (in progress).
