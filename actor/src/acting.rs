@@ -6,7 +6,7 @@ use std::sync::Arc;
 
 use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::nets::AgentNetConfig;
-use cpl_common::transport::{EpisodeSink, LinkError, RunSpec, Shutdown, Weights, WeightsSource};
+use cpl_common::transport::{ActorLink, LinkError, RunSpec, Shutdown, Weights};
 use cpl_common::{Action, AgentIndex, Env, ObsLayout, Rng, WorldSpec};
 
 use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal};
@@ -82,15 +82,10 @@ impl Actor {
 
     /// Plays and sends episodes until `shutdown`. The sink keeps what the
     /// learner has not answered, so stopping loses nothing it accepted.
-    pub fn run(
-        &mut self,
-        sink: &mut dyn EpisodeSink,
-        weights: &mut dyn WeightsSource,
-        shutdown: &Shutdown,
-    ) -> Result<ActorStats, ActingError> {
+    pub fn run(&mut self, link: &mut dyn ActorLink, shutdown: &Shutdown) -> Result<ActorStats, ActingError> {
         let mut stats = ActorStats::default();
         while !shutdown.is_triggered() {
-            match self.refresh(weights) {
+            match self.refresh(link) {
                 Ok(()) => {}
                 Err(ActingError::Link(LinkError::Shutdown)) => break,
                 Err(e) => return Err(e),
@@ -99,8 +94,8 @@ impl Actor {
             stats.episodes += 1;
             stats.steps += episode.len() as u64;
             stats.successes += episode.success as u64;
-            sink.playing(episode.weights_version);
-            match sink.send(episode) {
+            link.playing(episode.weights_version);
+            match link.send(episode) {
                 Ok(()) => {}
                 Err(LinkError::Shutdown) => break,
                 Err(e) => return Err(e.into()),
@@ -110,7 +105,7 @@ impl Actor {
     }
 
     /// Swaps in newer weights, if any (waiting for the first ones).
-    fn refresh(&mut self, source: &mut dyn WeightsSource) -> Result<(), ActingError> {
+    fn refresh(&mut self, source: &mut dyn ActorLink) -> Result<(), ActingError> {
         let have = self.weights.as_ref().map(|w| w.version);
         if let Some(w) = source.latest(have)? {
             self.set_weights(w)?;

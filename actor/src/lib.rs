@@ -6,6 +6,7 @@
 //! - [`policy`]: the [`policy::Policy`] trait, the rule-based policies
 //!   (random legal moves, independent greedy, PIBT) and the learned one.
 //! - [`acting`]: the acting loop that feeds a learner with episodes.
+//! - [`serve`]: `cpl-actor run`, one actor process playing for a learner.
 //! - [`rollout`]: one episode of a policy on an instance, with its trajectory.
 //! - [`instances`]: finding `{agents}_{density}_{id}` instance pairs on disk.
 //! - [`generate`]: writing seeded random instances as MovingAI files.
@@ -20,4 +21,5 @@ pub mod instances;
 pub mod policy;
 pub mod result;
 pub mod rollout;
+pub mod serve;
 pub mod summary;

@@ -18,6 +18,7 @@ pub struct TrainConfig {
     pub train: LearnConfig,
     pub curriculum: CurriculumConfig,
     pub run: RunConfig,
+    pub transport: TransportConfig,
 }
 
 /// The random training worlds.
@@ -208,8 +209,13 @@ pub struct RunConfig {
     pub checkpoint_every: u64,
     /// Stop once the run has used this many seconds of wall clock in all,
     /// over every session it was resumed in (0: no limit); a checkpoint is
-    /// written on the way out, so the run can resume.
+    /// written on the way out, so the run can resume. The default, 14
+    /// minutes, makes the default config a quarter-hour job; the paper-scale
+    /// configs set their own.
     pub time_limit_secs: u64,
+    /// Validation worlds per density (0 / 10 / 20 / 30 %) that `train`
+    /// evaluates its final network on, greedily, when it stops (0: none).
+    pub final_eval_worlds: u64,
 }
 
 impl Default for RunConfig {
@@ -219,8 +225,79 @@ impl Default for RunConfig {
             lockstep: false,
             out_dir: PathBuf::from("runs/default"),
             checkpoint_every: 500,
-            time_limit_secs: 0,
+            time_limit_secs: 840,
+            final_eval_worlds: 25,
         }
+    }
+}
+
+/// How actors reach the learner.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TransportChoice {
+    /// iceoryx2 shared memory: actor processes on this host.
+    Shm,
+    /// gRPC on `transport.grpc_addr`: actor processes on any host.
+    Grpc,
+    /// Actor threads inside the learner process.
+    InProcess,
+}
+
+/// What crosses between actors and learner, and the controls on it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TransportConfig {
+    /// How `train` starts its `run.actors` actors: `"shm"` (actor
+    /// processes over iceoryx2), `"grpc"` (actor processes over gRPC on
+    /// loopback) or `"in_process"` (threads). `serve` listens on whatever
+    /// its flags say instead.
+    pub kind: TransportChoice,
+    /// The run's name in iceoryx2 service names (`cpl/<name>/...`), so two
+    /// runs on one host do not meet; empty: the run folder's name.
+    pub name: String,
+    /// Where `train` with `kind = "grpc"` listens; port 0 picks a free one.
+    pub grpc_addr: String,
+    /// Episodes played with weights more than this many versions (updates)
+    /// older than the newest are dropped and counted as stale, since
+    /// off-policy data that old no longer says much about the current
+    /// policy. The embedded default rarely sees more than a few dozen.
+    pub max_policy_lag: u64,
+    /// Accepted episodes waiting for the training loop; when it is full
+    /// (the loop owes updates, per `train.updates_per_step`), the ingest
+    /// holds its acknowledgements back and actors wait: no queue grows.
+    pub queue: usize,
+    /// Episodes an actor keeps unanswered before it waits (its spool).
+    pub spool: usize,
+    /// The largest encoded episode accepted, in bytes; a 64-agent,
+    /// 256-step, 20x20 episode is about 170 kB.
+    pub max_episode_bytes: usize,
+    /// An actor not heard from for this long is shown as gone.
+    pub actor_timeout_secs: f64,
+}
+
+impl Default for TransportConfig {
+    fn default() -> Self {
+        TransportConfig {
+            kind: TransportChoice::Shm,
+            name: String::new(),
+            grpc_addr: "127.0.0.1:0".into(),
+            max_policy_lag: 1000,
+            queue: 8,
+            spool: 8,
+            max_episode_bytes: 16 << 20,
+            actor_timeout_secs: 3.0,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// The run's name for iceoryx2 services and stats.
+    pub fn run_name(&self) -> String {
+        if !self.transport.name.is_empty() {
+            return self.transport.name.clone();
+        }
+        let name = self.run.out_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        if name.is_empty() { "default".into() } else { name }
     }
 }
 
@@ -305,6 +382,20 @@ impl TrainConfig {
         }
         if self.run.actors == 0 {
             return bad("run.actors = 0: expected at least 1".into());
+        }
+        let tr = &self.transport;
+        if tr.queue == 0 || tr.spool == 0 {
+            return bad("transport.queue and transport.spool must be at least 1".into());
+        }
+        if !(tr.actor_timeout_secs > 0.0) {
+            return bad(format!("transport.actor_timeout_secs = {}: expected a positive number", tr.actor_timeout_secs));
+        }
+        let name = self.run_name();
+        if !name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) || name.len() > 64 {
+            return bad(format!(
+                "transport.name = {name:?} (or the run folder's name): expected up to 64 letters, digits, '-', '_' or '.', \
+                 since it becomes part of iceoryx2 service names"
+            ));
         }
         Ok(())
     }

@@ -8,14 +8,29 @@
 //! - [`losses`]: Eq. 1/2 and Eq. 5 as tensor code.
 //! - [`trainer`]: online and target networks, the mixer, Adam, one update.
 //! - [`curriculum`]: the three stages and when to switch.
-//! - [`transport`]: the learner's link and the in-process channel.
-//! - [`train`]: the loop: actors, limiter, checkpoints, learning curve.
+//! - [`ingest`]: the intake every transport feeds: checks, dedup, policy
+//!   lag, the replay log, the bounded queue to the loop.
+//! - [`replay_log`]: every accepted episode on disk before its ack.
+//! - [`endpoints`]: the gRPC and iceoryx2 servers.
+//! - [`sources`]: where the loop's episodes come from (threads, actor
+//!   processes, remote actors, lock-step).
+//! - [`run_dir`]: the run folder: paths, persisted state, the curve.
+//! - [`stats`]: what the `Stats` service reports.
+//! - [`final_eval`]: the short greedy evaluation `train` ends with.
+//! - [`train`]: the loop: limiter, broadcasts, stage switches, checkpoints.
 
 pub mod config;
 pub mod curriculum;
+pub mod endpoints;
+pub mod final_eval;
+pub mod ingest;
 pub mod losses;
 pub mod replay;
 pub mod replay_file;
+pub mod replay_log;
+pub mod run_dir;
+pub mod sources;
+pub mod stats;
+pub mod stats_cli;
 pub mod train;
 pub mod trainer;
-pub mod transport;

@@ -1,14 +1,15 @@
-//! `cpl-learner`: trains CPL policies.
+//! `cpl-learner`: trains CPL policies, embedded or as a service.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use cpl_common::transport::Shutdown;
 use cpl_learner::config::TrainConfig;
-use cpl_learner::train::train;
+use cpl_learner::endpoints::Access;
+use cpl_learner::sources::Mode;
+use cpl_learner::train::{TrainOptions, train};
 
 #[derive(Parser)]
 #[command(name = "cpl-learner", version, about = "cpl learner: DQN/QMIX updates and the CPL curriculum")]
@@ -17,22 +18,58 @@ struct Cli {
     command: Command,
 }
 
+#[derive(clap::Args)]
+struct RunArgs {
+    /// TOML config (see configs/); defaults apply to anything left out.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override run.out_dir.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Continue from the checkpoint in the output directory, if any.
+    #[arg(long)]
+    resume: bool,
+    /// Override run.time_limit_secs.
+    #[arg(long)]
+    time_limit: Option<u64>,
+}
+
 #[derive(Subcommand)]
 enum Command {
-    /// Train with local actor threads (the embedded default).
+    /// Train with local actors (the embedded default): `run.actors` actor
+    /// processes over `transport.kind` (iceoryx2 unless set otherwise).
     Train {
-        /// TOML config (see configs/); defaults apply to anything left out.
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Run the learner alone and train on what actors that join send.
+    Serve {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Listen for gRPC actors (and stats) here, e.g. 0.0.0.0:50051.
         #[arg(long)]
-        config: Option<PathBuf>,
-        /// Override run.out_dir.
+        grpc: Option<String>,
+        /// Serve iceoryx2 actors on this host under this run name.
         #[arg(long)]
-        out: Option<PathBuf>,
-        /// Continue from the checkpoint in the output directory, if any.
+        shm: Option<String>,
+        /// A file holding the token actors must present (or set CPL_TOKEN).
         #[arg(long)]
-        resume: bool,
-        /// Override run.time_limit_secs.
+        token_file: Option<PathBuf>,
+        /// PEM certificate for gRPC over TLS (with --tls-key).
+        #[arg(long, requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// PEM private key for gRPC over TLS.
+        #[arg(long, requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
+    },
+    /// Print a learner's training stats.
+    Stats {
+        /// The learner's gRPC address.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        addr: String,
+        /// Keep printing as the stats change.
         #[arg(long)]
-        time_limit: Option<u64>,
+        watch: bool,
     },
     /// Print the default config as TOML.
     DefaultConfig,
@@ -53,38 +90,57 @@ fn main() -> ExitCode {
     }
 }
 
+fn load(args: &RunArgs) -> Result<TrainConfig> {
+    let mut cfg = match &args.config {
+        Some(p) => TrainConfig::load(p)?,
+        None => TrainConfig::default(),
+    };
+    if let Some(o) = &args.out {
+        cfg.run.out_dir = o.clone();
+    }
+    if let Some(t) = args.time_limit {
+        cfg.run.time_limit_secs = t;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+
+fn train_with(cfg: TrainConfig, opts: TrainOptions) -> Result<()> {
+    let shutdown = Shutdown::new();
+    shutdown.on_signals().context("installing the signal handler")?;
+    let summary = train(cfg.clone(), &opts, shutdown.clone()).context("training")?;
+    tracing::info!(
+        episodes = summary.progress.episodes,
+        updates = summary.progress.updates,
+        stage = summary.stage,
+        finished = summary.finished,
+        checkpoint = %summary.checkpoint.display(),
+        "stopped"
+    );
+    if cfg.run.final_eval_worlds > 0 && !shutdown.is_triggered() {
+        let table = cpl_learner::final_eval::final_eval(&cfg, &summary.checkpoint, summary.stage)?;
+        println!("{table}");
+    }
+    Ok(())
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Train { config, out, resume, time_limit } => {
-            let mut cfg = match &config {
-                Some(p) => TrainConfig::load(p)?,
-                None => TrainConfig::default(),
-            };
-            if let Some(o) = out {
-                cfg.run.out_dir = o;
-            }
-            if let Some(t) = time_limit {
-                cfg.run.time_limit_secs = t;
-            }
-            cfg.validate()?;
-            let shutdown = Arc::new(AtomicBool::new(false));
-            // The first SIGINT or SIGTERM stops the loop, which checkpoints
-            // on its way out; a second one exits at once.
-            for signal in signal_hook::consts::TERM_SIGNALS {
-                signal_hook::flag::register_conditional_shutdown(*signal, 130, Arc::clone(&shutdown))
-                    .context("installing the signal handler")?;
-                signal_hook::flag::register(*signal, Arc::clone(&shutdown)).context("installing the signal handler")?;
-            }
-            let summary = train(cfg, resume, shutdown).context("training")?;
-            tracing::info!(
-                episodes = summary.progress.episodes,
-                updates = summary.progress.updates,
-                stage = summary.stage,
-                finished = summary.finished,
-                checkpoint = %summary.checkpoint.display(),
-                "stopped"
-            );
+        Command::Train { run } => {
+            let cfg = load(&run)?;
+            train_with(cfg, TrainOptions { resume: run.resume, mode: Mode::Embedded })?;
         }
+        Command::Serve { run, grpc, shm, token_file, tls_cert, tls_key } => {
+            let cfg = load(&run)?;
+            if grpc.is_none() && shm.is_none() {
+                anyhow::bail!("serve needs somewhere to listen: --grpc ADDR, --shm NAME, or both");
+            }
+            let token = cpl_common::transport::read_token(token_file.as_deref())?;
+            let access = Access { token, tls: tls_cert.zip(tls_key) };
+            train_with(cfg, TrainOptions { resume: run.resume, mode: Mode::Serve { grpc, shm, access } })?;
+        }
+        Command::Stats { addr, watch } => cpl_learner::stats_cli::print(&addr, watch)?,
         Command::DefaultConfig => print!("{}", toml::to_string(&TrainConfig::default())?),
     }
     Ok(())

@@ -1,59 +1,30 @@
-//! `cpl-learner train`: the learner loop with local actor threads (the
-//! embedded default), the curriculum, the update-to-data limiter,
-//! checkpoints and the learning curve.
-//!
-//! The loop never asks where an episode came from: it reads a
-//! [`LearnerLink`] (here the in-process channel) or, in lock-step mode,
-//! plays the episode itself with the newest weights, so that a fixed seed
-//! gives the same run.
+//! The training loop: take episodes in, keep `train.updates_per_step`
+//! updates per environment step, broadcast weights, switch stages,
+//! checkpoint. It never asks where an episode came from ([`Acting`]
+//! hides whether actors are threads, processes over shared memory or gRPC,
+//! remote peers, or played in this thread in lock-step).
 
 use std::collections::{HashMap, VecDeque};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use cpl_actor::acting::{ActingConfig, ActingError, Actor, ActorStats};
-use cpl_actor::checkpoint::{FORMAT, Sidecar, read_sidecar, write_atomic, write_checkpoint};
-use cpl_actor::transport::Weights;
-use cpl_common::episode::Episode;
+use cpl_common::checkpoint::{FORMAT, Sidecar, read_sidecar, write_atomic, write_checkpoint};
+use cpl_common::transport::{Arrival, LogMark, Shutdown, Weights};
 use cpl_common::{AgentIndex, ObsLayout, Rng};
-use serde::{Deserialize, Serialize};
 
 use crate::config::TrainConfig;
 use crate::curriculum::Curriculum;
+use crate::ingest::Seen;
 use crate::replay::{Batch, Replay, SampleSpec};
 use crate::replay_file;
+use crate::replay_log;
+use crate::run_dir::{LearnerState, Progress, RunDir};
+use crate::sources::{Acting, Mode};
+use crate::stats::LoopStats;
 use crate::trainer::{Trainer, UpdateStats};
-use crate::transport::{LearnerLink, in_process};
-
-/// Counters that survive a resume.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct Progress {
-    /// Episodes accepted into training (all stages).
-    pub episodes: u64,
-    /// Team steps in those episodes.
-    pub env_steps: u64,
-    pub updates: u64,
-    pub weights_version: u64,
-    /// Wall-clock seconds over all sessions of the run.
-    pub seconds: f64,
-    /// `updates` when the current stage began.
-    #[serde(default)]
-    pub stage_start_update: u64,
-}
-
-/// The learner part of a checkpoint sidecar.
-#[derive(Clone, Debug, Serialize, Deserialize)]
-pub struct LearnerState {
-    pub progress: Progress,
-    pub curriculum: Curriculum,
-    /// The run's config as TOML, so a checkpoint says how it was made.
-    pub config: String,
-}
 
 /// What a finished (or stopped) run reports.
 #[derive(Clone, Debug, PartialEq)]
@@ -64,22 +35,26 @@ pub struct TrainSummary {
     pub checkpoint: PathBuf,
 }
 
-/// Where a run keeps its files.
-pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
-    out_dir.join("checkpoint.safetensors")
+/// How `train` runs, besides its config.
+#[derive(Clone, Debug, Default)]
+pub struct TrainOptions {
+    /// Continue from the checkpoint in the run folder, if there is one.
+    pub resume: bool,
+    /// Where the actors come from.
+    pub mode: Mode,
 }
 
-/// Where a run keeps its replay, written with each checkpoint.
-pub fn replay_path(out_dir: &Path) -> PathBuf {
-    out_dir.join("replay.bin")
+/// Where a run keeps its checkpoint.
+pub fn checkpoint_path(out_dir: &Path) -> PathBuf {
+    RunDir::new(out_dir).checkpoint()
 }
 
 /// Where a run keeps the network it had at the end of `stage`.
 pub fn stage_snapshot_path(out_dir: &Path, stage: u8) -> PathBuf {
-    out_dir.join(format!("stage{stage}.safetensors"))
+    RunDir::new(out_dir).stage_snapshot(stage)
 }
 
-fn layout(cfg: &TrainConfig) -> ObsLayout {
+pub(crate) fn layout(cfg: &TrainConfig) -> ObsLayout {
     ObsLayout { fov: cfg.env.fov, index_width: cfg.env.agents }
 }
 
@@ -94,12 +69,17 @@ fn epsilon(cfg: &TrainConfig, episodes: u64) -> f32 {
 }
 
 /// The run in progress: everything the loop mutates.
-struct Run {
-    cfg: TrainConfig,
+pub(crate) struct Run {
+    pub(crate) cfg: TrainConfig,
+    pub(crate) dir: RunDir,
     trainer: Trainer,
-    curriculum: Curriculum,
+    pub(crate) curriculum: Curriculum,
     replay: Replay,
-    progress: Progress,
+    pub(crate) progress: Progress,
+    /// How far the loop has read the replay log.
+    log_consumed: LogMark,
+    /// Accepted sequence numbers per actor incarnation.
+    pub(crate) seen: Seen,
     rng: Rng,
     batch: Batch,
     last: UpdateStats,
@@ -115,7 +95,7 @@ impl Run {
     }
 
     fn weights(&mut self) -> Result<Weights> {
-        self.progress.weights_version += 1;
+        self.progress.weights_version = self.progress.updates.max(self.progress.weights_version + 1);
         Ok(Weights {
             version: self.progress.weights_version,
             stage: self.curriculum.stage(),
@@ -125,8 +105,22 @@ impl Run {
         })
     }
 
+    /// Takes an arrival in; true if the stage changed.
+    fn arrive(&mut self, a: Arrival) -> Result<bool> {
+        if let Some(mark) = a.logged {
+            self.log_consumed = self.log_consumed.max(mark);
+        }
+        let o = a.envelope.origin;
+        let seen = self.seen.entry(o.incarnation).or_default();
+        if seen.contains(o.seq) {
+            return Ok(false);
+        }
+        seen.insert(o.seq);
+        self.accept(a.envelope.episode)
+    }
+
     /// Takes an episode in; true if the stage changed.
-    fn accept(&mut self, ep: Episode) -> Result<bool> {
+    pub(crate) fn accept(&mut self, ep: cpl_common::episode::Episode) -> Result<bool> {
         if let Err(e) = ep.validate() {
             tracing::warn!(error = %e, "dropping an invalid episode");
             return Ok(false);
@@ -153,7 +147,7 @@ impl Run {
             Some(next) => {
                 // Keep each stage's final network for evaluation beside the
                 // run's checkpoint (the weights do not change at the switch).
-                let snapshot = stage_snapshot_path(&self.cfg.run.out_dir, stage);
+                let snapshot = self.dir.stage_snapshot(stage);
                 self.save(&snapshot, stage)?;
                 tracing::info!(stage = next, episodes = self.progress.episodes, snapshot = %snapshot.display(), "next curriculum stage");
                 if next == 2 {
@@ -169,7 +163,7 @@ impl Run {
         }
     }
 
-    fn success_rate(&self) -> f64 {
+    pub(crate) fn success_rate(&self) -> f64 {
         if self.recent.is_empty() {
             0.0
         } else {
@@ -177,12 +171,15 @@ impl Run {
         }
     }
 
-    fn log_curve(&mut self) {
-        let mean_len = if self.recent.is_empty() {
+    fn mean_len(&self) -> f64 {
+        if self.recent.is_empty() {
             0.0
         } else {
             self.recent.iter().map(|r| r.1 as f64).sum::<f64>() / self.recent.len() as f64
-        };
+        }
+    }
+
+    fn log_curve(&mut self) {
         let _ = writeln!(
             self.curve,
             "{},{},{},{},{:.4},{:.1},{:.5},{:.3},{:.1}",
@@ -191,14 +188,14 @@ impl Run {
             self.progress.updates,
             self.progress.env_steps,
             self.success_rate(),
-            mean_len,
+            self.mean_len(),
             self.last.loss,
             self.last.q_mean,
             self.seconds(),
         );
     }
 
-    fn seconds(&self) -> f64 {
+    pub(crate) fn seconds(&self) -> f64 {
         self.seconds_before + self.started.elapsed().as_secs_f64()
     }
 
@@ -227,17 +224,15 @@ impl Run {
         Ok(())
     }
 
+    /// Writes the replay snapshot, the checkpoint and the curve rows; then
+    /// the log records before `log_consumed` are redundant.
     fn checkpoint(&mut self) -> Result<PathBuf> {
-        let path = checkpoint_path(&self.cfg.run.out_dir);
+        let path = self.dir.checkpoint();
         // The replay first: a checkpoint is only ever paired with a replay
         // at least as new as itself.
-        write_atomic(&replay_path(&self.cfg.run.out_dir), &replay_file::encode(&self.replay))?;
+        write_atomic(&self.dir.replay(), &replay_file::encode(&self.replay))?;
         self.save(&path, self.curriculum.stage())?;
-        let header = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
-        let curve_path = self.cfg.run.out_dir.join("curve.csv");
-        let mut text = std::fs::read_to_string(&curve_path).unwrap_or_else(|_| header.to_string());
-        text.push_str(&self.curve);
-        write_atomic(&curve_path, text.as_bytes())?;
+        self.dir.append_curve(&self.curve)?;
         self.curve.clear();
         Ok(path)
     }
@@ -252,6 +247,8 @@ impl Run {
             progress: self.progress.clone(),
             curriculum: self.curriculum.clone(),
             config: toml::to_string(&self.cfg).context("config to TOML")?,
+            log_consumed: self.log_consumed,
+            seen: self.seen.clone(),
         };
         let sidecar = Sidecar {
             format: FORMAT,
@@ -264,21 +261,41 @@ impl Run {
         write_checkpoint(path, &bytes, &sidecar)?;
         Ok(())
     }
-}
 
-impl Run {
+    pub(crate) fn loop_stats(&self) -> LoopStats {
+        LoopStats {
+            stage: self.curriculum.stage(),
+            finished: self.curriculum.finished(),
+            episodes: self.progress.episodes,
+            env_steps: self.progress.env_steps,
+            updates: self.progress.updates,
+            run_seconds: self.seconds(),
+            success_rate: self.success_rate(),
+            success_window: self.recent.len() as u64,
+            loss: self.last.loss as f64,
+            q_mean: self.last.q_mean as f64,
+            replay_episodes: self.replay.len() as u64,
+            replay_bytes: self.replay.bytes() as u64,
+            weights_version: self.progress.weights_version,
+        }
+    }
+
     /// A fresh run, or the one checkpointed in `cfg.run.out_dir` when
-    /// `resume` is set and a checkpoint is there.
-    fn open(cfg: TrainConfig, resume: bool) -> Result<Run> {
+    /// `resume` is set and a checkpoint is there. A resumed run also takes
+    /// in every logged episode the checkpoint had not yet consumed.
+    pub(crate) fn open(cfg: TrainConfig, resume: bool) -> Result<Run> {
         cfg.validate()?;
+        let dir = RunDir::new(&cfg.run.out_dir);
         let lay = layout(&cfg);
         let hw = (cfg.env.size as usize, cfg.env.size as usize);
         let mut trainer = Trainer::new(&cfg.model, &cfg.mixer, lay, hw, cfg.train.clone())?;
         let mut curriculum = Curriculum::new(cfg.curriculum.clone());
         let mut progress = Progress::default();
         let mut replay = Replay::new(cfg.replay.capacity);
-        let ckpt = checkpoint_path(&cfg.run.out_dir);
-        if resume && ckpt.exists() {
+        let (mut log_consumed, mut seen) = (LogMark::default(), Seen::default());
+        let ckpt = dir.checkpoint();
+        let resuming = resume && ckpt.exists();
+        if resuming {
             let sidecar = read_sidecar(&ckpt)?;
             let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
                 .with_context(|| format!("{}: learner state", ckpt.display()))?;
@@ -287,6 +304,8 @@ impl Run {
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
             curriculum = state.curriculum;
             progress = state.progress;
+            log_consumed = state.log_consumed;
+            seen = state.seen;
             // The optimizer state is that of the stage the sidecar names.
             trainer
                 .restore(&tensors, sidecar.stage, progress.updates)
@@ -298,7 +317,7 @@ impl Run {
                 trainer.begin_stage(curriculum.stage())?;
                 progress.stage_start_update = progress.updates;
             }
-            let saved = replay_path(&cfg.run.out_dir);
+            let saved = dir.replay();
             if saved.exists() {
                 replay = replay_file::load(&saved, cfg.replay.capacity).with_context(|| {
                     format!("resuming from {} (remove it to resume with an empty replay)", saved.display())
@@ -306,18 +325,16 @@ impl Run {
             } else {
                 tracing::warn!(path = %saved.display(), "no replay file beside the checkpoint: resuming with an empty replay");
             }
-            tracing::info!(
-                episodes = progress.episodes,
-                updates = progress.updates,
-                stage = curriculum.stage(),
-                replay_episodes = replay.len(),
-                "resumed"
-            );
         } else {
             trainer.begin_stage(curriculum.stage())?;
+            // A fresh run must not later replay an old run's log.
+            let log = dir.replay_log();
+            if log.exists() {
+                std::fs::remove_dir_all(&log).with_context(|| format!("clearing {}", log.display()))?;
+            }
         }
-        std::fs::create_dir_all(&cfg.run.out_dir).with_context(|| format!("creating {}", cfg.run.out_dir.display()))?;
-        Ok(Run {
+        std::fs::create_dir_all(&dir.root).with_context(|| format!("creating {}", dir.root.display()))?;
+        let mut run = Run {
             rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
             replay,
             batch: Batch::default(),
@@ -327,110 +344,38 @@ impl Run {
             started: Instant::now(),
             seconds_before: progress.seconds,
             cfg,
+            dir,
             trainer,
             curriculum,
             progress,
-        })
-    }
-}
-
-/// Where episodes come from.
-enum Acting {
-    /// Actor threads behind a transport (here the in-process channel).
-    Threads { link: Box<dyn LearnerLink>, handles: Vec<JoinHandle<Result<ActorStats, ActingError>>> },
-    /// Actors driven in the learner's thread, taking turns.
-    LockStep { actors: Vec<Actor>, next: usize },
-}
-
-impl Acting {
-    fn start(run: &Run) -> Result<Acting> {
-        let configs: Vec<ActingConfig> = (0..run.cfg.run.actors)
-            .map(|id| ActingConfig {
-                size: run.cfg.env.size,
-                density_min: run.cfg.env.density_min,
-                density_max: run.cfg.env.density_max,
-                max_steps: run.cfg.env.max_steps,
-                layout: layout(&run.cfg),
-                model: run.cfg.model.clone(),
-                stage1_linger: run.cfg.curriculum.stage1_linger_steps,
-                // A resumed run draws new worlds rather than replaying old ones.
-                seed: Rng::derive(run.cfg.train.seed, (run.progress.episodes << 16) | id as u64).next_u64(),
-            })
-            .collect();
-        if run.cfg.run.lockstep {
-            return Ok(Acting::LockStep { actors: configs.into_iter().map(Actor::new).collect(), next: 0 });
-        }
-        let link = in_process(2 * configs.len());
-        let mut handles = Vec::new();
-        for (id, acting) in configs.into_iter().enumerate() {
-            let mut end = link.actor();
-            // Each actor runs its network inside a one-thread pool of its
-            // own: candle's matmuls go to the current rayon pool, and an
-            // actor's small per-step products queued behind the learner's
-            // large ones in the global pool made acting several times slower.
-            let pool =
-                rayon::ThreadPoolBuilder::new().num_threads(1).thread_name(move |_| format!("actor-{id}")).build()?;
-            handles.push(
-                std::thread::Builder::new()
-                    .name(format!("actor-{id}-main"))
-                    .spawn(move || pool.install(|| Actor::new(acting).run(&mut end)))?,
+            log_consumed,
+            seen,
+        };
+        if resuming {
+            let tail = replay_log::read_after(&run.dir.replay_log(), run.log_consumed)?;
+            let n = tail.len();
+            for (envelope, mark) in tail {
+                let via = cpl_common::transport::TransportKind::InProcess;
+                run.arrive(Arrival { envelope, via, logged: Some(mark) })?;
+            }
+            tracing::info!(
+                episodes = run.progress.episodes,
+                updates = run.progress.updates,
+                stage = run.curriculum.stage(),
+                replay_episodes = run.replay.len(),
+                from_log = n,
+                "resumed"
             );
         }
-        Ok(Acting::Threads { link: Box::new(link), handles })
-    }
-
-    /// Makes `w` the weights of every episode started from now on.
-    fn publish(&mut self, w: Weights) -> Result<()> {
-        match self {
-            Acting::Threads { link, .. } => link.publish(w),
-            Acting::LockStep { actors, .. } => {
-                let w = Arc::new(w);
-                for a in actors {
-                    a.set_weights(w.clone())?;
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// The next episode: one played now (lock-step), or one that arrives
-    /// within 50 ms; `None` if none did.
-    fn next_episode(&mut self) -> Result<Option<Episode>> {
-        match self {
-            Acting::Threads { link, handles } => {
-                if handles.iter().any(|h| h.is_finished()) {
-                    bail!("an actor thread stopped unexpectedly");
-                }
-                Ok(link.recv(Duration::from_millis(50)))
-            }
-            Acting::LockStep { actors, next } => {
-                let i = *next;
-                *next = (i + 1) % actors.len();
-                Ok(Some(actors[i].episode()?))
-            }
-        }
-    }
-
-    fn stop(self) {
-        if let Acting::Threads { mut link, handles } = self {
-            link.stop();
-            for h in handles {
-                match h.join() {
-                    Ok(Ok(_)) => {}
-                    Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
-                    Err(_) => tracing::warn!("actor thread panicked"),
-                }
-            }
-        }
+        Ok(run)
     }
 }
 
-/// Trains per `cfg`, resuming from `out_dir`'s checkpoint when `resume` is
-/// set, until the curriculum ends, the time limit passes or `shutdown` is
-/// raised. Always leaves a checkpoint behind.
-pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Result<TrainSummary> {
-    let mut run = Run::open(cfg, resume)?;
-    let mut acting = Acting::start(&run)?;
+/// Trains per `cfg` until the curriculum ends, the time limit passes or
+/// `shutdown` is triggered. Always leaves a checkpoint behind.
+pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Result<TrainSummary> {
+    let mut run = Run::open(cfg, opts.resume)?;
+    let mut acting = Acting::start(&run, &opts.mode, shutdown.clone())?;
     let limit = match run.cfg.run.time_limit_secs {
         0 => None,
         s => Some(Duration::from_secs(s)),
@@ -439,13 +384,14 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
     let mut last_checkpoint = run.progress.updates;
     let result = (|| -> Result<()> {
         acting.publish(run.weights()?)?;
-        while !run.curriculum.finished() && !shutdown.load(Ordering::SeqCst) {
+        while !run.curriculum.finished() && !shutdown.is_triggered() {
             // The limit is on the run's total wall clock, over all its
             // sessions: a resumed run gets what the budget has left.
             if limit.is_some_and(|l| run.seconds() >= l.as_secs_f64()) {
                 tracing::info!("time limit reached");
                 break;
             }
+            acting.tick(&run)?;
             // Progress every 10 s, whether the loop is updating or collecting.
             if last_log.elapsed() >= Duration::from_secs(10) {
                 last_log = Instant::now();
@@ -466,35 +412,42 @@ pub fn train(cfg: TrainConfig, resume: bool, shutdown: Arc<AtomicBool>) -> Resul
                     acting.publish(run.weights()?)?;
                 }
                 if run.progress.updates - last_checkpoint >= run.cfg.run.checkpoint_every {
-                    run.checkpoint()?;
+                    checkpoint(&mut run, &acting)?;
                     last_checkpoint = run.progress.updates;
                 }
                 continue;
             }
-            if let Some(ep) = acting.next_episode()?
-                && run.accept(ep)?
+            if let Some(arrival) = acting.next_episode(&mut run)?
+                && run.arrive(arrival)?
             {
                 acting.publish(run.weights()?)?;
             }
         }
         Ok(())
     })();
+    acting.tick(&run)?;
     acting.stop();
     // Checkpoint even after an error: whatever was learned is kept.
-    let checkpoint = run.checkpoint()?;
+    let path = checkpoint(&mut run, &acting)?;
     result?;
     Ok(TrainSummary {
         progress: run.progress.clone(),
         stage: run.curriculum.stage(),
         finished: run.curriculum.finished(),
-        checkpoint,
+        checkpoint: path,
     })
+}
+
+fn checkpoint(run: &mut Run, acting: &Acting) -> Result<PathBuf> {
+    let path = run.checkpoint()?;
+    acting.checkpointed(run.log_consumed)?;
+    Ok(path)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use cpl_common::episode::EpisodeRecorder;
+    use cpl_common::episode::{Episode, EpisodeRecorder};
     use cpl_common::{Action, Env, WorldSpec};
 
     fn config(dir: &str) -> TrainConfig {
@@ -560,10 +513,10 @@ mod tests {
         assert_eq!(run.replay.len(), 3, "stage 3 takes over stage 2's replay");
         assert_eq!(run.trainer.agent_safetensors().unwrap(), before, "stage 3 starts from stage 2's network");
         for stage in [1, 2] {
-            let snapshot = stage_snapshot_path(&run.cfg.run.out_dir, stage);
+            let snapshot = run.dir.stage_snapshot(stage);
             assert_eq!(read_sidecar(&snapshot).unwrap().stage, stage, "stage {stage} leaves its network behind");
         }
-        let snapshot = std::fs::read(stage_snapshot_path(&run.cfg.run.out_dir, 2)).unwrap();
+        let snapshot = std::fs::read(run.dir.stage_snapshot(2)).unwrap();
         let tensors = candle_core::safetensors::load_buffer(&snapshot, &candle_core::Device::Cpu).unwrap();
         let agent_bytes = |all: &HashMap<String, candle_core::Tensor>| {
             let mut names: Vec<_> = all.keys().filter(|n| n.starts_with("agent.")).cloned().collect();
@@ -600,7 +553,7 @@ mod tests {
         let cfg = config("handover-resume");
         std::fs::create_dir_all(&cfg.run.out_dir).unwrap();
         for ext in ["safetensors", "json"] {
-            let from = stage_snapshot_path(&run.cfg.run.out_dir, 2).with_extension(ext);
+            let from = run.dir.stage_snapshot(2).with_extension(ext);
             std::fs::copy(from, checkpoint_path(&cfg.run.out_dir).with_extension(ext)).unwrap();
         }
         let mut resumed = Run::open(cfg, true).unwrap();
@@ -647,7 +600,7 @@ mod tests {
             cfg.run.actors = 2;
             cfg.curriculum.stage3_episodes = 4;
             cfg.train.updates_per_step = 0.5;
-            let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+            let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
             let bytes = std::fs::read(&summary.checkpoint).unwrap();
             (summary, bytes)
         };

@@ -4,8 +4,6 @@
 //! longer but trains as much.
 
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
-use std::sync::atomic::AtomicBool;
 
 use cpl_actor::eval::{EvalOptions, evaluate};
 use cpl_actor::generate::generate;
@@ -13,7 +11,8 @@ use cpl_actor::instances::{Filter, discover};
 use cpl_actor::policy::PolicySpec;
 use cpl_common::{MetricMeans, WorldSpec};
 use cpl_learner::config::TrainConfig;
-use cpl_learner::train::{stage_snapshot_path, train};
+use cpl_common::transport::Shutdown;
+use cpl_learner::train::{TrainOptions, stage_snapshot_path, train};
 
 fn dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("cpl-learning-{}-{name}", std::process::id()));
@@ -57,7 +56,7 @@ fn untrained(mut c: TrainConfig, stage: u8) -> PathBuf {
     c.curriculum.last_stage = c.curriculum.start_stage;
     c.curriculum.stage1_episodes = 1;
     c.curriculum.stage3_episodes = 1;
-    train(c, false, Arc::new(AtomicBool::new(false))).unwrap().checkpoint
+    train(c, &TrainOptions::default(), Shutdown::new()).unwrap().checkpoint
 }
 
 /// The metrics of a checkpoint on `worlds`, greedy (`epsilon` 0) or not.
@@ -89,7 +88,7 @@ fn stage_one_learns_single_agent_path_finding() {
     cfg.curriculum.stage1_episodes = 600;
     cfg.curriculum.last_stage = 1;
     let base = untrained(small(&dir("stage1-untrained"), 2), 1);
-    let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+    let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
     assert!(summary.progress.updates > 500, "{summary:?}");
     let worlds = fresh_worlds("stage1-worlds", 1);
     let before = evaluate_on(&base, &worlds, &dir("stage1-eval-before"), 40, 0.0);
@@ -120,7 +119,7 @@ fn stage_two_beats_its_untrained_self_and_collides_less_than_stage_one() {
     cfg.curriculum.success_window = 100;
     cfg.curriculum.last_stage = 2;
     let base = untrained(with_cap(small(&dir("stage2-untrained"), 3)), 2);
-    let summary = train(cfg, false, Arc::new(AtomicBool::new(false))).unwrap();
+    let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
     assert_eq!(summary.stage, 2, "{summary:?}");
     let stage1 = stage_snapshot_path(&out, 1);
     let worlds = fresh_worlds("stage2-worlds", 3);

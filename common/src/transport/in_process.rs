@@ -106,12 +106,13 @@ impl EpisodeSink for InProcessActor {
         self.seq += 1;
         // The verdict is final either way; the ingest counts refusals.
         let verdicts = self.ingest.submit(TransportKind::InProcess, vec![super::Envelope { origin, episode }]);
-        if let Some(Verdict::Rejected { reason, detail }) = verdicts.first()
-            && reason.is_fault()
-        {
-            return Err(LinkError::Refused(format!("{}: {detail}", reason.name())));
+        match verdicts.first() {
+            Some(Verdict::Rejected { reason, detail }) if reason.is_fault() => {
+                Err(LinkError::Refused(format!("{}: {detail}", reason.name())))
+            }
+            Some(Verdict::Retry(why)) => Err(LinkError::Closed(why.clone())),
+            _ => Ok(()),
         }
-        Ok(())
     }
 
     fn flush(&mut self, _timeout: Duration) -> usize {

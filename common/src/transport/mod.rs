@@ -49,6 +49,26 @@ pub use shutdown::Shutdown;
 /// of another version is refused at join.
 pub const PROTOCOL_VERSION: u32 = 1;
 
+/// The shared secret actors present: the first line of `file`, or else
+/// the `CPL_TOKEN` environment variable; `None` if neither is set.
+pub fn read_token(file: Option<&std::path::Path>) -> std::io::Result<Option<String>> {
+    match file {
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .map_err(|e| std::io::Error::new(e.kind(), format!("reading the token file {}: {e}", p.display())))?;
+            let token = text.lines().next().unwrap_or("").trim().to_string();
+            if token.is_empty() {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidData,
+                    format!("the token file {} is empty", p.display()),
+                ));
+            }
+            Ok(Some(token))
+        }
+        None => Ok(std::env::var("CPL_TOKEN").ok().map(|t| t.trim().to_string()).filter(|t| !t.is_empty())),
+    }
+}
+
 /// Which transport carried something (for stats and logs).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -244,13 +264,17 @@ impl RejectReason {
     }
 }
 
-/// The learner's answer to one episode. Every verdict is final: the actor
-/// forgets the episode either way.
+/// The learner's answer to one episode. `Accepted` and `Rejected` are
+/// final: the actor forgets the episode either way.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Verdict {
     /// On disk in the replay log, and queued for training.
     Accepted,
     Rejected { reason: RejectReason, detail: String },
+    /// Not taken, through no fault of the episode (the learner is stopping
+    /// or cannot write its log): keep it and send it again after a
+    /// reconnect.
+    Retry(String),
 }
 
 impl Verdict {
@@ -292,6 +316,11 @@ pub trait WeightsSource: Send {
     fn latest(&mut self, have: Option<u64>) -> Result<Option<Arc<Weights>>, LinkError>;
 }
 
+/// Both of an actor's ends, as one connection to a learner provides them.
+pub trait ActorLink: EpisodeSink + WeightsSource {}
+
+impl<T: EpisodeSink + WeightsSource> ActorLink for T {}
+
 /// The learner's intake, shared by every transport's receiving end.
 /// Implemented by the learner; blocking calls (a transport running on an
 /// async runtime calls them from a blocking task).
@@ -316,10 +345,27 @@ pub trait Ingest: Send + Sync {
     fn left(&self, actor: u32);
 }
 
-/// The training loop's intake: what [`Ingest`] accepted, in order.
+/// Where the learner's replay log holds a record: the end of it.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, PartialOrd, Ord, Serialize, Deserialize)]
+pub struct LogMark {
+    pub segment: u64,
+    pub offset: u64,
+}
+
+/// An accepted episode on its way into the training loop.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Arrival {
+    pub envelope: Envelope,
+    pub via: TransportKind,
+    /// The end of its record in the replay log; `None` for an episode that
+    /// was never logged (played in the learner's own thread).
+    pub logged: Option<LogMark>,
+}
+
+/// The training loop's intake: what [`Ingest`] accepted, in log order.
 pub trait EpisodeSource: Send {
     /// The next accepted episode, waiting up to `timeout`.
-    fn recv(&mut self, timeout: Duration) -> Option<Envelope>;
+    fn recv(&mut self, timeout: Duration) -> Option<Arrival>;
 }
 
 /// The learner's way out.

@@ -67,6 +67,26 @@ impl Shutdown {
         true
     }
 
+    /// Triggers on the first SIGINT or SIGTERM (the process then stops as
+    /// it would at its end: checkpointing, flushing); a second one exits
+    /// at once.
+    pub fn on_signals(&self) -> std::io::Result<()> {
+        let mut signals = signal_hook::iterator::Signals::new(signal_hook::consts::TERM_SIGNALS)?;
+        let shutdown = self.clone();
+        std::thread::Builder::new().name("signals".into()).spawn(move || {
+            let mut seen = 0;
+            for signal in signals.forever() {
+                seen += 1;
+                if seen > 1 {
+                    std::process::exit(128 + signal);
+                }
+                tracing::info!(signal, "stopping (a second signal exits at once)");
+                shutdown.trigger();
+            }
+        })?;
+        Ok(())
+    }
+
     /// Resolves once triggered.
     pub async fn triggered(&self) {
         let mut rx = self.inner.watch.subscribe();

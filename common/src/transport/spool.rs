@@ -79,9 +79,13 @@ impl Spool {
     }
 
     /// Records the learner's answer for `seq`; false if it was not waiting
-    /// (an answer to a resend already answered).
+    /// (an answer to a resend already answered). A [`Verdict::Retry`]
+    /// keeps the episode for the next connection.
     pub fn settle(&self, seq: u64, verdict: &Verdict) -> bool {
         let mut s = self.lock();
+        if matches!(verdict, Verdict::Retry(_)) {
+            return s.waiting.contains_key(&seq);
+        }
         let known = s.waiting.remove(&seq).is_some();
         if known && matches!(verdict, Verdict::Rejected { reason, .. } if reason.is_fault()) {
             s.rejected += 1;

@@ -1,0 +1,134 @@
+//! `cpl-actor run`: one actor process. It joins a learner (over gRPC or
+//! iceoryx2), takes the run's spec from it, and plays `envs` environments
+//! on threads of its own, sending every episode and acting with the
+//! newest weights, until it is told to stop. The transport's client
+//! reconnects by itself, with backoff, when the learner goes away, and
+//! resends what the learner had not answered.
+
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+use cpl_common::Rng;
+use cpl_common::episode::Episode;
+use cpl_common::obs::ENCODING_VERSION;
+use cpl_common::transport::{
+    ActorLink, EpisodeSink, JoinReply, JoinRequest, LinkError, PROTOCOL_VERSION, Shutdown, Weights, WeightsSource,
+};
+
+use crate::acting::{ActingConfig, Actor, ActorStats};
+
+/// Where the learner is.
+#[derive(Clone, Debug)]
+pub enum LearnerAddr {
+    /// A gRPC URL (`http://host:port`, or `https://` for TLS).
+    Grpc { url: String, token: Option<String>, tls_ca: Option<std::path::PathBuf> },
+    /// An iceoryx2 run name on this host.
+    Shm { run: String },
+}
+
+#[derive(Clone, Debug)]
+pub struct ActorOptions {
+    pub learner: LearnerAddr,
+    /// Shown in the learner's stats.
+    pub name: String,
+    /// Environments played at once, each on its own thread.
+    pub envs: usize,
+    /// Episodes kept unanswered before the actor waits.
+    pub spool: usize,
+}
+
+/// A connection shared by the process's environment threads.
+struct Shared(Arc<Mutex<Box<dyn ActorLink>>>);
+
+impl EpisodeSink for Shared {
+    fn send(&mut self, episode: Episode) -> Result<(), LinkError> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).send(episode)
+    }
+
+    fn flush(&mut self, timeout: Duration) -> usize {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).flush(timeout)
+    }
+
+    fn playing(&mut self, version: u64) {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).playing(version)
+    }
+}
+
+impl WeightsSource for Shared {
+    fn latest(&mut self, have: Option<u64>) -> Result<Option<Arc<Weights>>, LinkError> {
+        self.0.lock().unwrap_or_else(|e| e.into_inner()).latest(have)
+    }
+}
+
+/// A random 64-bit identity for this process's life.
+fn incarnation() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    Rng::new(t.as_nanos() as u64 ^ ((std::process::id() as u64) << 40)).next_u64()
+}
+
+fn connect(opts: &ActorOptions, request: JoinRequest, shutdown: &Shutdown) -> Result<(Box<dyn ActorLink>, JoinReply)> {
+    let _ = (opts, request, shutdown);
+    bail!("not wired yet")
+}
+
+/// Plays for the learner until `shutdown`; then waits briefly for the
+/// learner to answer what is in flight.
+pub fn run(opts: &ActorOptions, shutdown: Shutdown) -> Result<ActorStats> {
+    if opts.envs == 0 {
+        bail!("--envs 0: an actor plays at least one environment");
+    }
+    let request = JoinRequest {
+        name: opts.name.clone(),
+        incarnation: incarnation(),
+        protocol: PROTOCOL_VERSION,
+        obs_encoding: ENCODING_VERSION,
+    };
+    let (link, reply) = connect(opts, request.clone(), &shutdown)?;
+    tracing::info!(actor = reply.actor, run = %reply.spec.run, envs = opts.envs, "joined");
+    let link = Arc::new(Mutex::new(link));
+    let mut handles = Vec::new();
+    for env in 0..opts.envs {
+        let seed = Rng::derive(reply.spec.seed ^ request.incarnation, (reply.actor as u64) << 16 | env as u64).next_u64();
+        let acting = ActingConfig::from_spec(&reply.spec, seed);
+        let mut shared = Shared(link.clone());
+        let stop = shutdown.clone();
+        // One single-thread pool per environment: candle's matmuls go to
+        // the current rayon pool, and the threads must not queue behind
+        // each other there.
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(1).thread_name(move |_| format!("env-{env}")).build()?;
+        handles.push(
+            std::thread::Builder::new()
+                .name(format!("env-{env}-main"))
+                .spawn(move || pool.install(|| Actor::new(acting).run(&mut shared, &stop)))?,
+        );
+    }
+    let mut total = ActorStats::default();
+    let mut failure = None;
+    for h in handles {
+        match h.join() {
+            Ok(Ok(s)) => {
+                total.episodes += s.episodes;
+                total.steps += s.steps;
+                total.successes += s.successes;
+            }
+            Ok(Err(e)) => {
+                // One environment failing stops the others.
+                shutdown.trigger();
+                failure.get_or_insert(e);
+            }
+            Err(_) => {
+                shutdown.trigger();
+                failure.get_or_insert(crate::acting::ActingError::NoWeights);
+            }
+        }
+    }
+    let left = link.lock().unwrap_or_else(|e| e.into_inner()).flush(Duration::from_secs(3));
+    if left > 0 {
+        tracing::warn!(unanswered = left, "stopping with episodes the learner has not answered");
+    }
+    if let Some(e) = failure {
+        return Err(e).context("acting");
+    }
+    Ok(total)
+}

@@ -1,0 +1,455 @@
+//! The learner's intake, shared by every transport (DESIGN invariant 3):
+//! it admits actors, judges each episode (well-formed, for this run, not
+//! too old, not seen before), appends the accepted ones to the replay log
+//! and flushes it, and only then lets the acknowledgement go and the
+//! episode into the training loop's queue.
+//!
+//! The queue is bounded. While the loop owes updates (samples per insert)
+//! it does not read, the queue fills, [`Ingest::submit`] waits, the
+//! transports hold their acknowledgements back, and the actors' spools
+//! fill: every actor waits, and nothing grows without bound.
+
+use std::collections::{BTreeSet, HashMap, VecDeque};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use cpl_common::obs::ENCODING_VERSION;
+use cpl_common::transport::stats::{ActorInfo, LagBucket, TransportStats};
+use cpl_common::transport::{
+    Arrival, Envelope, EpisodeSource, Ingest, JoinError, JoinReply, JoinRequest, PROTOCOL_VERSION, RejectReason,
+    RunSpec, Shutdown, TransportKind, Verdict,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::replay_log::{ReplayLog, ReplayLogError};
+
+/// Which sequence numbers of one actor incarnation have been accepted:
+/// all below `below`, and those in `extra` (arrivals past a gap).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct SeenSeqs {
+    pub below: u64,
+    pub extra: BTreeSet<u64>,
+}
+
+impl SeenSeqs {
+    pub fn contains(&self, seq: u64) -> bool {
+        seq < self.below || self.extra.contains(&seq)
+    }
+
+    pub fn insert(&mut self, seq: u64) {
+        if seq < self.below {
+            return;
+        }
+        self.extra.insert(seq);
+        while self.extra.remove(&self.below) {
+            self.below += 1;
+        }
+    }
+}
+
+/// Every incarnation's accepted sequence numbers: what tells a resend
+/// from a new episode, across learner restarts too (it is checkpointed).
+pub type Seen = HashMap<u64, SeenSeqs>;
+
+/// Events per second over the last [`Rate::WINDOW`].
+#[derive(Debug, Default)]
+struct Rate {
+    events: VecDeque<(Instant, f64)>,
+}
+
+impl Rate {
+    const WINDOW: Duration = Duration::from_secs(10);
+
+    fn add(&mut self, now: Instant, amount: f64) {
+        self.events.push_back((now, amount));
+        self.trim(now);
+    }
+
+    fn trim(&mut self, now: Instant) {
+        while self.events.front().is_some_and(|(t, _)| now.duration_since(*t) > Self::WINDOW) {
+            self.events.pop_front();
+        }
+    }
+
+    fn per_sec(&mut self, now: Instant, since: Instant) -> f64 {
+        self.trim(now);
+        let span = now.duration_since(since).min(Self::WINDOW).as_secs_f64().max(1e-3);
+        self.events.iter().map(|e| e.1).sum::<f64>() / span
+    }
+}
+
+struct ActorEntry {
+    info: ActorInfo,
+    connected: bool,
+    last_seen: Instant,
+    joined: Instant,
+    rate: Rate,
+}
+
+#[derive(Default)]
+struct Through {
+    episodes: u64,
+    bytes: u64,
+    rate: Rate,
+    byte_rate: Rate,
+}
+
+/// Lag buckets' upper bounds: 0, 1, 2, 4, ..., 2^20, then everything.
+const LAG_BUCKETS: usize = 23;
+
+fn lag_bucket(lag: u64) -> usize {
+    if lag == 0 { 0 } else { (64 - (lag - 1).leading_zeros() as usize + 1).min(LAG_BUCKETS - 1) }
+}
+
+#[derive(Default)]
+struct Books {
+    actors: HashMap<u32, ActorEntry>,
+    by_incarnation: HashMap<u64, u32>,
+    next_id: u32,
+    through: HashMap<TransportKind, Through>,
+    lag: [u64; LAG_BUCKETS],
+    rejected: HashMap<RejectReason, u64>,
+}
+
+/// What must stay in order: the log, the queue behind it, and the record
+/// of what was seen.
+struct Writer {
+    log: ReplayLog,
+    queue: SyncSender<Arrival>,
+    seen: Seen,
+}
+
+/// What an ingest checks episodes against.
+#[derive(Clone, Debug)]
+pub struct IngestRules {
+    pub spec: RunSpec,
+    /// Agents in a stage-2/3 episode.
+    pub agents: usize,
+    /// The longest episode the rules allow (the step cap plus stage 1's
+    /// linger).
+    pub max_len: usize,
+    pub actor_timeout: Duration,
+}
+
+/// The learner's [`Ingest`].
+pub struct LearnerIngest {
+    rules: IngestRules,
+    version: AtomicU64,
+    writer: Mutex<Writer>,
+    books: Mutex<Books>,
+    started: Instant,
+    shutdown: Shutdown,
+}
+
+/// The training loop's end of the queue.
+pub struct IngestQueue {
+    rx: Receiver<Arrival>,
+}
+
+impl EpisodeSource for IngestQueue {
+    fn recv(&mut self, timeout: Duration) -> Option<Arrival> {
+        match self.rx.recv_timeout(timeout) {
+            Ok(a) => Some(a),
+            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
+        }
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+impl LearnerIngest {
+    /// An ingest appending to `log`, holding at most `queue` episodes for
+    /// the loop, knowing `seen` as already accepted.
+    pub fn new(
+        rules: IngestRules,
+        log: ReplayLog,
+        queue: usize,
+        seen: Seen,
+        shutdown: Shutdown,
+    ) -> (Arc<LearnerIngest>, IngestQueue) {
+        let (tx, rx) = sync_channel(queue);
+        let ingest = LearnerIngest {
+            rules,
+            version: AtomicU64::new(0),
+            writer: Mutex::new(Writer { log, queue: tx, seen }),
+            books: Mutex::new(Books { next_id: 1, ..Books::default() }),
+            started: Instant::now(),
+            shutdown,
+        };
+        (Arc::new(ingest), IngestQueue { rx })
+    }
+
+    /// The newest weights version broadcast: the reference for policy lag.
+    pub fn set_version(&self, version: u64) {
+        self.version.store(version, Ordering::SeqCst);
+    }
+
+    /// Deletes log segments the checkpoint at `mark` made redundant.
+    pub fn retire_log_before(&self, mark: cpl_common::transport::LogMark) -> Result<(), ReplayLogError> {
+        lock(&self.writer).log.retire_before(mark)
+    }
+
+    /// Why `e` does not belong in this run, if it does not.
+    fn judge(&self, e: &Envelope) -> Option<Verdict> {
+        let ep = &e.episode;
+        if let Err(err) = ep.validate() {
+            return Some(Verdict::rejected(RejectReason::Malformed, err.to_string()));
+        }
+        let r = &self.rules;
+        let want = if ep.stage == 1 { 1 } else { r.agents };
+        if ep.num_agents() != want {
+            let detail = format!("a stage-{} episode has {} agents, this run's have {want}", ep.stage, ep.num_agents());
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        if (ep.grid.width(), ep.grid.height()) != (r.spec.size, r.spec.size) {
+            let detail = format!(
+                "the grid is {}x{}, this run's worlds are {}x{}",
+                ep.grid.width(),
+                ep.grid.height(),
+                r.spec.size,
+                r.spec.size
+            );
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        if ep.len() > r.max_len {
+            let detail = format!("{} steps, this run's episodes have at most {}", ep.len(), r.max_len);
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        let now = self.version.load(Ordering::SeqCst);
+        if ep.weights_version > now {
+            let detail = format!("weights version {} is newer than the learner's {now}", ep.weights_version);
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        let lag = now - ep.weights_version;
+        lock(&self.books).lag[lag_bucket(lag)] += 1;
+        if lag > r.spec.max_policy_lag {
+            let detail = format!("played with weights {lag} versions old (max_policy_lag {})", r.spec.max_policy_lag);
+            return Some(Verdict::rejected(RejectReason::Stale, detail));
+        }
+        None
+    }
+
+    fn count_rejection(&self, reason: RejectReason) {
+        *lock(&self.books).rejected.entry(reason).or_default() += 1;
+    }
+
+    /// Stats rows: per transport, the policy-lag histogram, rejections and
+    /// the actors.
+    pub fn books(&self) -> (Vec<TransportStats>, Vec<LagBucket>, Vec<(RejectReason, u64)>, Vec<ActorInfo>) {
+        let now = Instant::now();
+        let mut b = lock(&self.books);
+        let started = self.started;
+        let mut transports: Vec<_> = b
+            .through
+            .iter_mut()
+            .map(|(k, t)| TransportStats {
+                kind: Some(*k),
+                episodes: t.episodes,
+                bytes: t.bytes,
+                episodes_per_sec: t.rate.per_sec(now, started),
+                mb_per_sec: t.byte_rate.per_sec(now, started) / 1e6,
+            })
+            .collect();
+        transports.sort_by_key(|t| t.kind);
+        let mut lag = Vec::new();
+        for (i, &count) in b.lag.iter().enumerate() {
+            let max_lag = if i + 1 == LAG_BUCKETS { u64::MAX } else if i == 0 { 0 } else { 1u64 << (i - 1) };
+            lag.push(LagBucket { max_lag, count });
+        }
+        while lag.len() > 1 && lag.last().is_some_and(|l| l.count == 0) {
+            lag.pop();
+        }
+        let rejected = RejectReason::ALL.iter().map(|r| (*r, b.rejected.get(r).copied().unwrap_or(0))).collect();
+        let timeout = self.rules.actor_timeout;
+        let mut actors: Vec<_> = b
+            .actors
+            .values_mut()
+            .map(|a| {
+                let mut info = a.info.clone();
+                let quiet = now.duration_since(a.last_seen);
+                info.last_seen_secs_ago = quiet.as_secs_f64();
+                // A thread in this process is alive while it is attached;
+                // a process elsewhere must keep saying so.
+                info.alive = a.connected && (info.transport == Some(TransportKind::InProcess) || quiet <= timeout);
+                info.episodes_per_sec = a.rate.per_sec(now, a.joined);
+                info
+            })
+            .collect();
+        actors.sort_by_key(|a| a.id);
+        (transports, lag, rejected, actors)
+    }
+}
+
+impl Ingest for LearnerIngest {
+    fn join(&self, request: &JoinRequest, via: TransportKind) -> Result<JoinReply, JoinError> {
+        if self.shutdown.is_triggered() {
+            return Err(JoinError::ShuttingDown);
+        }
+        if request.protocol != PROTOCOL_VERSION {
+            return Err(JoinError::Protocol { actor: request.protocol, learner: PROTOCOL_VERSION });
+        }
+        if request.obs_encoding != ENCODING_VERSION {
+            return Err(JoinError::ObsEncoding { actor: request.obs_encoding, learner: ENCODING_VERSION });
+        }
+        let now = Instant::now();
+        let mut b = lock(&self.books);
+        let id = match b.by_incarnation.get(&request.incarnation) {
+            Some(&id) => id,
+            None => {
+                let id = b.next_id;
+                b.next_id += 1;
+                b.by_incarnation.insert(request.incarnation, id);
+                id
+            }
+        };
+        let entry = b.actors.entry(id).or_insert_with(|| ActorEntry {
+            info: ActorInfo { id, incarnation: request.incarnation, ..ActorInfo::default() },
+            connected: true,
+            last_seen: now,
+            joined: now,
+            rate: Rate::default(),
+        });
+        entry.info.name = request.name.clone();
+        entry.info.transport = Some(via);
+        entry.connected = true;
+        entry.last_seen = now;
+        tracing::info!(actor = id, name = %request.name, transport = %via, "actor joined");
+        Ok(JoinReply { actor: id, spec: self.rules.spec.clone() })
+    }
+
+    fn submit(&self, via: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict> {
+        let mut verdicts: Vec<Option<Verdict>> = Vec::with_capacity(batch.len());
+        {
+            let b = lock(&self.books);
+            for e in &batch {
+                let known = b.actors.get(&e.origin.actor).is_some_and(|a| a.info.incarnation == e.origin.incarnation);
+                verdicts.push((!known).then(|| {
+                    let detail = format!("actor {} (incarnation {}) never joined", e.origin.actor, e.origin.incarnation);
+                    Verdict::rejected(RejectReason::UnknownActor, detail)
+                }));
+            }
+        }
+        for (v, e) in verdicts.iter_mut().zip(&batch) {
+            if v.is_none() {
+                *v = self.judge(e);
+            }
+        }
+        let mut accepted = Vec::new();
+        {
+            let mut w = lock(&self.writer);
+            // A batch may carry the same episode twice (a resend racing
+            // its original): the first one counts.
+            let mut fresh = std::collections::HashSet::new();
+            for (v, e) in verdicts.iter_mut().zip(&batch) {
+                if v.is_none() {
+                    let key = (e.origin.incarnation, e.origin.seq);
+                    let seen = w.seen.get(&key.0).is_some_and(|s| s.contains(key.1));
+                    if seen || !fresh.insert(key) {
+                        *v = Some(Verdict::rejected(RejectReason::Duplicate, format!("seq {} seen before", key.1)));
+                    } else {
+                        accepted.push(e);
+                    }
+                }
+            }
+            if !accepted.is_empty() {
+                let marks = match w.log.append(&accepted) {
+                    Ok(m) => m,
+                    Err(err) => {
+                        // Nothing unlogged may be acknowledged: refuse the
+                        // lot, and stop, since the run cannot keep its
+                        // promise any more.
+                        tracing::error!(error = %err, "cannot write the replay log; stopping");
+                        self.shutdown.trigger();
+                        return batch.iter().map(|_| Verdict::Retry(err.to_string())).collect();
+                    }
+                };
+                for (e, mark) in accepted.iter().zip(marks) {
+                    w.seen.entry(e.origin.incarnation).or_default().insert(e.origin.seq);
+                    let arrival = Arrival { envelope: (*e).clone(), via, logged: Some(mark) };
+                    // Waits while the loop is behind; an error means the
+                    // loop has ended, and the episode is in the log for
+                    // the next session.
+                    let _ = w.queue.send(arrival);
+                }
+            }
+        }
+        let now = Instant::now();
+        let mut b = lock(&self.books);
+        let verdicts: Vec<Verdict> = verdicts.into_iter().map(|v| v.unwrap_or(Verdict::Accepted)).collect();
+        for (v, e) in verdicts.iter().zip(&batch) {
+            match v {
+                Verdict::Accepted => {
+                    let bytes = e.encoded_len() as f64;
+                    let t = b.through.entry(via).or_default();
+                    t.episodes += 1;
+                    t.bytes += bytes as u64;
+                    t.rate.add(now, 1.0);
+                    t.byte_rate.add(now, bytes);
+                    if let Some(a) = b.actors.get_mut(&e.origin.actor) {
+                        a.info.episodes += 1;
+                        a.info.playing_version = e.episode.weights_version;
+                        a.last_seen = now;
+                        a.rate.add(now, 1.0);
+                    }
+                }
+                Verdict::Rejected { reason, detail } => {
+                    *b.rejected.entry(*reason).or_default() += 1;
+                    if reason.is_fault() {
+                        tracing::warn!(actor = e.origin.actor, seq = e.origin.seq, reason = reason.name(), %detail, "episode refused");
+                    }
+                }
+                Verdict::Retry(_) => {}
+            }
+        }
+        verdicts
+    }
+
+    fn refuse(&self, via: TransportKind, actor: Option<u32>, reason: RejectReason, detail: &str) {
+        self.count_rejection(reason);
+        tracing::warn!(transport = %via, actor, reason = reason.name(), detail, "message refused");
+    }
+
+    fn heartbeat(&self, actor: u32, version: u64) {
+        if let Some(a) = lock(&self.books).actors.get_mut(&actor) {
+            a.last_seen = Instant::now();
+            a.connected = true;
+            if version > 0 {
+                a.info.playing_version = version;
+            }
+        }
+    }
+
+    fn left(&self, actor: u32) {
+        if let Some(a) = lock(&self.books).actors.get_mut(&actor) {
+            a.connected = false;
+            tracing::info!(actor, name = %a.info.name, "actor left");
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seen_seqs_tell_resends_from_new_episodes_across_gaps() {
+        let mut s = SeenSeqs::default();
+        for seq in [0, 1, 3] {
+            s.insert(seq);
+        }
+        assert!(s.contains(0) && s.contains(1) && s.contains(3));
+        assert!(!s.contains(2) && !s.contains(4));
+        s.insert(2);
+        assert_eq!((s.below, s.extra.len()), (4, 0));
+    }
+
+    #[test]
+    fn lag_buckets_double() {
+        let got: Vec<_> = [0, 1, 2, 3, 4, 5, 8, 9, u64::MAX].iter().map(|&l| lag_bucket(l)).collect();
+        assert_eq!(got, vec![0, 1, 2, 3, 3, 4, 4, 5, LAG_BUCKETS - 1]);
+    }
+}

@@ -1,0 +1,239 @@
+//! The replay log: every episode the learner accepts, appended and flushed
+//! to disk before its acknowledgement leaves (DESIGN invariant 5).
+//!
+//! A run folder holds `replay-log/NNNNNNNN.log` segments. A record is
+//! `[len: u32][crc32: u32][envelope]` (little-endian; the envelope in
+//! [`Envelope::encode`]'s format, origin first, so a resumed learner can
+//! still tell a resent episode from a new one). Each learner session
+//! appends to a segment of its own, numbered past every one on disk, so a
+//! torn record at the end of a crashed session's segment is never
+//! followed by good ones.
+//!
+//! The checkpoint says how far the training loop had consumed the log
+//! ([`LogMark`]). Resuming loads the checkpoint and its replay snapshot,
+//! then feeds the records after that mark through the loop again, so
+//! nothing accepted after the last checkpoint is lost. Segments wholly
+//! before a checkpoint's mark are deleted after that checkpoint is written.
+
+use std::fs::{File, OpenOptions};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use cpl_common::transport::{Envelope, LogMark};
+
+/// A segment is closed and a new one started past this size.
+const SEGMENT_BYTES: u64 = 64 << 20;
+/// A record larger than this is corruption, not an episode.
+const MAX_RECORD: u32 = 1 << 30;
+
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayLogError {
+    #[error("replay log {path}: {source}")]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("replay log {path}, record at byte {offset}: {what}")]
+    Corrupt { path: PathBuf, offset: u64, what: String },
+}
+
+/// The appending end, owned by the learner's ingest.
+pub struct ReplayLog {
+    dir: PathBuf,
+    segment: u64,
+    file: File,
+    len: u64,
+    buf: Vec<u8>,
+}
+
+fn segment_path(dir: &Path, segment: u64) -> PathBuf {
+    dir.join(format!("{segment:08}.log"))
+}
+
+/// The segments in `dir`, in order.
+fn segments(dir: &Path) -> Result<Vec<u64>, ReplayLogError> {
+    let io = |source| ReplayLogError::Io { path: dir.to_path_buf(), source };
+    let mut out = Vec::new();
+    match std::fs::read_dir(dir) {
+        Ok(entries) => {
+            for entry in entries {
+                let name = entry.map_err(io)?.file_name();
+                let name = name.to_string_lossy();
+                if let Some(n) = name.strip_suffix(".log").and_then(|n| n.parse::<u64>().ok()) {
+                    out.push(n);
+                }
+            }
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(io(e)),
+    }
+    out.sort_unstable();
+    Ok(out)
+}
+
+impl ReplayLog {
+    /// Opens `dir` for appending, in a new segment past every one there.
+    pub fn open(dir: &Path) -> Result<ReplayLog, ReplayLogError> {
+        std::fs::create_dir_all(dir).map_err(|source| ReplayLogError::Io { path: dir.to_path_buf(), source })?;
+        let segment = segments(dir)?.last().map_or(1, |s| s + 1);
+        let (file, _) = Self::create(dir, segment)?;
+        Ok(ReplayLog { dir: dir.to_path_buf(), segment, file, len: 0, buf: Vec::new() })
+    }
+
+    fn create(dir: &Path, segment: u64) -> Result<(File, PathBuf), ReplayLogError> {
+        let path = segment_path(dir, segment);
+        let file = OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|source| ReplayLogError::Io { path: path.clone(), source })?;
+        // The new file's directory entry must survive a crash too.
+        if let Ok(d) = File::open(dir) {
+            let _ = d.sync_all();
+        }
+        Ok((file, path))
+    }
+
+    /// Appends `batch` and flushes it to disk (one `fdatasync` for the
+    /// lot: a group commit); returns the end of each record.
+    pub fn append(&mut self, batch: &[&Envelope]) -> Result<Vec<LogMark>, ReplayLogError> {
+        if self.len >= SEGMENT_BYTES {
+            self.segment += 1;
+            self.file = Self::create(&self.dir, self.segment)?.0;
+            self.len = 0;
+        }
+        self.buf.clear();
+        let mut marks = Vec::with_capacity(batch.len());
+        for e in batch {
+            let start = self.buf.len();
+            self.buf.extend_from_slice(&[0; 8]);
+            e.encode(&mut self.buf);
+            let body = &self.buf[start + 8..];
+            let (len, crc) = (body.len() as u32, crc32fast::hash(body));
+            self.buf[start..start + 4].copy_from_slice(&len.to_le_bytes());
+            self.buf[start + 4..start + 8].copy_from_slice(&crc.to_le_bytes());
+            marks.push(LogMark { segment: self.segment, offset: self.len + self.buf.len() as u64 });
+        }
+        let path = || segment_path(&self.dir, self.segment);
+        self.file.write_all(&self.buf).map_err(|source| ReplayLogError::Io { path: path(), source })?;
+        self.file.sync_data().map_err(|source| ReplayLogError::Io { path: path(), source })?;
+        self.len += self.buf.len() as u64;
+        Ok(marks)
+    }
+
+    /// Deletes the segments that end before `mark`: everything in them
+    /// is in a checkpoint's replay snapshot.
+    pub fn retire_before(&self, mark: LogMark) -> Result<(), ReplayLogError> {
+        for s in segments(&self.dir)? {
+            if s < mark.segment && s != self.segment {
+                let path = segment_path(&self.dir, s);
+                std::fs::remove_file(&path).map_err(|source| ReplayLogError::Io { path, source })?;
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Every record after `from`, in order, with the end of each. A torn
+/// record at the very end of a segment (a crash mid-append, so never
+/// acknowledged) ends that segment; damage anywhere else is an error.
+pub fn read_after(dir: &Path, from: LogMark) -> Result<Vec<(Envelope, LogMark)>, ReplayLogError> {
+    let mut out = Vec::new();
+    for segment in segments(dir)?.into_iter().filter(|&s| s >= from.segment) {
+        let path = segment_path(dir, segment);
+        let bytes = std::fs::read(&path).map_err(|source| ReplayLogError::Io { path: path.clone(), source })?;
+        let mut at = 0usize;
+        while at < bytes.len() {
+            let corrupt = |what: String| ReplayLogError::Corrupt { path: path.clone(), offset: at as u64, what };
+            if bytes.len() - at < 8 {
+                tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
+                break;
+            }
+            let len = u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+            let crc = u32::from_le_bytes(bytes[at + 4..at + 8].try_into().expect("4 bytes"));
+            if len > MAX_RECORD {
+                return Err(corrupt(format!("record length {len}")));
+            }
+            let end = at + 8 + len as usize;
+            if end > bytes.len() {
+                tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
+                break;
+            }
+            let body = &bytes[at + 8..end];
+            if crc32fast::hash(body) != crc {
+                if end == bytes.len() {
+                    tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
+                    break;
+                }
+                return Err(corrupt("checksum mismatch".into()));
+            }
+            let mark = LogMark { segment, offset: end as u64 };
+            if mark > from {
+                out.push((Envelope::decode(body).map_err(corrupt)?, mark));
+            }
+            at = end;
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cpl_common::episode::EpisodeRecorder;
+    use cpl_common::transport::Origin;
+    use cpl_common::{Action, Env, Rng, WorldSpec};
+
+    fn envelope(seq: u64) -> Envelope {
+        let inst = WorldSpec { width: 5, height: 5, density: 0.1, agents: 2 }.generate(&mut Rng::new(seq)).unwrap();
+        let mut env = Env::new(&inst, 3);
+        let mut rec = EpisodeRecorder::new(&env, seq, 2);
+        while !env.is_done() {
+            let step = env.step(&[Action::Stay, Action::Stay]);
+            rec.record(&[Action::Stay, Action::Stay], &env, step.team_reward);
+        }
+        Envelope { origin: Origin { actor: 1, incarnation: 7, seq }, episode: rec.finish(&env) }
+    }
+
+    fn dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("cpl-replay-log-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn records_come_back_after_a_mark_across_sessions_and_a_torn_tail_is_dropped() {
+        let d = dir("sessions");
+        let (a, b, c) = (envelope(0), envelope(1), envelope(2));
+        let first = ReplayLog::open(&d).unwrap().append(&[&a, &b]).unwrap();
+        // A second session appends to a segment of its own.
+        let second = ReplayLog::open(&d).unwrap().append(&[&c]).unwrap();
+        assert!(second[0].segment > first[1].segment);
+        let all = read_after(&d, LogMark::default()).unwrap();
+        assert_eq!(all.iter().map(|r| r.0.clone()).collect::<Vec<_>>(), vec![a.clone(), b.clone(), c.clone()]);
+        let after_a = read_after(&d, first[0]).unwrap();
+        assert_eq!(after_a.iter().map(|r| r.0.origin.seq).collect::<Vec<_>>(), vec![1, 2]);
+        // A crash mid-append leaves half a record: it was never
+        // acknowledged, and it does not hide the records before it.
+        let last = segment_path(&d, second[0].segment);
+        let mut f = OpenOptions::new().append(true).open(&last).unwrap();
+        f.write_all(&[200, 0, 0, 0, 1, 2]).unwrap();
+        assert_eq!(read_after(&d, LogMark::default()).unwrap().len(), 3);
+        // Damage in the middle is an error that names the file and offset.
+        let path = segment_path(&d, first[0].segment);
+        let mut bytes = std::fs::read(&path).unwrap();
+        bytes[12] ^= 0xff;
+        std::fs::write(&path, bytes).unwrap();
+        let err = read_after(&d, LogMark::default()).unwrap_err().to_string();
+        assert!(err.contains("00000001.log") && err.contains("byte 0") && err.contains("checksum"), "{err}");
+    }
+
+    #[test]
+    fn retiring_keeps_the_segment_of_the_mark_and_the_open_one() {
+        let d = dir("retire");
+        let m1 = ReplayLog::open(&d).unwrap().append(&[&envelope(0)]).unwrap();
+        let m2 = ReplayLog::open(&d).unwrap().append(&[&envelope(1)]).unwrap();
+        let log = ReplayLog::open(&d).unwrap();
+        log.retire_before(m2[0]).unwrap();
+        assert!(!segment_path(&d, m1[0].segment).exists());
+        assert!(segment_path(&d, m2[0].segment).exists());
+        assert!(segment_path(&d, log.segment).exists());
+    }
+}

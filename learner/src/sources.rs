@@ -1,0 +1,378 @@
+//! Where the training loop's episodes come from.
+//!
+//! - Threads, processes or remote actors: whatever transport carries
+//!   them, they reach the learner's [`LearnerIngest`] and arrive through
+//!   its queue, in log order. `train` starts `run.actors` of them (threads
+//!   for `transport.kind = "in_process"`, `cpl-actor run` child processes
+//!   over iceoryx2 or gRPC otherwise) and restarts a child that dies;
+//!   `serve` starts none and waits for actors to join.
+//! - Lock-step: actors played in the learner's thread, taking turns with
+//!   the newest weights, so that a fixed seed gives the same run.
+
+use std::process::{Child, Command};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, bail};
+use cpl_actor::acting::{ActingConfig, ActingError, Actor, ActorStats};
+use cpl_common::episode::Episode;
+use cpl_common::obs::ENCODING_VERSION;
+use cpl_common::transport::in_process::{InProcessActor, InProcessPublisher, WeightsSlot};
+use cpl_common::transport::{
+    Arrival, Envelope, EpisodeSource, Ingest, JoinRequest, LogMark, Origin, PROTOCOL_VERSION, RunSpec, Shutdown,
+    TransportKind, Weights, WeightsPublisher,
+};
+use cpl_common::Rng;
+
+use crate::config::{TrainConfig, TransportChoice};
+use crate::endpoints::{Access, Endpoints};
+use crate::ingest::{IngestQueue, IngestRules, LearnerIngest};
+use crate::replay_log::ReplayLog;
+use crate::stats::LiveStats;
+use crate::train::{Run, layout};
+
+/// Where the actors come from.
+#[derive(Clone, Debug, Default)]
+pub enum Mode {
+    /// `train`: start `run.actors` actors over `transport.kind`.
+    #[default]
+    Embedded,
+    /// `serve`: listen on these and start no actors.
+    Serve { grpc: Option<String>, shm: Option<String>, access: Access },
+}
+
+/// The run's spec, as the learner sends it to every actor at join.
+pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
+    RunSpec {
+        run: cfg.run_name(),
+        size: cfg.env.size,
+        density_min: cfg.env.density_min,
+        density_max: cfg.env.density_max,
+        max_steps: cfg.env.max_steps,
+        layout: layout(cfg),
+        model: cfg.model.clone(),
+        stage1_linger: cfg.curriculum.stage1_linger_steps,
+        seed: cfg.train.seed,
+        max_policy_lag: cfg.transport.max_policy_lag,
+    }
+}
+
+/// The acting side of a run, as the loop sees it.
+pub(crate) enum Acting {
+    Fleet(Box<Fleet>),
+    LockStep { actors: Vec<Actor>, next: usize, incarnation: u64, seq: u64 },
+}
+
+/// Actors behind the ingest.
+pub(crate) struct Fleet {
+    ingest: Arc<LearnerIngest>,
+    queue: Option<IngestQueue>,
+    stats: Arc<LiveStats>,
+    publishers: Vec<Box<dyn WeightsPublisher>>,
+    endpoints: Endpoints,
+    threads: Vec<JoinHandle<Result<ActorStats, ActingError>>>,
+    children: Vec<ChildActor>,
+    /// Stops this fleet's threads and servers (the run's own shutdown
+    /// stops the loop, which then stops the fleet).
+    shutdown: Shutdown,
+}
+
+/// A `cpl-actor run` process this learner started, restarted if it dies.
+struct ChildActor {
+    name: String,
+    command: Vec<String>,
+    child: Option<Child>,
+    /// When it may be started again after dying.
+    restart_at: Instant,
+    started: Instant,
+    /// Deaths in a row soon after starting: a child that cannot run at all
+    /// (a missing binary's dependency, a refused join) fails the run
+    /// rather than restarting forever.
+    quick_deaths: u32,
+}
+
+/// A child that dies sooner than this after starting counts as failing.
+const QUICK_DEATH: Duration = Duration::from_secs(10);
+/// Quick deaths in a row that fail the run.
+const MAX_QUICK_DEATHS: u32 = 5;
+
+/// The `cpl-actor` binary: `CPL_ACTOR_BIN`, or beside this executable.
+fn actor_binary() -> Result<std::path::PathBuf> {
+    if let Some(p) = std::env::var_os("CPL_ACTOR_BIN") {
+        return Ok(p.into());
+    }
+    let me = std::env::current_exe().context("locating this executable")?;
+    let mut dir = me.parent().context("this executable has no folder")?.to_path_buf();
+    // Test binaries sit one level down, in deps/.
+    if dir.ends_with("deps") {
+        dir.pop();
+    }
+    let path = dir.join("cpl-actor");
+    if !path.exists() {
+        bail!(
+            "cannot find the cpl-actor binary beside {} (build it with `cargo build -p cpl-actor`, or set CPL_ACTOR_BIN)",
+            me.display()
+        );
+    }
+    Ok(path)
+}
+
+impl ChildActor {
+    fn spawn(&mut self) -> Result<()> {
+        let bin = actor_binary()?;
+        let mut cmd = Command::new(&bin);
+        cmd.args(&self.command);
+        if std::env::var_os("RUST_LOG").is_none() {
+            cmd.env("RUST_LOG", "warn");
+        }
+        // The child dies with its learner, even one killed with SIGKILL.
+        #[cfg(target_os = "linux")]
+        unsafe {
+            use std::os::unix::process::CommandExt;
+            cmd.pre_exec(|| {
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                Ok(())
+            });
+        }
+        let child = cmd.spawn().with_context(|| format!("starting {} {}", bin.display(), self.command.join(" ")))?;
+        tracing::info!(actor = %self.name, pid = child.id(), "started an actor process");
+        self.child = Some(child);
+        self.started = Instant::now();
+        Ok(())
+    }
+
+    /// Restarts the child if it died.
+    fn supervise(&mut self) -> Result<()> {
+        if let Some(c) = &mut self.child
+            && let Ok(Some(status)) = c.try_wait()
+        {
+            self.child = None;
+            if self.started.elapsed() < QUICK_DEATH {
+                self.quick_deaths += 1;
+            } else {
+                self.quick_deaths = 0;
+            }
+            if self.quick_deaths >= MAX_QUICK_DEATHS {
+                bail!(
+                    "the actor process {} ended {} times in a row within {} s of starting (last: {status}); \
+                     its own error is above",
+                    self.name,
+                    self.quick_deaths,
+                    QUICK_DEATH.as_secs()
+                );
+            }
+            tracing::warn!(actor = %self.name, %status, "an actor process ended; restarting it");
+            self.restart_at = Instant::now() + Duration::from_secs(1);
+        }
+        if self.child.is_none() && Instant::now() >= self.restart_at {
+            self.spawn()?;
+        }
+        Ok(())
+    }
+
+    /// SIGTERM, a grace period to flush its spool, then SIGKILL.
+    fn stop(&mut self) {
+        let Some(mut c) = self.child.take() else { return };
+        unsafe {
+            libc::kill(c.id() as i32, libc::SIGTERM);
+        }
+        let deadline = Instant::now() + Duration::from_secs(5);
+        while Instant::now() < deadline {
+            if let Ok(Some(_)) = c.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+}
+
+fn acting_config(run: &Run, spec: &RunSpec, id: usize) -> ActingConfig {
+    // A resumed run draws new worlds rather than replaying old ones.
+    let seed = Rng::derive(run.cfg.train.seed, (run.progress.episodes << 16) | id as u64).next_u64();
+    ActingConfig::from_spec(spec, seed)
+}
+
+fn join_request(name: String, incarnation: u64) -> JoinRequest {
+    JoinRequest { name, incarnation, protocol: PROTOCOL_VERSION, obs_encoding: ENCODING_VERSION }
+}
+
+impl Acting {
+    pub(crate) fn start(run: &Run, mode: &Mode, run_shutdown: Shutdown) -> Result<Acting> {
+        let spec = run_spec(&run.cfg);
+        if run.cfg.run.lockstep && matches!(mode, Mode::Embedded) {
+            let actors = (0..run.cfg.run.actors).map(|id| Actor::new(acting_config(run, &spec, id))).collect();
+            return Ok(Acting::LockStep { actors, next: 0, incarnation: 0, seq: 0 });
+        }
+        let t = &run.cfg.transport;
+        let rules = IngestRules {
+            spec: spec.clone(),
+            agents: run.cfg.env.agents,
+            max_len: (run.cfg.env.max_steps + run.cfg.curriculum.stage1_linger_steps) as usize,
+            actor_timeout: Duration::from_secs_f64(t.actor_timeout_secs),
+        };
+        let log = ReplayLog::open(&run.dir.replay_log())?;
+        let (ingest, queue) = LearnerIngest::new(rules, log, t.queue, run.seen.clone(), run_shutdown);
+        let stats = LiveStats::new(spec.run.clone(), Some(ingest.clone()));
+        stats.set(run.loop_stats());
+        let shutdown = Shutdown::new();
+        let dyn_ingest: Arc<dyn Ingest> = ingest.clone();
+        let (grpc, shm, access) = match mode {
+            Mode::Serve { grpc, shm, access } => (grpc.clone(), shm.clone(), access.clone()),
+            Mode::Embedded => {
+                let shm = (t.kind == TransportChoice::Shm).then(|| spec.run.clone());
+                (Some(t.grpc_addr.clone()), shm, Access::default())
+            }
+        };
+        let endpoints = Endpoints::start(&run.cfg, grpc, shm, &access, dyn_ingest.clone(), stats.clone(), &shutdown)?;
+        let mut publishers = endpoints.publishers();
+        let mut threads = Vec::new();
+        let mut children = Vec::new();
+        if matches!(mode, Mode::Embedded) {
+            match t.kind {
+                TransportChoice::InProcess => {
+                    let slot = WeightsSlot::new();
+                    publishers.push(Box::new(InProcessPublisher::new(slot.clone())));
+                    for id in 0..run.cfg.run.actors {
+                        let request = join_request(format!("thread-{id}"), Rng::new(id as u64).next_u64() ^ rand_seed());
+                        let mut link =
+                            InProcessActor::join(dyn_ingest.clone(), slot.clone(), &request, shutdown.clone())?;
+                        let acting = acting_config(run, &spec, id);
+                        let stop = shutdown.clone();
+                        // Each actor runs its network inside a one-thread
+                        // pool of its own: candle's matmuls go to the
+                        // current rayon pool, and an actor's small per-step
+                        // products queued behind the learner's large ones
+                        // in the global pool made acting several times
+                        // slower.
+                        let pool = rayon::ThreadPoolBuilder::new()
+                            .num_threads(1)
+                            .thread_name(move |_| format!("actor-{id}"))
+                            .build()?;
+                        threads.push(
+                            std::thread::Builder::new()
+                                .name(format!("actor-{id}-main"))
+                                .spawn(move || pool.install(|| Actor::new(acting).run(&mut link, &stop)))?,
+                        );
+                    }
+                }
+                kind => {
+                    let target = match kind {
+                        TransportChoice::Shm => vec!["--shm".to_string(), spec.run.clone()],
+                        _ => vec!["--learner".to_string(), format!("http://{}", endpoints.grpc_addr().context("no gRPC server")?)],
+                    };
+                    for id in 0..run.cfg.run.actors {
+                        let name = format!("{}-actor-{id}", spec.run);
+                        let mut command = vec!["run".to_string(), "--name".to_string(), name.clone()];
+                        command.extend(target.iter().cloned());
+                        command.extend(["--spool".to_string(), t.spool.to_string()]);
+                        let now = Instant::now();
+                        let mut c =
+                            ChildActor { name, command, child: None, restart_at: now, started: now, quick_deaths: 0 };
+                        c.spawn()?;
+                        children.push(c);
+                    }
+                }
+            }
+        }
+        Ok(Acting::Fleet(Box::new(Fleet {
+            ingest,
+            queue: Some(queue),
+            stats,
+            publishers,
+            endpoints,
+            threads,
+            children,
+            shutdown,
+        })))
+    }
+
+    /// Makes `w` the weights of every episode started from now on.
+    pub(crate) fn publish(&mut self, w: Weights) -> Result<()> {
+        match self {
+            Acting::Fleet(f) => {
+                let w = Arc::new(w);
+                f.ingest.set_version(w.version);
+                for p in &mut f.publishers {
+                    p.publish(w.clone()).context("broadcasting weights")?;
+                }
+            }
+            Acting::LockStep { actors, .. } => {
+                let w = Arc::new(w);
+                for a in actors {
+                    a.set_weights(w.clone())?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Between episodes: reports the loop's counters, restarts dead actor
+    /// processes, notices dead actor threads.
+    pub(crate) fn tick(&mut self, run: &Run) -> Result<()> {
+        if let Acting::Fleet(f) = self {
+            f.stats.set(run.loop_stats());
+            for c in &mut f.children {
+                c.supervise()?;
+            }
+            if f.threads.iter().any(|h| h.is_finished()) && !f.shutdown.is_triggered() {
+                bail!("an actor thread stopped unexpectedly");
+            }
+        }
+        Ok(())
+    }
+
+    /// The next episode: one played now (lock-step), or one that arrives
+    /// within 50 ms; `None` if none did.
+    pub(crate) fn next_episode(&mut self, _run: &mut Run) -> Result<Option<Arrival>> {
+        match self {
+            Acting::Fleet(f) => Ok(f.queue.as_mut().and_then(|q| q.recv(Duration::from_millis(50)))),
+            Acting::LockStep { actors, next, incarnation, seq } => {
+                let i = *next;
+                *next = (i + 1) % actors.len();
+                let episode: Episode = actors[i].episode()?;
+                *seq += 1;
+                let origin = Origin { actor: i as u32, incarnation: *incarnation, seq: *seq };
+                Ok(Some(Arrival { envelope: Envelope { origin, episode }, via: TransportKind::InProcess, logged: None }))
+            }
+        }
+    }
+
+    /// The checkpoint at `mark` is written: older log segments may go.
+    pub(crate) fn checkpointed(&self, mark: LogMark) -> Result<()> {
+        if let Acting::Fleet(f) = self {
+            f.ingest.retire_log_before(mark)?;
+        }
+        Ok(())
+    }
+
+    pub(crate) fn stop(&mut self) {
+        if let Acting::Fleet(f) = self {
+            f.shutdown.trigger();
+            // Unblocks an ingest waiting on a full queue; what it holds is
+            // in the log for the next session.
+            f.queue = None;
+            for c in &mut f.children {
+                c.stop();
+            }
+            for h in f.threads.drain(..) {
+                match h.join() {
+                    Ok(Ok(_)) => {}
+                    Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
+                    Err(_) => tracing::warn!("actor thread panicked"),
+                }
+            }
+            f.endpoints.stop();
+        }
+    }
+}
+
+/// A per-process random number, so two runs' actor incarnations differ.
+fn rand_seed() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32)
+}
