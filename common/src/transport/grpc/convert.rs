@@ -1,0 +1,396 @@
+//! The thin mapping between the generated wire types ([`super::proto`]) and
+//! the domain types of [`crate::transport`], so the generated types stay at
+//! the edge: the learner and the actor never see them.
+//!
+//! Going out (domain to wire) cannot fail. Coming in, every number that the
+//! domain keeps narrower than the wire is range-checked, and episodes are
+//! decoded with the one codec ([`crate::codec`]).
+
+use super::proto as pb;
+use crate::codec::{decode_episode, encode_episode};
+use crate::nets::AgentNetConfig;
+use crate::obs::ObsLayout;
+use crate::transport::stats::{ActorInfo, LagBucket, StatsSnapshot, TransportStats};
+use crate::transport::{
+    Envelope, JoinReply, JoinRequest, Origin, RejectReason, RunSpec, TransportKind, Verdict, Weights,
+};
+use std::sync::Arc;
+
+/// Bytes of weights per [`pb::WeightsChunk`]: well under gRPC's default
+/// 4 MiB message limit, large enough that the per-message cost is noise.
+pub const WEIGHTS_CHUNK: usize = 1 << 20;
+
+/// The largest weights file a client reassembles; a header announcing more
+/// is refused before anything is reserved.
+pub const MAX_WEIGHTS_BYTES: u64 = 1 << 30;
+
+/// Something arrived that does not map onto the domain types.
+#[derive(Debug, thiserror::Error, PartialEq, Eq, Clone)]
+pub enum ConvertError {
+    #[error("the join reply carries no run spec")]
+    MissingSpec,
+    #[error("the run spec's model_json is not an agent network config: {0}")]
+    ModelJson(String),
+    #[error("{field} is {value}, more than it can be")]
+    OutOfRange { field: &'static str, value: u64 },
+    #[error("the ack for seq {seq} has verdict {value}, which is not a verdict this side knows")]
+    UnknownVerdict { seq: u64, value: i32 },
+    #[error("weights chunk of version {version}: {detail}")]
+    Chunk { version: u64, detail: String },
+}
+
+fn narrow<T: TryFrom<u64>>(field: &'static str, value: u64) -> Result<T, ConvertError> {
+    T::try_from(value).map_err(|_| ConvertError::OutOfRange { field, value })
+}
+
+// ------------------------------------------------------------------ join
+
+impl From<&JoinRequest> for pb::JoinRequest {
+    fn from(r: &JoinRequest) -> Self {
+        pb::JoinRequest {
+            name: r.name.clone(),
+            incarnation: r.incarnation,
+            protocol: r.protocol,
+            obs_encoding: r.obs_encoding,
+        }
+    }
+}
+
+impl From<pb::JoinRequest> for JoinRequest {
+    fn from(r: pb::JoinRequest) -> Self {
+        JoinRequest { name: r.name, incarnation: r.incarnation, protocol: r.protocol, obs_encoding: r.obs_encoding }
+    }
+}
+
+impl From<&JoinReply> for pb::JoinReply {
+    fn from(r: &JoinReply) -> Self {
+        let s = &r.spec;
+        // An AgentNetConfig is plain data (no maps with non-string keys, no
+        // non-finite floats), so serialising it cannot fail.
+        let model_json = serde_json::to_string(&s.model).unwrap_or_default();
+        pb::JoinReply {
+            actor_id: r.actor,
+            spec: Some(pb::RunSpec {
+                run: s.run.clone(),
+                size: s.size,
+                density_min: s.density_min,
+                density_max: s.density_max,
+                max_steps: s.max_steps,
+                fov: s.layout.fov as u32,
+                index_width: s.layout.index_width as u32,
+                model_json,
+                stage1_linger: s.stage1_linger,
+                seed: s.seed,
+                max_policy_lag: s.max_policy_lag,
+            }),
+            // The server's limit, not the run's: the service fills it in.
+            max_episode_bytes: 0,
+        }
+    }
+}
+
+impl TryFrom<pb::JoinReply> for JoinReply {
+    type Error = ConvertError;
+
+    fn try_from(r: pb::JoinReply) -> Result<Self, ConvertError> {
+        let s = r.spec.ok_or(ConvertError::MissingSpec)?;
+        let model: AgentNetConfig =
+            serde_json::from_str(&s.model_json).map_err(|e| ConvertError::ModelJson(e.to_string()))?;
+        Ok(JoinReply {
+            actor: r.actor_id,
+            spec: RunSpec {
+                run: s.run,
+                size: s.size,
+                density_min: s.density_min,
+                density_max: s.density_max,
+                max_steps: s.max_steps,
+                layout: ObsLayout {
+                    fov: narrow("fov", s.fov.into())?,
+                    index_width: narrow("index_width", s.index_width.into())?,
+                },
+                model,
+                stage1_linger: s.stage1_linger,
+                seed: s.seed,
+                max_policy_lag: s.max_policy_lag,
+            },
+        })
+    }
+}
+
+// -------------------------------------------------------------- episodes
+
+/// The wire form of a stamped episode.
+pub fn episode_to_pb(e: &Envelope) -> pb::Episode {
+    let mut body = Vec::new();
+    encode_episode(&e.episode, &mut body);
+    pb::Episode {
+        actor_id: e.origin.actor,
+        incarnation: e.origin.incarnation,
+        seq: e.origin.seq,
+        weights_version: e.episode.weights_version,
+        stage: e.episode.stage.into(),
+        body,
+    }
+}
+
+/// Decodes an episode's body; the header fields must agree with it (a
+/// disagreement is as malformed as a body that does not decode).
+pub fn envelope_from_pb(e: &pb::Episode) -> Result<Envelope, String> {
+    let episode = decode_episode(&e.body)?;
+    if episode.weights_version != e.weights_version || u32::from(episode.stage) != e.stage {
+        return Err(format!(
+            "header says weights version {} stage {}, the body {} and {}",
+            e.weights_version, e.stage, episode.weights_version, episode.stage
+        ));
+    }
+    Ok(Envelope { origin: Origin { actor: e.actor_id, incarnation: e.incarnation, seq: e.seq }, episode })
+}
+
+pub fn reason_to_pb(r: RejectReason) -> pb::Verdict {
+    match r {
+        RejectReason::Malformed => pb::Verdict::Malformed,
+        RejectReason::Mismatch => pb::Verdict::Mismatch,
+        RejectReason::Stale => pb::Verdict::Stale,
+        RejectReason::Duplicate => pb::Verdict::Duplicate,
+        RejectReason::UnknownActor => pb::Verdict::UnknownActor,
+        RejectReason::Oversized => pb::Verdict::Oversized,
+    }
+}
+
+pub fn ack(seq: u64, v: &Verdict) -> pb::Ack {
+    match v {
+        Verdict::Accepted => pb::Ack { seq, verdict: pb::Verdict::Accepted.into(), detail: String::new() },
+        Verdict::Rejected { reason, detail } => {
+            pb::Ack { seq, verdict: reason_to_pb(*reason).into(), detail: detail.clone() }
+        }
+    }
+}
+
+pub fn verdict_from_ack(a: &pb::Ack) -> Result<Verdict, ConvertError> {
+    let unknown = ConvertError::UnknownVerdict { seq: a.seq, value: a.verdict };
+    let reason = match pb::Verdict::try_from(a.verdict).map_err(|_| unknown.clone())? {
+        pb::Verdict::Accepted => return Ok(Verdict::Accepted),
+        pb::Verdict::Unspecified => return Err(unknown),
+        pb::Verdict::Stale => RejectReason::Stale,
+        pb::Verdict::Duplicate => RejectReason::Duplicate,
+        pb::Verdict::Malformed => RejectReason::Malformed,
+        pb::Verdict::Mismatch => RejectReason::Mismatch,
+        pb::Verdict::UnknownActor => RejectReason::UnknownActor,
+        pb::Verdict::Oversized => RejectReason::Oversized,
+    };
+    Ok(Verdict::Rejected { reason, detail: a.detail.clone() })
+}
+
+pub fn reason_from_name(name: &str) -> Option<RejectReason> {
+    RejectReason::ALL.into_iter().find(|r| r.name() == name)
+}
+
+// --------------------------------------------------------------- weights
+
+/// A broadcast cut into chunks of at most `chunk` bytes (at least one
+/// chunk, empty for an empty file), made as they are taken so only one
+/// chunk's copy exists at a time.
+pub fn weights_chunks(w: &Weights, chunk: usize) -> impl Iterator<Item = pb::WeightsChunk> + '_ {
+    let total = w.safetensors.len();
+    let chunk = chunk.max(1);
+    let count = total.div_ceil(chunk).max(1);
+    (0..count).map(move |i| {
+        let (offset, end) = (i * chunk, ((i + 1) * chunk).min(total));
+        pb::WeightsChunk {
+            version: w.version,
+            stage: w.stage.into(),
+            agents: w.agents as u32,
+            epsilon: w.epsilon,
+            total_bytes: total as u64,
+            offset: offset as u64,
+            data: w.safetensors[offset..end].to_vec(),
+            last: i + 1 == count,
+        }
+    })
+}
+
+/// Puts a broadcast back together from its chunks. A chunk that does not
+/// continue the broadcast under way starts over (a new version, or the
+/// first chunk after a reconnect); inconsistent sizes are errors.
+#[derive(Default)]
+pub struct WeightsAssembler {
+    partial: Option<(pb::WeightsChunk, Vec<u8>)>,
+}
+
+impl WeightsAssembler {
+    /// Takes the next chunk; `Some` once a broadcast is complete.
+    pub fn push(&mut self, mut c: pb::WeightsChunk) -> Result<Option<Weights>, ConvertError> {
+        // What is kept of `c` is its header.
+        let mut piece = std::mem::take(&mut c.data);
+        let fail = |detail: String| ConvertError::Chunk { version: c.version, detail };
+        if c.total_bytes > MAX_WEIGHTS_BYTES {
+            return Err(fail(format!("announces {} bytes, more than the {MAX_WEIGHTS_BYTES} accepted", c.total_bytes)));
+        }
+        if c.offset == 0 {
+            let data = Vec::with_capacity(c.total_bytes as usize);
+            self.partial = Some((c.clone(), data));
+        }
+        let Some((head, data)) = self.partial.as_mut() else {
+            return Err(fail(format!("starts at offset {} with no broadcast under way", c.offset)));
+        };
+        if head.version != c.version || head.total_bytes != c.total_bytes || data.len() as u64 != c.offset {
+            let detail = format!(
+                "offset {} of {} bytes does not continue version {} at {} of {}",
+                c.offset,
+                c.total_bytes,
+                head.version,
+                data.len(),
+                head.total_bytes
+            );
+            self.partial = None;
+            return Err(fail(detail));
+        }
+        if (data.len() + piece.len()) as u64 > c.total_bytes {
+            self.partial = None;
+            return Err(fail(format!("data runs past the announced {} bytes", c.total_bytes)));
+        }
+        data.append(&mut piece);
+        if !c.last {
+            return Ok(None);
+        }
+        let Some((head, data)) = self.partial.take() else { return Ok(None) };
+        if data.len() as u64 != head.total_bytes {
+            return Err(fail(format!("last chunk ends at {} of {} bytes", data.len(), head.total_bytes)));
+        }
+        Ok(Some(Weights {
+            version: head.version,
+            stage: narrow("stage", head.stage.into())?,
+            agents: narrow("agents", head.agents.into())?,
+            epsilon: head.epsilon,
+            safetensors: Arc::new(data),
+        }))
+    }
+}
+
+// ----------------------------------------------------------------- stats
+
+pub fn transport_to_pb(k: Option<TransportKind>) -> pb::Transport {
+    match k {
+        None => pb::Transport::Unspecified,
+        Some(TransportKind::InProcess) => pb::Transport::InProcess,
+        Some(TransportKind::Shm) => pb::Transport::Shm,
+        Some(TransportKind::Grpc) => pb::Transport::Grpc,
+    }
+}
+
+/// Unknown values (a newer learner) read as "not set".
+pub fn transport_from_pb(v: i32) -> Option<TransportKind> {
+    match pb::Transport::try_from(v).ok()? {
+        pb::Transport::Unspecified => None,
+        pb::Transport::InProcess => Some(TransportKind::InProcess),
+        pb::Transport::Shm => Some(TransportKind::Shm),
+        pb::Transport::Grpc => Some(TransportKind::Grpc),
+    }
+}
+
+impl From<&StatsSnapshot> for pb::StatsReply {
+    fn from(s: &StatsSnapshot) -> Self {
+        pb::StatsReply {
+            run: s.run.clone(),
+            stage: s.stage.into(),
+            finished: s.finished,
+            episodes: s.episodes,
+            env_steps: s.env_steps,
+            updates: s.updates,
+            updates_per_sec: s.updates_per_sec,
+            run_seconds: s.run_seconds,
+            success_rate: s.success_rate,
+            success_window: s.success_window,
+            loss: s.loss,
+            q_mean: s.q_mean,
+            replay_episodes: s.replay_episodes,
+            replay_bytes: s.replay_bytes,
+            weights_version: s.weights_version,
+            transports: s
+                .transports
+                .iter()
+                .map(|t| pb::TransportStats {
+                    kind: transport_to_pb(t.kind).into(),
+                    episodes: t.episodes,
+                    bytes: t.bytes,
+                    episodes_per_sec: t.episodes_per_sec,
+                    mb_per_sec: t.mb_per_sec,
+                })
+                .collect(),
+            policy_lag: s.policy_lag.iter().map(|b| pb::LagBucket { max_lag: b.max_lag, count: b.count }).collect(),
+            rejected: s
+                .rejected
+                .iter()
+                .map(|(r, n)| pb::RejectedCount { reason: r.name().to_string(), count: *n })
+                .collect(),
+            actors: s
+                .actors
+                .iter()
+                .map(|a| pb::ActorInfo {
+                    id: a.id,
+                    name: a.name.clone(),
+                    incarnation: a.incarnation,
+                    transport: transport_to_pb(a.transport).into(),
+                    alive: a.alive,
+                    last_seen_secs_ago: a.last_seen_secs_ago,
+                    episodes: a.episodes,
+                    episodes_per_sec: a.episodes_per_sec,
+                    playing_version: a.playing_version,
+                })
+                .collect(),
+        }
+    }
+}
+
+impl TryFrom<pb::StatsReply> for StatsSnapshot {
+    type Error = ConvertError;
+
+    /// Reasons this side does not know (a newer learner) are left out.
+    fn try_from(s: pb::StatsReply) -> Result<Self, ConvertError> {
+        Ok(StatsSnapshot {
+            run: s.run,
+            stage: narrow("stage", s.stage.into())?,
+            finished: s.finished,
+            episodes: s.episodes,
+            env_steps: s.env_steps,
+            updates: s.updates,
+            updates_per_sec: s.updates_per_sec,
+            run_seconds: s.run_seconds,
+            success_rate: s.success_rate,
+            success_window: s.success_window,
+            loss: s.loss,
+            q_mean: s.q_mean,
+            replay_episodes: s.replay_episodes,
+            replay_bytes: s.replay_bytes,
+            weights_version: s.weights_version,
+            transports: s
+                .transports
+                .into_iter()
+                .map(|t| TransportStats {
+                    kind: transport_from_pb(t.kind),
+                    episodes: t.episodes,
+                    bytes: t.bytes,
+                    episodes_per_sec: t.episodes_per_sec,
+                    mb_per_sec: t.mb_per_sec,
+                })
+                .collect(),
+            policy_lag: s.policy_lag.into_iter().map(|b| LagBucket { max_lag: b.max_lag, count: b.count }).collect(),
+            rejected: s.rejected.into_iter().filter_map(|r| Some((reason_from_name(&r.reason)?, r.count))).collect(),
+            actors: s
+                .actors
+                .into_iter()
+                .map(|a| ActorInfo {
+                    id: a.id,
+                    name: a.name,
+                    incarnation: a.incarnation,
+                    transport: transport_from_pb(a.transport),
+                    alive: a.alive,
+                    last_seen_secs_ago: a.last_seen_secs_ago,
+                    episodes: a.episodes,
+                    episodes_per_sec: a.episodes_per_sec,
+                    playing_version: a.playing_version,
+                })
+                .collect(),
+        })
+    }
+}

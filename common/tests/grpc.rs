@@ -1,0 +1,586 @@
+//! The gRPC transport against a real server on 127.0.0.1:0, with a fake
+//! learner (an `Ingest` that records what it got, a fixed `StatsSource`).
+
+#![cfg(feature = "grpc")]
+
+use std::collections::{HashMap, HashSet};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Condvar, Mutex};
+use std::time::{Duration, Instant};
+
+use cpl_common::episode::{Episode, EpisodeRecorder};
+use cpl_common::nets::AgentNetConfig;
+use cpl_common::transport::grpc::proto as pb;
+use cpl_common::transport::grpc::{
+    self, GrpcActor, GrpcClientOptions, GrpcServer, GrpcServerConfig, REJECT_REASON, REJECTED_SEQ, TlsFiles,
+};
+use cpl_common::transport::stats::{ActorInfo, LagBucket, StatsSnapshot, StatsSource, TransportStats};
+use cpl_common::transport::{
+    EpisodeSink, Envelope, Ingest, JoinError, JoinReply, JoinRequest, LinkError, PROTOCOL_VERSION, RejectReason,
+    RunSpec, Shutdown, TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
+};
+use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
+
+/// Generous: the machine is shared and slow; only a hang should hit these.
+const PATIENCE: Duration = Duration::from_secs(60);
+
+// ------------------------------------------------------------ the fakes
+
+/// Records everything; answers like the learner would (duplicates by
+/// `(incarnation, seq)`), optionally holding every `submit` until released
+/// or refusing one seq as a mismatch.
+#[derive(Default)]
+struct FakeIngest {
+    got: Mutex<Vec<(TransportKind, Envelope)>>,
+    seen: Mutex<HashSet<(u64, u64)>>,
+    refused: Mutex<Vec<(Option<u32>, RejectReason, String)>>,
+    joins: Mutex<Vec<JoinRequest>>,
+    ids: Mutex<HashMap<u64, u32>>,
+    heartbeats: AtomicU64,
+    left: Mutex<Vec<u32>>,
+    /// Submits that started (held or not).
+    submits: AtomicU64,
+    hold: Mutex<bool>,
+    released: Condvar,
+    mismatch_seq: Option<u64>,
+}
+
+impl FakeIngest {
+    fn new() -> Arc<FakeIngest> {
+        Arc::new(FakeIngest::default())
+    }
+
+    fn holding() -> Arc<FakeIngest> {
+        let f = FakeIngest::default();
+        *f.hold.lock().unwrap() = true;
+        Arc::new(f)
+    }
+
+    fn release(&self) {
+        *self.hold.lock().unwrap() = false;
+        self.released.notify_all();
+    }
+
+    fn accepted_seqs(&self) -> Vec<u64> {
+        self.got.lock().unwrap().iter().map(|(_, e)| e.origin.seq).collect()
+    }
+
+    fn refused_reasons(&self) -> Vec<RejectReason> {
+        self.refused.lock().unwrap().iter().map(|r| r.1).collect()
+    }
+}
+
+fn spec() -> RunSpec {
+    RunSpec {
+        run: "grpc-test".into(),
+        size: 6,
+        density_min: 0.0,
+        density_max: 0.2,
+        max_steps: 8,
+        layout: ObsLayout { fov: 5, index_width: 2 },
+        model: AgentNetConfig::default(),
+        stage1_linger: 3,
+        seed: 17,
+        max_policy_lag: 4,
+    }
+}
+
+impl Ingest for FakeIngest {
+    fn join(&self, request: &JoinRequest, via: TransportKind) -> Result<JoinReply, JoinError> {
+        assert_eq!(via, TransportKind::Grpc);
+        if request.protocol != PROTOCOL_VERSION {
+            return Err(JoinError::Protocol { actor: request.protocol, learner: PROTOCOL_VERSION });
+        }
+        if request.obs_encoding != cpl_common::obs::ENCODING_VERSION {
+            return Err(JoinError::ObsEncoding {
+                actor: request.obs_encoding,
+                learner: cpl_common::obs::ENCODING_VERSION,
+            });
+        }
+        self.joins.lock().unwrap().push(request.clone());
+        let mut ids = self.ids.lock().unwrap();
+        let next = ids.len() as u32 + 1;
+        let actor = *ids.entry(request.incarnation).or_insert(next);
+        Ok(JoinReply { actor, spec: spec() })
+    }
+
+    fn submit(&self, via: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict> {
+        self.submits.fetch_add(1, Ordering::SeqCst);
+        let mut held = self.hold.lock().unwrap();
+        while *held {
+            held = self.released.wait(held).unwrap();
+        }
+        drop(held);
+        batch
+            .into_iter()
+            .map(|e| {
+                if Some(e.origin.seq) == self.mismatch_seq {
+                    return Verdict::rejected(RejectReason::Mismatch, "not for this run");
+                }
+                if !self.seen.lock().unwrap().insert((e.origin.incarnation, e.origin.seq)) {
+                    return Verdict::rejected(RejectReason::Duplicate, "seen");
+                }
+                self.got.lock().unwrap().push((via, e));
+                Verdict::Accepted
+            })
+            .collect()
+    }
+
+    fn refuse(&self, _via: TransportKind, actor: Option<u32>, reason: RejectReason, detail: &str) {
+        self.refused.lock().unwrap().push((actor, reason, detail.to_string()));
+    }
+
+    fn heartbeat(&self, _actor: u32, _version: u64) {
+        self.heartbeats.fetch_add(1, Ordering::SeqCst);
+    }
+
+    fn left(&self, actor: u32) {
+        self.left.lock().unwrap().push(actor);
+    }
+}
+
+struct FakeStats(StatsSnapshot);
+
+impl StatsSource for FakeStats {
+    fn snapshot(&self) -> StatsSnapshot {
+        self.0.clone()
+    }
+}
+
+/// Every field set, so a dropped field shows.
+fn full_snapshot() -> StatsSnapshot {
+    StatsSnapshot {
+        run: "grpc-test".into(),
+        stage: 2,
+        finished: true,
+        episodes: 11,
+        env_steps: 12,
+        updates: 13,
+        updates_per_sec: 1.5,
+        run_seconds: 2.5,
+        success_rate: 0.75,
+        success_window: 100,
+        loss: 0.125,
+        q_mean: -3.5,
+        replay_episodes: 14,
+        replay_bytes: 15,
+        weights_version: 16,
+        transports: vec![TransportStats {
+            kind: Some(TransportKind::Grpc),
+            episodes: 17,
+            bytes: 18,
+            episodes_per_sec: 4.5,
+            mb_per_sec: 5.5,
+        }],
+        policy_lag: vec![LagBucket { max_lag: 0, count: 3 }, LagBucket { max_lag: u64::MAX, count: 1 }],
+        rejected: RejectReason::ALL.iter().enumerate().map(|(i, &r)| (r, i as u64)).collect(),
+        actors: vec![ActorInfo {
+            id: 1,
+            name: "box-1".into(),
+            incarnation: 99,
+            transport: Some(TransportKind::Grpc),
+            alive: true,
+            last_seen_secs_ago: 0.25,
+            episodes: 19,
+            episodes_per_sec: 6.5,
+            playing_version: 15,
+        }],
+    }
+}
+
+// ------------------------------------------------------------ helpers
+
+fn start(ingest: &Arc<FakeIngest>, cfg: GrpcServerConfig, shutdown: Shutdown) -> GrpcServer {
+    grpc::serve(cfg, ingest.clone(), Arc::new(FakeStats(full_snapshot())), shutdown).expect("server starts")
+}
+
+fn local() -> GrpcServerConfig {
+    GrpcServerConfig::new("127.0.0.1:0".parse().unwrap())
+}
+
+fn url(server: &GrpcServer) -> String {
+    format!("http://{}", server.local_addr())
+}
+
+fn request(incarnation: u64) -> JoinRequest {
+    JoinRequest {
+        name: format!("test-{incarnation}"),
+        incarnation,
+        protocol: PROTOCOL_VERSION,
+        obs_encoding: cpl_common::obs::ENCODING_VERSION,
+    }
+}
+
+fn options() -> GrpcClientOptions {
+    GrpcClientOptions { backoff_min: Duration::from_millis(20), backoff_max: Duration::from_millis(500), ..Default::default() }
+}
+
+/// A short two-agent episode on a 6x6 world.
+fn episode(seed: u64) -> Episode {
+    let inst = WorldSpec { width: 6, height: 6, density: 0.1, agents: 2 }.generate(&mut Rng::new(seed)).unwrap();
+    let mut env = Env::new(&inst, 6);
+    let mut rec = EpisodeRecorder::new(&env, 3, 2);
+    while !env.is_done() {
+        let step = env.step(&[Action::Stay, Action::Stay]);
+        rec.record(&[Action::Stay, Action::Stay], &env, step.team_reward);
+    }
+    rec.finish(&env)
+}
+
+fn weights(version: u64, bytes: usize) -> Arc<Weights> {
+    let data = (0..bytes).map(|i| (i * 31 % 251) as u8).collect();
+    Arc::new(Weights { version, stage: 2, agents: 4, epsilon: 0.25, safetensors: Arc::new(data) })
+}
+
+/// Polls `cond` until it holds or [`PATIENCE`] passed.
+fn eventually(what: &str, mut cond: impl FnMut() -> bool) {
+    let deadline = Instant::now() + PATIENCE;
+    while !cond() {
+        assert!(Instant::now() < deadline, "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+/// A raw client on the generated types, for what the actor never sends.
+async fn raw(addr: SocketAddr) -> pb::learner_client::LearnerClient<tonic::transport::Channel> {
+    pb::learner_client::LearnerClient::connect(format!("http://{addr}")).await.unwrap()
+}
+
+fn raw_join(incarnation: u64) -> pb::JoinRequest {
+    pb::JoinRequest::from(&request(incarnation))
+}
+
+/// Pushes `messages` on a fresh stream and returns the acks and the final
+/// status (`None`: the stream ended OK).
+async fn raw_push(
+    client: &mut pb::learner_client::LearnerClient<tonic::transport::Channel>,
+    messages: Vec<pb::PushRequest>,
+) -> (Vec<pb::Ack>, Option<tonic::Status>) {
+    let mut acks = client.push_episodes(tokio_stream::iter(messages)).await.unwrap().into_inner();
+    let mut got = Vec::new();
+    loop {
+        match acks.message().await {
+            Ok(Some(a)) => got.push(a),
+            Ok(None) => return (got, None),
+            Err(s) => return (got, Some(s)),
+        }
+    }
+}
+
+fn raw_episode(actor: u32, seq: u64, body: Vec<u8>, e: &Episode) -> pb::PushRequest {
+    pb::PushRequest {
+        kind: Some(pb::push_request::Kind::Episode(pb::Episode {
+            actor_id: actor,
+            incarnation: 5,
+            seq,
+            weights_version: e.weights_version,
+            stage: e.stage.into(),
+            body,
+        })),
+    }
+}
+
+fn body(e: &Episode) -> Vec<u8> {
+    let mut out = Vec::new();
+    cpl_common::codec::encode_episode(e, &mut out);
+    out
+}
+
+// ------------------------------------------------------------ tests
+
+#[test]
+fn episodes_are_acked_in_order_with_their_origin() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    let mut actor = GrpcActor::connect(&url(&server), request(41), options(), Shutdown::new()).unwrap();
+    assert_eq!(actor.reply().spec, spec());
+    let id = actor.reply().actor;
+    let sent: Vec<Episode> = (0..20).map(episode).collect();
+    for e in &sent {
+        actor.send(e.clone()).unwrap();
+    }
+    assert_eq!(actor.flush(PATIENCE), 0, "every episode answered");
+    let got = ingest.got.lock().unwrap().clone();
+    assert_eq!(got.len(), 20);
+    for (i, ((via, env), e)) in got.iter().zip(&sent).enumerate() {
+        assert_eq!(*via, TransportKind::Grpc);
+        assert_eq!(env.origin, cpl_common::transport::Origin { actor: id, incarnation: 41, seq: i as u64 });
+        assert_eq!(&env.episode, e);
+    }
+    assert_eq!(actor.counts().sent, 20);
+    drop(actor);
+    eventually("the server to see the actor leave", || ingest.left.lock().unwrap().contains(&id));
+}
+
+#[test]
+fn weights_larger_than_the_message_limit_arrive_whole() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    let mut actor = GrpcActor::connect(&url(&server), request(42), options(), Shutdown::new()).unwrap();
+    let big = weights(7, 6 << 20);
+    server.publisher().publish(big.clone()).unwrap();
+    let got = actor.latest(None).unwrap().expect("the first weights");
+    assert_eq!(got, big);
+    assert_eq!(actor.latest(Some(7)).unwrap(), None, "nothing newer yet");
+    let newer = weights(8, 5 << 20);
+    server.publisher().publish(newer.clone()).unwrap();
+    let mut seen = None;
+    eventually("version 8", || {
+        seen = actor.latest(Some(7)).unwrap();
+        seen.is_some()
+    });
+    assert_eq!(seen.unwrap(), newer);
+}
+
+#[test]
+fn a_late_subscriber_gets_the_newest_weights() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    let mut publisher = server.publisher();
+    publisher.publish(weights(1, 1000)).unwrap();
+    publisher.publish(weights(2, 2000)).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(43), options(), Shutdown::new()).unwrap();
+    assert_eq!(actor.latest(None).unwrap().unwrap(), weights(2, 2000));
+}
+
+#[test]
+fn a_malformed_body_ends_the_stream_and_the_server_serves_on() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    let e = episode(1);
+    let status = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let id = client.join(raw_join(5)).await.unwrap().into_inner().actor_id;
+        let mut truncated = body(&e);
+        truncated.truncate(truncated.len() - 3);
+        let messages = vec![raw_episode(id, 0, body(&e), &e), raw_episode(id, 1, truncated, &e)];
+        let (acks, status) = raw_push(&mut client, messages).await;
+        assert_eq!(acks.len(), 1, "the good episode before it is acked");
+        assert_eq!(acks[0].verdict, pb::Verdict::Accepted as i32);
+        status.expect("an error status")
+    });
+    assert_eq!(status.code(), tonic::Code::InvalidArgument, "{status:?}");
+    assert!(status.message().contains("seq 1") && status.message().contains("malformed"), "{}", status.message());
+    assert_eq!(status.metadata().get(REJECTED_SEQ).unwrap(), "1");
+    assert_eq!(status.metadata().get(REJECT_REASON).unwrap(), "malformed");
+    assert_eq!(ingest.refused_reasons(), vec![RejectReason::Malformed]);
+    // Others are served as before.
+    let mut actor = GrpcActor::connect(&url(&server), request(44), options(), Shutdown::new()).unwrap();
+    actor.send(episode(2)).unwrap();
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(ingest.accepted_seqs(), vec![0, 0]);
+}
+
+#[test]
+fn an_episode_the_learner_finds_faulty_is_dropped_and_the_rest_delivered() {
+    let ingest = Arc::new(FakeIngest { mismatch_seq: Some(2), ..FakeIngest::default() });
+    let server = start(&ingest, local(), Shutdown::new());
+    let mut actor = GrpcActor::connect(&url(&server), request(45), options(), Shutdown::new()).unwrap();
+    for i in 0..5 {
+        actor.send(episode(i)).unwrap();
+    }
+    assert_eq!(actor.flush(PATIENCE), 0, "seq 2 settled as rejected, not resent forever");
+    assert_eq!(actor.counts().rejected, 1);
+    let mut seqs = ingest.accepted_seqs();
+    seqs.sort();
+    assert_eq!(seqs, vec![0, 1, 3, 4]);
+    assert!(ingest.joins.lock().unwrap().len() >= 2, "the actor rejoined after the error");
+}
+
+#[test]
+fn an_oversized_episode_is_resource_exhausted() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, GrpcServerConfig { max_episode_bytes: 100, ..local() }, Shutdown::new());
+    let e = episode(1);
+    assert!(body(&e).len() > 100);
+    let status = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let reply = client.join(raw_join(5)).await.unwrap().into_inner();
+        assert_eq!(reply.max_episode_bytes, 100);
+        let (acks, status) = raw_push(&mut client, vec![raw_episode(reply.actor_id, 0, body(&e), &e)]).await;
+        assert!(acks.is_empty());
+        status.expect("an error status")
+    });
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert_eq!(status.metadata().get(REJECTED_SEQ).unwrap(), "0");
+    assert_eq!(ingest.refused_reasons(), vec![RejectReason::Oversized]);
+    // The actor knows the limit from its join and drops such an episode.
+    let mut actor = GrpcActor::connect(&url(&server), request(46), options(), Shutdown::new()).unwrap();
+    actor.send(e).unwrap();
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(actor.counts().rejected, 1);
+    assert!(ingest.accepted_seqs().is_empty());
+}
+
+#[test]
+fn a_protocol_mismatch_is_refused_at_join_with_the_reason() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    let bad = JoinRequest { protocol: PROTOCOL_VERSION + 98, ..request(47) };
+    match GrpcActor::connect(&url(&server), bad.clone(), options(), Shutdown::new()) {
+        Err(LinkError::Refused(why)) => assert!(why.contains(&format!("protocol version {}", bad.protocol)), "{why}"),
+        Err(e) => panic!("expected a refusal, got {e:?}"),
+        Ok(_) => panic!("expected a refusal, got a joined actor"),
+    }
+    let status = runtime().block_on(async {
+        raw(server.local_addr()).await.join(pb::JoinRequest::from(&bad)).await.expect_err("refused")
+    });
+    assert_eq!(status.code(), tonic::Code::FailedPrecondition);
+}
+
+#[test]
+fn the_token_guards_the_learner_but_not_stats_or_health() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, GrpcServerConfig { token: Some("s3cret".into()), ..local() }, Shutdown::new());
+    let (no_token, wrong_token) = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let none = client.join(raw_join(5)).await.expect_err("no token");
+        let mut with_wrong = tonic::Request::new(raw_join(5));
+        with_wrong.metadata_mut().insert("authorization", "Bearer s3creT".parse().unwrap());
+        let wrong = client.join(with_wrong).await.expect_err("wrong token");
+        (none.code(), wrong.code())
+    });
+    assert_eq!(no_token, tonic::Code::Unauthenticated);
+    assert_eq!(wrong_token, tonic::Code::Unauthenticated);
+    match GrpcActor::connect(&url(&server), request(48), options(), Shutdown::new()) {
+        Err(LinkError::Refused(why)) => assert!(why.contains("Bearer"), "{why}"),
+        Err(e) => panic!("expected a refusal, got {e:?}"),
+        Ok(_) => panic!("joined without the token"),
+    }
+    let opts = GrpcClientOptions { token: Some("s3cret".into()), ..options() };
+    let mut actor = GrpcActor::connect(&url(&server), request(48), opts, Shutdown::new()).unwrap();
+    actor.send(episode(3)).unwrap();
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(grpc::get_stats(&url(&server), &options()).unwrap(), full_snapshot());
+    assert!(grpc::check_health(&url(&server), "cpl.v1.Learner", &options()).unwrap());
+}
+
+/// A self-signed certificate for "localhost" in a fresh directory.
+fn certificate(dir: &str) -> (PathBuf, TlsFiles) {
+    let dir = std::env::temp_dir().join(format!("cpl-grpc-{dir}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let key = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let files = TlsFiles { cert_pem: dir.join("cert.pem"), key_pem: dir.join("key.pem") };
+    std::fs::write(&files.cert_pem, key.cert.pem()).unwrap();
+    std::fs::write(&files.key_pem, key.signing_key.serialize_pem()).unwrap();
+    (files.cert_pem.clone(), files)
+}
+
+#[test]
+fn tls_with_a_self_signed_certificate() {
+    let (ca, files) = certificate("tls");
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, GrpcServerConfig { tls: Some(files), ..local() }, Shutdown::new());
+    let url = format!("https://localhost:{}", server.local_addr().port());
+    let opts = GrpcClientOptions { tls_ca_pem: Some(ca), ..options() };
+    let mut actor = GrpcActor::connect(&url, request(49), opts.clone(), Shutdown::new()).unwrap();
+    for i in 0..3 {
+        actor.send(episode(i)).unwrap();
+    }
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(ingest.accepted_seqs(), vec![0, 1, 2]);
+    assert_eq!(grpc::get_stats(&url, &opts).unwrap(), full_snapshot());
+    // Plaintext against the TLS port does not get through.
+    let plain = format!("http://127.0.0.1:{}", server.local_addr().port());
+    assert!(grpc::get_stats(&plain, &GrpcClientOptions { request_timeout: Duration::from_secs(5), ..options() }).is_err());
+}
+
+#[test]
+fn stats_round_trip_and_watch() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    assert_eq!(grpc::get_stats(&url(&server), &options()).unwrap(), full_snapshot());
+    let mut seen = 0;
+    grpc::watch_stats(&url(&server), &options(), Duration::from_millis(100), &Shutdown::new(), |s| {
+        assert_eq!(s, full_snapshot());
+        seen += 1;
+        seen < 3
+    })
+    .unwrap();
+    assert_eq!(seen, 3);
+}
+
+#[test]
+fn health_reports_serving() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    for service in ["", "cpl.v1.Learner", "cpl.v1.Stats"] {
+        assert!(grpc::check_health(&url(&server), service, &options()).unwrap(), "{service:?}");
+    }
+    let unknown = grpc::check_health(&url(&server), "cpl.v1.Nothing", &options()).unwrap_err();
+    assert!(unknown.to_string().contains("NotFound"), "{unknown}");
+}
+
+#[test]
+fn reflection_lists_the_services() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    let ask = |m: MessageRequest| ServerReflectionRequest { host: String::new(), message_request: Some(m) };
+    let answers = runtime().block_on(async {
+        let mut client = ServerReflectionClient::connect(url(&server)).await.unwrap();
+        let requests = vec![ask(MessageRequest::ListServices(String::new())), ask(MessageRequest::FileContainingSymbol("cpl.v1.Stats".into()))];
+        let mut stream = client.server_reflection_info(tokio_stream::iter(requests)).await.unwrap().into_inner();
+        let mut answers = Vec::new();
+        while let Some(r) = stream.message().await.unwrap() {
+            answers.push(r.message_response.unwrap());
+        }
+        answers
+    });
+    let MessageResponse::ListServicesResponse(list) = &answers[0] else { panic!("{:?}", answers[0]) };
+    let names: Vec<&str> = list.service.iter().map(|s| s.name.as_str()).collect();
+    for name in ["cpl.v1.Learner", "cpl.v1.Stats", "grpc.health.v1.Health"] {
+        assert!(names.contains(&name), "{name} missing from {names:?}");
+    }
+    let MessageResponse::FileDescriptorResponse(files) = &answers[1] else { panic!("{:?}", answers[1]) };
+    assert!(!files.file_descriptor_proto.is_empty());
+}
+
+#[test]
+fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
+    let first = FakeIngest::holding();
+    let server = start(&first, local(), Shutdown::new());
+    let addr = server.local_addr();
+    let mut actor = GrpcActor::connect(&url(&server), request(50), options(), Shutdown::new()).unwrap();
+    for i in 0..5 {
+        actor.send(episode(i)).unwrap();
+    }
+    eventually("the first learner to hold a submit", || first.submits.load(Ordering::SeqCst) > 0);
+    server.stop().unwrap();
+    // Its answers, if it ever gives them, go nowhere.
+    first.release();
+    assert_eq!(actor.counts().waiting, 5, "nothing was acknowledged");
+
+    let second = FakeIngest::new();
+    let restarted = start(&second, GrpcServerConfig::new(addr), Shutdown::new());
+    for i in 5..8 {
+        actor.send(episode(i)).unwrap();
+    }
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(second.accepted_seqs(), (0..8).collect::<Vec<_>>(), "resent in order, then the new ones");
+    let joins = second.joins.lock().unwrap().clone();
+    assert!(!joins.is_empty() && joins.iter().all(|j| j.incarnation == 50 && j.name == "test-50"), "{joins:?}");
+    drop(restarted);
+}
+
+#[test]
+fn the_run_shutdown_stops_server_and_actor() {
+    let ingest = FakeIngest::new();
+    let shutdown = Shutdown::new();
+    let server = start(&ingest, local(), shutdown.clone());
+    let mut actor = GrpcActor::connect(&url(&server), request(51), options(), shutdown.clone()).unwrap();
+    let waiter = std::thread::spawn(move || actor.latest(None));
+    shutdown.trigger();
+    assert_eq!(waiter.join().unwrap(), Err(LinkError::Shutdown));
+    server.wait().unwrap();
+}
