@@ -528,7 +528,8 @@ fn reflection_lists_the_services() {
     let server = start(&ingest, local(), Shutdown::new());
     let ask = |m: MessageRequest| ServerReflectionRequest { host: String::new(), message_request: Some(m) };
     let answers = runtime().block_on(async {
-        let mut client = ServerReflectionClient::connect(url(&server)).await.unwrap();
+        let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
+        let mut client = ServerReflectionClient::new(channel);
         let requests = vec![ask(MessageRequest::ListServices(String::new())), ask(MessageRequest::FileContainingSymbol("cpl.v1.Stats".into()))];
         let mut stream = client.server_reflection_info(tokio_stream::iter(requests)).await.unwrap().into_inner();
         let mut answers = Vec::new();
