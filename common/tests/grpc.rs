@@ -18,7 +18,7 @@ use cpl_common::transport::grpc::{
 };
 use cpl_common::transport::stats::{ActorInfo, LagBucket, StatsSnapshot, StatsSource, TransportStats};
 use cpl_common::transport::{
-    EpisodeSink, Envelope, Ingest, JoinError, JoinReply, JoinRequest, LinkError, PROTOCOL_VERSION, RejectReason,
+    Envelope, EpisodeSink, Ingest, JoinError, JoinReply, JoinRequest, LinkError, PROTOCOL_VERSION, RejectReason,
     RunSpec, Shutdown, TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
 };
 use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
@@ -214,7 +214,11 @@ fn request(incarnation: u64) -> JoinRequest {
 }
 
 fn options() -> GrpcClientOptions {
-    GrpcClientOptions { backoff_min: Duration::from_millis(20), backoff_max: Duration::from_millis(500), ..Default::default() }
+    GrpcClientOptions {
+        backoff_min: Duration::from_millis(20),
+        backoff_max: Duration::from_millis(500),
+        ..Default::default()
+    }
 }
 
 /// A short two-agent episode on a 6x6 world.
@@ -488,7 +492,9 @@ fn tls_with_a_self_signed_certificate() {
     assert_eq!(grpc::get_stats(&url, &opts).unwrap(), full_snapshot());
     // Plaintext against the TLS port does not get through.
     let plain = format!("http://127.0.0.1:{}", server.local_addr().port());
-    assert!(grpc::get_stats(&plain, &GrpcClientOptions { request_timeout: Duration::from_secs(5), ..options() }).is_err());
+    assert!(
+        grpc::get_stats(&plain, &GrpcClientOptions { request_timeout: Duration::from_secs(5), ..options() }).is_err()
+    );
 }
 
 #[test]
@@ -519,10 +525,10 @@ fn health_reports_serving() {
 
 #[test]
 fn reflection_lists_the_services() {
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
 
     let ingest = FakeIngest::new();
     let server = start(&ingest, local(), Shutdown::new());
@@ -530,7 +536,10 @@ fn reflection_lists_the_services() {
     let answers = runtime().block_on(async {
         let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
         let mut client = ServerReflectionClient::new(channel);
-        let requests = vec![ask(MessageRequest::ListServices(String::new())), ask(MessageRequest::FileContainingSymbol("cpl.v1.Stats".into()))];
+        let requests = vec![
+            ask(MessageRequest::ListServices(String::new())),
+            ask(MessageRequest::FileContainingSymbol("cpl.v1.Stats".into())),
+        ];
         let mut stream = client.server_reflection_info(tokio_stream::iter(requests)).await.unwrap().into_inner();
         let mut answers = Vec::new();
         while let Some(r) = stream.message().await.unwrap() {

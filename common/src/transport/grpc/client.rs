@@ -37,8 +37,7 @@ use crate::transport::in_process::WeightsSlot;
 use crate::transport::spool::Spool;
 use crate::transport::stats::StatsSnapshot;
 use crate::transport::{
-    EpisodeSink, Envelope, JoinReply, JoinRequest, LinkError, RejectReason, Shutdown, Verdict, Weights,
-    WeightsSource,
+    Envelope, EpisodeSink, JoinReply, JoinRequest, LinkError, RejectReason, Shutdown, Verdict, Weights, WeightsSource,
 };
 
 /// Between heartbeats; the learner ends a stream silent for much longer.
@@ -155,10 +154,8 @@ async fn connect_channel(url: &str, opts: &GrpcClientOptions) -> Result<(Channel
         let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem));
         endpoint = endpoint.tls_config(tls).map_err(|e| bad_url(format!("TLS: {e}")))?;
     }
-    let channel = endpoint
-        .connect()
-        .await
-        .map_err(|e| ClientError::Connect { url: url.to_string(), detail: error_chain(&e) })?;
+    let channel =
+        endpoint.connect().await.map_err(|e| ClientError::Connect { url: url.to_string(), detail: error_chain(&e) })?;
     Ok((channel, auth))
 }
 
@@ -204,10 +201,9 @@ fn block_on<T>(f: impl Future<Output = Result<T, ClientError>>) -> Result<T, Cli
 pub async fn get_stats_async(url: &str, opts: &GrpcClientOptions) -> Result<StatsSnapshot, ClientError> {
     let (channel, auth) = connect_channel(url, opts).await?;
     let mut client = StatsClient::with_interceptor(channel, auth);
-    let reply = unary("GetStats", url, opts.request_timeout, pb::GetStatsRequest {}, async |r| {
-        client.get_stats(r).await
-    })
-    .await?;
+    let reply =
+        unary("GetStats", url, opts.request_timeout, pb::GetStatsRequest {}, async |r| client.get_stats(r).await)
+            .await?;
     StatsSnapshot::try_from(reply).map_err(|source| ClientError::Convert { call: "GetStats", url: url.into(), source })
 }
 
@@ -238,8 +234,11 @@ pub fn watch_stats(
                 next = stream.message() => next.map_err(failed)?,
             };
             let Some(reply) = next else { return Ok(()) };
-            let snapshot = StatsSnapshot::try_from(reply)
-                .map_err(|source| ClientError::Convert { call, url: url.to_string(), source })?;
+            let snapshot = StatsSnapshot::try_from(reply).map_err(|source| ClientError::Convert {
+                call,
+                url: url.to_string(),
+                source,
+            })?;
             if !each(snapshot) {
                 return Ok(());
             }
@@ -321,7 +320,9 @@ impl GrpcActor {
             })
             .map_err(|e| LinkError::Closed(format!("cannot start the gRPC client thread: {e}")))?;
         match joined_rx.blocking_recv() {
-            Ok(Ok(reply)) => Ok(GrpcActor { spool, slot, reply, playing, episodes, stop, failure, thread: Some(thread) }),
+            Ok(Ok(reply)) => {
+                Ok(GrpcActor { spool, slot, reply, playing, episodes, stop, failure, thread: Some(thread) })
+            }
             answer => {
                 stop.trigger();
                 let _ = thread.join();
@@ -510,8 +511,11 @@ impl Link {
         let reply =
             unary("Join", &self.url, self.opts.request_timeout, request, async |r| client.join(r).await).await?;
         let max_episode_bytes = reply.max_episode_bytes;
-        let reply = JoinReply::try_from(reply)
-            .map_err(|source| ClientError::Convert { call: "Join", url: self.url.clone(), source })?;
+        let reply = JoinReply::try_from(reply).map_err(|source| ClientError::Convert {
+            call: "Join",
+            url: self.url.clone(),
+            source,
+        })?;
         Ok((Joined { client, actor: reply.actor, max_episode_bytes }, reply))
     }
 
@@ -522,16 +526,14 @@ impl Link {
         let Joined { mut client, actor, max_episode_bytes } = joined;
         let broken = |why: String| End::Broken { why, progress: false };
         let (out, out_rx) = mpsc::channel(OUT_QUEUE);
-        let mut acks = match tokio::time::timeout(
-            self.opts.request_timeout,
-            client.push_episodes(ReceiverStream::new(out_rx)),
-        )
-        .await
-        {
-            Ok(Ok(r)) => r.into_inner(),
-            Ok(Err(status)) => return self.stream_error("PushEpisodes", status, false),
-            Err(_) => return broken("the episode stream did not open in time".into()),
-        };
+        let mut acks =
+            match tokio::time::timeout(self.opts.request_timeout, client.push_episodes(ReceiverStream::new(out_rx)))
+                .await
+            {
+                Ok(Ok(r)) => r.into_inner(),
+                Ok(Err(status)) => return self.stream_error("PushEpisodes", status, false),
+                Err(_) => return broken("the episode stream did not open in time".into()),
+            };
         let have_version = self.slot.get().map(|w| w.version);
         let mut weights = match client.subscribe_weights(pb::SubscribeRequest { actor_id: actor, have_version }).await {
             Ok(r) => r.into_inner(),
@@ -594,7 +596,13 @@ impl Link {
     /// Sends one episode stamped with this session's actor id; an episode
     /// over the learner's limit is dropped here (settled as oversized)
     /// rather than sent to end the stream. False if the stream is gone.
-    async fn send_episode(&mut self, out: &mpsc::Sender<pb::PushRequest>, mut e: Envelope, actor: u32, max: u64) -> bool {
+    async fn send_episode(
+        &mut self,
+        out: &mpsc::Sender<pb::PushRequest>,
+        mut e: Envelope,
+        actor: u32,
+        max: u64,
+    ) -> bool {
         e.origin.actor = actor;
         let seq = e.origin.seq;
         self.sent_up_to = Some(self.sent_up_to.map_or(seq, |s| s.max(seq)));

@@ -288,57 +288,32 @@ pub fn transport_from_pb(v: i32) -> Option<TransportKind> {
     }
 }
 
+/// Builds `$ty` from `$src`: the listed fields, which have the same name
+/// and type on both sides (and are `Copy` when `$src` is a borrow), moved
+/// or copied over; then the fields that need a mapping. Both directions of
+/// a message list their fields once each, so a field left out fails to
+/// compile rather than travelling as zero.
+macro_rules! mirror {
+    ($($ty:ident)::+ { $src:ident.[$($f:ident),*] $(; $($rest:tt)*)? }) => {
+        $($ty)::+ { $($f: $src.$f,)* $($($rest)*)? }
+    };
+}
+
 impl From<&StatsSnapshot> for pb::StatsReply {
     fn from(s: &StatsSnapshot) -> Self {
-        pb::StatsReply {
+        mirror!(pb::StatsReply { s.[finished, episodes, env_steps, updates, updates_per_sec, run_seconds, success_rate,
+            success_window, loss, q_mean, replay_episodes, replay_bytes, weights_version];
             run: s.run.clone(),
             stage: s.stage.into(),
-            finished: s.finished,
-            episodes: s.episodes,
-            env_steps: s.env_steps,
-            updates: s.updates,
-            updates_per_sec: s.updates_per_sec,
-            run_seconds: s.run_seconds,
-            success_rate: s.success_rate,
-            success_window: s.success_window,
-            loss: s.loss,
-            q_mean: s.q_mean,
-            replay_episodes: s.replay_episodes,
-            replay_bytes: s.replay_bytes,
-            weights_version: s.weights_version,
-            transports: s
-                .transports
-                .iter()
-                .map(|t| pb::TransportStats {
-                    kind: transport_to_pb(t.kind).into(),
-                    episodes: t.episodes,
-                    bytes: t.bytes,
-                    episodes_per_sec: t.episodes_per_sec,
-                    mb_per_sec: t.mb_per_sec,
-                })
-                .collect(),
-            policy_lag: s.policy_lag.iter().map(|b| pb::LagBucket { max_lag: b.max_lag, count: b.count }).collect(),
-            rejected: s
-                .rejected
-                .iter()
-                .map(|(r, n)| pb::RejectedCount { reason: r.name().to_string(), count: *n })
-                .collect(),
-            actors: s
-                .actors
-                .iter()
-                .map(|a| pb::ActorInfo {
-                    id: a.id,
-                    name: a.name.clone(),
-                    incarnation: a.incarnation,
-                    transport: transport_to_pb(a.transport).into(),
-                    alive: a.alive,
-                    last_seen_secs_ago: a.last_seen_secs_ago,
-                    episodes: a.episodes,
-                    episodes_per_sec: a.episodes_per_sec,
-                    playing_version: a.playing_version,
-                })
-                .collect(),
-        }
+            transports: s.transports.iter().map(|t| mirror!(pb::TransportStats {
+                t.[episodes, bytes, episodes_per_sec, mb_per_sec]; kind: transport_to_pb(t.kind).into() })).collect(),
+            policy_lag: s.policy_lag.iter().map(|b| mirror!(pb::LagBucket { b.[max_lag, count] })).collect(),
+            rejected: s.rejected.iter().map(|(r, n)| pb::RejectedCount { reason: r.name().to_string(), count: *n }).collect(),
+            actors: s.actors.iter().map(|a| mirror!(pb::ActorInfo {
+                a.[id, incarnation, alive, last_seen_secs_ago, episodes, episodes_per_sec, playing_version];
+                name: a.name.clone(),
+                transport: transport_to_pb(a.transport).into() })).collect(),
+        })
     }
 }
 
@@ -347,50 +322,16 @@ impl TryFrom<pb::StatsReply> for StatsSnapshot {
 
     /// Reasons this side does not know (a newer learner) are left out.
     fn try_from(s: pb::StatsReply) -> Result<Self, ConvertError> {
-        Ok(StatsSnapshot {
-            run: s.run,
+        Ok(mirror!(StatsSnapshot { s.[run, finished, episodes, env_steps, updates, updates_per_sec, run_seconds,
+            success_rate, success_window, loss, q_mean, replay_episodes, replay_bytes, weights_version];
             stage: narrow("stage", s.stage.into())?,
-            finished: s.finished,
-            episodes: s.episodes,
-            env_steps: s.env_steps,
-            updates: s.updates,
-            updates_per_sec: s.updates_per_sec,
-            run_seconds: s.run_seconds,
-            success_rate: s.success_rate,
-            success_window: s.success_window,
-            loss: s.loss,
-            q_mean: s.q_mean,
-            replay_episodes: s.replay_episodes,
-            replay_bytes: s.replay_bytes,
-            weights_version: s.weights_version,
-            transports: s
-                .transports
-                .into_iter()
-                .map(|t| TransportStats {
-                    kind: transport_from_pb(t.kind),
-                    episodes: t.episodes,
-                    bytes: t.bytes,
-                    episodes_per_sec: t.episodes_per_sec,
-                    mb_per_sec: t.mb_per_sec,
-                })
-                .collect(),
-            policy_lag: s.policy_lag.into_iter().map(|b| LagBucket { max_lag: b.max_lag, count: b.count }).collect(),
+            transports: s.transports.into_iter().map(|t| mirror!(TransportStats {
+                t.[episodes, bytes, episodes_per_sec, mb_per_sec]; kind: transport_from_pb(t.kind) })).collect(),
+            policy_lag: s.policy_lag.into_iter().map(|b| mirror!(LagBucket { b.[max_lag, count] })).collect(),
             rejected: s.rejected.into_iter().filter_map(|r| Some((reason_from_name(&r.reason)?, r.count))).collect(),
-            actors: s
-                .actors
-                .into_iter()
-                .map(|a| ActorInfo {
-                    id: a.id,
-                    name: a.name,
-                    incarnation: a.incarnation,
-                    transport: transport_from_pb(a.transport),
-                    alive: a.alive,
-                    last_seen_secs_ago: a.last_seen_secs_ago,
-                    episodes: a.episodes,
-                    episodes_per_sec: a.episodes_per_sec,
-                    playing_version: a.playing_version,
-                })
-                .collect(),
-        })
+            actors: s.actors.into_iter().map(|a| mirror!(ActorInfo {
+                a.[id, name, incarnation, alive, last_seen_secs_ago, episodes, episodes_per_sec, playing_version];
+                transport: transport_from_pb(a.transport) })).collect(),
+        }))
     }
 }

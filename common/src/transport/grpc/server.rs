@@ -163,7 +163,8 @@ pub fn serve(
     stats: Arc<dyn StatsSource>,
     shutdown: Shutdown,
 ) -> Result<GrpcServer, GrpcError> {
-    let listener = std::net::TcpListener::bind(cfg.addr).map_err(|source| GrpcError::Bind { addr: cfg.addr, source })?;
+    let listener =
+        std::net::TcpListener::bind(cfg.addr).map_err(|source| GrpcError::Bind { addr: cfg.addr, source })?;
     let io = |what| move |source| GrpcError::Io { what, source };
     listener.set_nonblocking(true).map_err(io("making the listener non-blocking"))?;
     let local_addr = listener.local_addr().map_err(io("reading the bound address"))?;
