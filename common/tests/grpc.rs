@@ -39,6 +39,8 @@ struct FakeIngest {
     joins: Mutex<Vec<JoinRequest>>,
     ids: Mutex<HashMap<u64, u32>>,
     heartbeats: AtomicU64,
+    /// The version named by the latest heartbeat.
+    playing: AtomicU64,
     left: Mutex<Vec<u32>>,
     /// Submits that started (held or not).
     submits: AtomicU64,
@@ -132,7 +134,8 @@ impl Ingest for FakeIngest {
         self.refused.lock().unwrap().push((actor, reason, detail.to_string()));
     }
 
-    fn heartbeat(&self, _actor: u32, _version: u64) {
+    fn heartbeat(&self, _actor: u32, version: u64) {
+        self.playing.store(version, Ordering::SeqCst);
         self.heartbeats.fetch_add(1, Ordering::SeqCst);
     }
 
@@ -238,6 +241,18 @@ fn weights(version: u64, bytes: usize) -> Arc<Weights> {
     Arc::new(Weights { version, stage: 2, agents: 4, epsilon: 0.25, safetensors: Arc::new(data) })
 }
 
+/// A shutdown that triggers after [`PATIENCE`]: an actor waiting on
+/// something that never comes fails the test instead of hanging it.
+fn watchdog() -> Shutdown {
+    let s = Shutdown::new();
+    let fire = s.clone();
+    std::thread::spawn(move || {
+        std::thread::sleep(PATIENCE);
+        fire.trigger();
+    });
+    s
+}
+
 /// Polls `cond` until it holds or [`PATIENCE`] passed.
 fn eventually(what: &str, mut cond: impl FnMut() -> bool) {
     let deadline = Instant::now() + PATIENCE;
@@ -302,7 +317,7 @@ fn body(e: &Episode) -> Vec<u8> {
 fn episodes_are_acked_in_order_with_their_origin() {
     let ingest = FakeIngest::new();
     let server = start(&ingest, local(), Shutdown::new());
-    let mut actor = GrpcActor::connect(&url(&server), request(41), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(41), options(), watchdog()).unwrap();
     assert_eq!(actor.reply().spec, spec());
     let id = actor.reply().actor;
     let sent: Vec<Episode> = (0..20).map(episode).collect();
@@ -326,7 +341,7 @@ fn episodes_are_acked_in_order_with_their_origin() {
 fn weights_larger_than_the_message_limit_arrive_whole() {
     let ingest = FakeIngest::new();
     let server = start(&ingest, local(), Shutdown::new());
-    let mut actor = GrpcActor::connect(&url(&server), request(42), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(42), options(), watchdog()).unwrap();
     let big = weights(7, 6 << 20);
     server.publisher().publish(big.clone()).unwrap();
     let got = actor.latest(None).unwrap().expect("the first weights");
@@ -349,8 +364,13 @@ fn a_late_subscriber_gets_the_newest_weights() {
     let mut publisher = server.publisher();
     publisher.publish(weights(1, 1000)).unwrap();
     publisher.publish(weights(2, 2000)).unwrap();
-    let mut actor = GrpcActor::connect(&url(&server), request(43), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(43), options(), watchdog()).unwrap();
     assert_eq!(actor.latest(None).unwrap().unwrap(), weights(2, 2000));
+    // With no episode to send, the heartbeats say it is alive and what it plays.
+    actor.playing(2);
+    eventually("a heartbeat naming version 2", || ingest.playing.load(Ordering::SeqCst) == 2);
+    let beats = ingest.heartbeats.load(Ordering::SeqCst);
+    eventually("another heartbeat", || ingest.heartbeats.load(Ordering::SeqCst) > beats);
 }
 
 #[test]
@@ -375,7 +395,7 @@ fn a_malformed_body_ends_the_stream_and_the_server_serves_on() {
     assert_eq!(status.metadata().get(REJECT_REASON).unwrap(), "malformed");
     assert_eq!(ingest.refused_reasons(), vec![RejectReason::Malformed]);
     // Others are served as before.
-    let mut actor = GrpcActor::connect(&url(&server), request(44), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(44), options(), watchdog()).unwrap();
     actor.send(episode(2)).unwrap();
     assert_eq!(actor.flush(PATIENCE), 0);
     assert_eq!(ingest.accepted_seqs(), vec![0, 0]);
@@ -385,7 +405,7 @@ fn a_malformed_body_ends_the_stream_and_the_server_serves_on() {
 fn an_episode_the_learner_finds_faulty_is_dropped_and_the_rest_delivered() {
     let ingest = Arc::new(FakeIngest { mismatch_seq: Some(2), ..FakeIngest::default() });
     let server = start(&ingest, local(), Shutdown::new());
-    let mut actor = GrpcActor::connect(&url(&server), request(45), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(45), options(), watchdog()).unwrap();
     for i in 0..5 {
         actor.send(episode(i)).unwrap();
     }
@@ -415,7 +435,7 @@ fn an_oversized_episode_is_resource_exhausted() {
     assert_eq!(status.metadata().get(REJECTED_SEQ).unwrap(), "0");
     assert_eq!(ingest.refused_reasons(), vec![RejectReason::Oversized]);
     // The actor knows the limit from its join and drops such an episode.
-    let mut actor = GrpcActor::connect(&url(&server), request(46), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(46), options(), watchdog()).unwrap();
     actor.send(e).unwrap();
     assert_eq!(actor.flush(PATIENCE), 0);
     assert_eq!(actor.counts().rejected, 1);
@@ -427,7 +447,7 @@ fn a_protocol_mismatch_is_refused_at_join_with_the_reason() {
     let ingest = FakeIngest::new();
     let server = start(&ingest, local(), Shutdown::new());
     let bad = JoinRequest { protocol: PROTOCOL_VERSION + 98, ..request(47) };
-    match GrpcActor::connect(&url(&server), bad.clone(), options(), Shutdown::new()) {
+    match GrpcActor::connect(&url(&server), bad.clone(), options(), watchdog()) {
         Err(LinkError::Refused(why)) => assert!(why.contains(&format!("protocol version {}", bad.protocol)), "{why}"),
         Err(e) => panic!("expected a refusal, got {e:?}"),
         Ok(_) => panic!("expected a refusal, got a joined actor"),
@@ -452,13 +472,13 @@ fn the_token_guards_the_learner_but_not_stats_or_health() {
     });
     assert_eq!(no_token, tonic::Code::Unauthenticated);
     assert_eq!(wrong_token, tonic::Code::Unauthenticated);
-    match GrpcActor::connect(&url(&server), request(48), options(), Shutdown::new()) {
+    match GrpcActor::connect(&url(&server), request(48), options(), watchdog()) {
         Err(LinkError::Refused(why)) => assert!(why.contains("Bearer"), "{why}"),
         Err(e) => panic!("expected a refusal, got {e:?}"),
         Ok(_) => panic!("joined without the token"),
     }
     let opts = GrpcClientOptions { token: Some("s3cret".into()), ..options() };
-    let mut actor = GrpcActor::connect(&url(&server), request(48), opts, Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(48), opts, watchdog()).unwrap();
     actor.send(episode(3)).unwrap();
     assert_eq!(actor.flush(PATIENCE), 0);
     assert_eq!(grpc::get_stats(&url(&server), &options()).unwrap(), full_snapshot());
@@ -483,7 +503,7 @@ fn tls_with_a_self_signed_certificate() {
     let server = start(&ingest, GrpcServerConfig { tls: Some(files), ..local() }, Shutdown::new());
     let url = format!("https://localhost:{}", server.local_addr().port());
     let opts = GrpcClientOptions { tls_ca_pem: Some(ca), ..options() };
-    let mut actor = GrpcActor::connect(&url, request(49), opts.clone(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url, request(49), opts.clone(), watchdog()).unwrap();
     for i in 0..3 {
         actor.send(episode(i)).unwrap();
     }
@@ -503,7 +523,7 @@ fn stats_round_trip_and_watch() {
     let server = start(&ingest, local(), Shutdown::new());
     assert_eq!(grpc::get_stats(&url(&server), &options()).unwrap(), full_snapshot());
     let mut seen = 0;
-    grpc::watch_stats(&url(&server), &options(), Duration::from_millis(100), &Shutdown::new(), |s| {
+    grpc::watch_stats(&url(&server), &options(), Duration::from_millis(100), &watchdog(), |s| {
         assert_eq!(s, full_snapshot());
         seen += 1;
         seen < 3
@@ -561,7 +581,7 @@ fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
     let first = FakeIngest::holding();
     let server = start(&first, local(), Shutdown::new());
     let addr = server.local_addr();
-    let mut actor = GrpcActor::connect(&url(&server), request(50), options(), Shutdown::new()).unwrap();
+    let mut actor = GrpcActor::connect(&url(&server), request(50), options(), watchdog()).unwrap();
     for i in 0..5 {
         actor.send(episode(i)).unwrap();
     }
