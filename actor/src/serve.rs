@@ -16,6 +16,8 @@ use cpl_common::transport::{
     ActorLink, EpisodeSink, JoinReply, JoinRequest, LinkError, PROTOCOL_VERSION, Shutdown, Weights, WeightsSource,
 };
 
+use cpl_common::transport::grpc::{GrpcActor, GrpcClientOptions};
+
 use crate::acting::{ActingConfig, Actor, ActorStats};
 
 /// Where the learner is.
@@ -68,8 +70,24 @@ fn incarnation() -> u64 {
 }
 
 fn connect(opts: &ActorOptions, request: JoinRequest, shutdown: &Shutdown) -> Result<(Box<dyn ActorLink>, JoinReply)> {
-    let _ = (opts, request, shutdown);
-    bail!("not wired yet")
+    match &opts.learner {
+        LearnerAddr::Grpc { url, token, tls_ca } => {
+            let o = GrpcClientOptions {
+                token: token.clone(),
+                tls_ca_pem: tls_ca.clone(),
+                spool_capacity: opts.spool,
+                ..GrpcClientOptions::default()
+            };
+            let link = GrpcActor::connect(url, request, o, shutdown.clone())
+                .with_context(|| format!("joining the learner at {url}"))?;
+            let reply = link.reply().clone();
+            Ok((Box::new(link), reply))
+        }
+        LearnerAddr::Shm { run } => {
+            let _ = run;
+            bail!("not wired yet")
+        }
+    }
 }
 
 /// Plays for the learner until `shutdown`; then waits briefly for the

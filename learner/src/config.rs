@@ -255,7 +255,10 @@ pub struct TransportConfig {
     /// The run's name in iceoryx2 service names (`cpl/<name>/...`), so two
     /// runs on one host do not meet; empty: the run folder's name.
     pub name: String,
-    /// Where `train` with `kind = "grpc"` listens; port 0 picks a free one.
+    /// Where `train` serves gRPC: the `Stats` service always, and the
+    /// actors too with `kind = "grpc"`. If the port is taken, `train`
+    /// takes a free one; either way the URL is written to
+    /// `<out_dir>/learner.url`. (`serve` listens where `--grpc` says.)
     pub grpc_addr: String,
     /// Episodes played with weights more than this many versions (updates)
     /// older than the newest are dropped and counted as stale, since
@@ -280,7 +283,7 @@ impl Default for TransportConfig {
         TransportConfig {
             kind: TransportChoice::Shm,
             name: String::new(),
-            grpc_addr: "127.0.0.1:0".into(),
+            grpc_addr: "127.0.0.1:50051".into(),
             max_policy_lag: 1000,
             queue: 8,
             spool: 8,

@@ -2,15 +2,17 @@
 //! `Stats` services, health, reflection) and the iceoryx2 server, wired to
 //! one ingest and one stats source.
 
-use std::net::SocketAddr;
+use std::net::{SocketAddr, ToSocketAddrs};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::Result;
+use anyhow::{Context, Result, bail};
+use cpl_common::transport::grpc::{GrpcError, GrpcServer, GrpcServerConfig, TlsFiles, serve};
 use cpl_common::transport::stats::StatsSource;
 use cpl_common::transport::{Ingest, Shutdown, WeightsPublisher};
 
 use crate::config::TrainConfig;
+use crate::run_dir::RunDir;
 
 /// Who may act for the run, and how the gRPC server proves who it is.
 #[derive(Clone, Debug, Default)]
@@ -22,33 +24,84 @@ pub struct Access {
     pub tls: Option<(PathBuf, PathBuf)>,
 }
 
+/// Where to listen for gRPC, and what to do when the port is taken.
+#[derive(Clone, Debug)]
+pub struct GrpcListen {
+    pub addr: String,
+    /// Fall back to a free port (the embedded default, whose gRPC port
+    /// serves only stats: a second run on the host must still start).
+    pub any_port_if_taken: bool,
+}
+
 pub struct Endpoints {
-    grpc_addr: Option<SocketAddr>,
+    grpc: Option<GrpcServer>,
+}
+
+fn resolve(addr: &str) -> Result<SocketAddr> {
+    addr.to_socket_addrs()
+        .with_context(|| format!("gRPC address {addr:?}: expected host:port"))?
+        .next()
+        .with_context(|| format!("gRPC address {addr:?} resolves to nothing"))
 }
 
 impl Endpoints {
     pub fn start(
-        _cfg: &TrainConfig,
-        grpc: Option<String>,
+        cfg: &TrainConfig,
+        grpc: Option<GrpcListen>,
         shm: Option<String>,
-        _access: &Access,
-        _ingest: Arc<dyn Ingest>,
-        _stats: Arc<dyn StatsSource>,
-        _shutdown: &Shutdown,
+        access: &Access,
+        ingest: Arc<dyn Ingest>,
+        stats: Arc<dyn StatsSource>,
+        shutdown: &Shutdown,
     ) -> Result<Endpoints> {
-        if grpc.is_some() || shm.is_some() {
-            tracing::warn!("the gRPC and shm endpoints are not wired yet");
+        let mut endpoints = Endpoints { grpc: None };
+        if let Some(listen) = grpc {
+            let mut c = GrpcServerConfig::new(resolve(&listen.addr)?);
+            c.token = access.token.clone();
+            c.tls = access.tls.clone().map(|(cert_pem, key_pem)| TlsFiles { cert_pem, key_pem });
+            c.max_episode_bytes = cfg.transport.max_episode_bytes;
+            let server = match serve(c.clone(), ingest.clone(), stats.clone(), shutdown.clone()) {
+                Err(GrpcError::Bind { source, .. })
+                    if listen.any_port_if_taken && source.kind() == std::io::ErrorKind::AddrInUse =>
+                {
+                    tracing::warn!(addr = %c.addr, "the gRPC port is taken; listening on a free one instead");
+                    c.addr.set_port(0);
+                    serve(c, ingest.clone(), stats.clone(), shutdown.clone())?
+                }
+                other => other?,
+            };
+            let scheme = if access.tls.is_some() { "https" } else { "http" };
+            let url = format!("{scheme}://{}", server.local_addr());
+            // Tests, scripts and `cpl-learner stats` find the port here.
+            let file = RunDir::new(&cfg.run.out_dir).root.join("learner.url");
+            cpl_common::checkpoint::write_atomic(&file, format!("{url}\n").as_bytes())?;
+            tracing::info!(%url, "gRPC: Learner, Stats, health and reflection");
+            endpoints.grpc = Some(server);
         }
-        Ok(Endpoints { grpc_addr: None })
+        if let Some(name) = shm {
+            let _ = name;
+            bail!("the iceoryx2 endpoint is not wired yet");
+        }
+        Ok(endpoints)
     }
 
     pub fn grpc_addr(&self) -> Option<SocketAddr> {
-        self.grpc_addr
+        self.grpc.as_ref().map(|g| g.local_addr())
     }
 
     pub fn publishers(&self) -> Vec<Box<dyn WeightsPublisher>> {
-        Vec::new()
+        let mut out: Vec<Box<dyn WeightsPublisher>> = Vec::new();
+        if let Some(g) = &self.grpc {
+            out.push(Box::new(g.publisher()));
+        }
+        out
     }
 
-    pub fn stop(&mut self) {}
+    pub fn stop(&mut self) {
+        if let Some(g) = self.grpc.take()
+            && let Err(e) = g.stop()
+        {
+            tracing::warn!(error = %e, "stopping the gRPC server");
+        }
+    }
 }

@@ -136,6 +136,7 @@ pub struct IngestRules {
 /// The learner's [`Ingest`].
 pub struct LearnerIngest {
     rules: IngestRules,
+    log_dir: std::path::PathBuf,
     version: AtomicU64,
     writer: Mutex<Writer>,
     books: Mutex<Books>,
@@ -162,25 +163,27 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 }
 
 impl LearnerIngest {
-    /// An ingest appending to `log`, holding at most `queue` episodes for
+    /// An ingest appending to a new segment of the log in `log_dir`, holding at most `queue` episodes for
     /// the loop, knowing `seen` as already accepted.
     pub fn new(
         rules: IngestRules,
-        log: ReplayLog,
+        log_dir: &std::path::Path,
         queue: usize,
         seen: Seen,
         shutdown: Shutdown,
-    ) -> (Arc<LearnerIngest>, IngestQueue) {
+    ) -> Result<(Arc<LearnerIngest>, IngestQueue), ReplayLogError> {
+        let log = ReplayLog::open(log_dir)?;
         let (tx, rx) = sync_channel(queue);
         let ingest = LearnerIngest {
             rules,
+            log_dir: log_dir.to_path_buf(),
             version: AtomicU64::new(0),
             writer: Mutex::new(Writer { log, queue: tx, seen }),
             books: Mutex::new(Books { next_id: 1, ..Books::default() }),
             started: Instant::now(),
             shutdown,
         };
-        (Arc::new(ingest), IngestQueue { rx })
+        Ok((Arc::new(ingest), IngestQueue { rx }))
     }
 
     /// The newest weights version broadcast: the reference for policy lag.
@@ -188,9 +191,10 @@ impl LearnerIngest {
         self.version.store(version, Ordering::SeqCst);
     }
 
-    /// Deletes log segments the checkpoint at `mark` made redundant.
+    /// Deletes log segments the checkpoint at `mark` made redundant. Never
+    /// waits for the writer, which may itself be waiting for the loop.
     pub fn retire_log_before(&self, mark: cpl_common::transport::LogMark) -> Result<(), ReplayLogError> {
-        lock(&self.writer).log.retire_before(mark)
+        crate::replay_log::retire_before(&self.log_dir, mark)
     }
 
     /// Why `e` does not belong in this run, if it does not.
@@ -219,12 +223,11 @@ impl LearnerIngest {
             let detail = format!("{} steps, this run's episodes have at most {}", ep.len(), r.max_len);
             return Some(Verdict::rejected(RejectReason::Mismatch, detail));
         }
-        let now = self.version.load(Ordering::SeqCst);
-        if ep.weights_version > now {
-            let detail = format!("weights version {} is newer than the learner's {now}", ep.weights_version);
-            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
-        }
-        let lag = now - ep.weights_version;
+        // A version above the newest is no fault: a learner resumed from
+        // its last checkpoint counts again from there, while its actors
+        // still hold weights it broadcast after that checkpoint. Such an
+        // episode is as fresh as any.
+        let lag = self.version.load(Ordering::SeqCst).saturating_sub(ep.weights_version);
         lock(&self.books).lag[lag_bucket(lag)] += 1;
         if lag > r.spec.max_policy_lag {
             let detail = format!("played with weights {lag} versions old (max_policy_lag {})", r.spec.max_policy_lag);

@@ -70,6 +70,9 @@ enum Command {
         /// Keep printing as the stats change.
         #[arg(long)]
         watch: bool,
+        /// PEM certificate to trust for an https:// learner.
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
     },
     /// Print the default config as TOML.
     DefaultConfig,
@@ -80,6 +83,8 @@ fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
+        // Colour codes only for a person at a terminal, not into log files.
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
@@ -140,7 +145,10 @@ fn run(cli: Cli) -> Result<()> {
             let access = Access { token, tls: tls_cert.zip(tls_key) };
             train_with(cfg, TrainOptions { resume: run.resume, mode: Mode::Serve { grpc, shm, access } })?;
         }
-        Command::Stats { addr, watch } => cpl_learner::stats_cli::print(&addr, watch)?,
+        Command::Stats { addr, watch, tls_ca } => {
+            let opts = cpl_common::transport::grpc::GrpcClientOptions { tls_ca_pem: tls_ca, ..Default::default() };
+            cpl_learner::stats_cli::print(&addr, watch, &opts)?
+        }
         Command::DefaultConfig => print!("{}", toml::to_string(&TrainConfig::default())?),
     }
     Ok(())

@@ -118,17 +118,23 @@ impl ReplayLog {
         Ok(marks)
     }
 
-    /// Deletes the segments that end before `mark`: everything in them
-    /// is in a checkpoint's replay snapshot.
-    pub fn retire_before(&self, mark: LogMark) -> Result<(), ReplayLogError> {
-        for s in segments(&self.dir)? {
-            if s < mark.segment && s != self.segment {
-                let path = segment_path(&self.dir, s);
-                std::fs::remove_file(&path).map_err(|source| ReplayLogError::Io { path, source })?;
-            }
-        }
-        Ok(())
+    /// The segment appended to now.
+    pub fn segment(&self) -> u64 {
+        self.segment
     }
+}
+
+/// Deletes the segments in `dir` before `mark`'s: everything in them is in
+/// a checkpoint's replay snapshot. (A free function, so a checkpoint need
+/// not wait for an append blocked on a full queue.)
+pub fn retire_before(dir: &Path, mark: LogMark) -> Result<(), ReplayLogError> {
+    for s in segments(dir)? {
+        if s < mark.segment {
+            let path = segment_path(dir, s);
+            std::fs::remove_file(&path).map_err(|source| ReplayLogError::Io { path, source })?;
+        }
+    }
+    Ok(())
 }
 
 /// Every record after `from`, in order, with the end of each. A torn
@@ -231,9 +237,9 @@ mod tests {
         let m1 = ReplayLog::open(&d).unwrap().append(&[&envelope(0)]).unwrap();
         let m2 = ReplayLog::open(&d).unwrap().append(&[&envelope(1)]).unwrap();
         let log = ReplayLog::open(&d).unwrap();
-        log.retire_before(m2[0]).unwrap();
+        retire_before(&d, m2[0]).unwrap();
         assert!(!segment_path(&d, m1[0].segment).exists());
         assert!(segment_path(&d, m2[0].segment).exists());
-        assert!(segment_path(&d, log.segment).exists());
+        assert!(segment_path(&d, log.segment()).exists());
     }
 }

@@ -26,9 +26,8 @@ use cpl_common::transport::{
 use cpl_common::Rng;
 
 use crate::config::{TrainConfig, TransportChoice};
-use crate::endpoints::{Access, Endpoints};
+use crate::endpoints::{Access, Endpoints, GrpcListen};
 use crate::ingest::{IngestQueue, IngestRules, LearnerIngest};
-use crate::replay_log::ReplayLog;
 use crate::stats::LiveStats;
 use crate::train::{Run, layout};
 
@@ -215,17 +214,20 @@ impl Acting {
             max_len: (run.cfg.env.max_steps + run.cfg.curriculum.stage1_linger_steps) as usize,
             actor_timeout: Duration::from_secs_f64(t.actor_timeout_secs),
         };
-        let log = ReplayLog::open(&run.dir.replay_log())?;
-        let (ingest, queue) = LearnerIngest::new(rules, log, t.queue, run.seen.clone(), run_shutdown);
+        let (ingest, queue) = LearnerIngest::new(rules, &run.dir.replay_log(), t.queue, run.seen.clone(), run_shutdown)?;
         let stats = LiveStats::new(spec.run.clone(), Some(ingest.clone()));
         stats.set(run.loop_stats());
         let shutdown = Shutdown::new();
         let dyn_ingest: Arc<dyn Ingest> = ingest.clone();
         let (grpc, shm, access) = match mode {
-            Mode::Serve { grpc, shm, access } => (grpc.clone(), shm.clone(), access.clone()),
+            Mode::Serve { grpc, shm, access } => {
+                let grpc = grpc.clone().map(|addr| GrpcListen { addr, any_port_if_taken: false });
+                (grpc, shm.clone(), access.clone())
+            }
             Mode::Embedded => {
                 let shm = (t.kind == TransportChoice::Shm).then(|| spec.run.clone());
-                (Some(t.grpc_addr.clone()), shm, Access::default())
+                let grpc = GrpcListen { addr: t.grpc_addr.clone(), any_port_if_taken: true };
+                (Some(grpc), shm, Access::default())
             }
         };
         let endpoints = Endpoints::start(&run.cfg, grpc, shm, &access, dyn_ingest.clone(), stats.clone(), &shutdown)?;

@@ -163,6 +163,7 @@ pub fn ack(seq: u64, v: &Verdict) -> pb::Ack {
         Verdict::Rejected { reason, detail } => {
             pb::Ack { seq, verdict: reason_to_pb(*reason).into(), detail: detail.clone() }
         }
+        Verdict::Retry(why) => pb::Ack { seq, verdict: pb::Verdict::Retry.into(), detail: why.clone() },
     }
 }
 
@@ -170,6 +171,7 @@ pub fn verdict_from_ack(a: &pb::Ack) -> Result<Verdict, ConvertError> {
     let unknown = ConvertError::UnknownVerdict { seq: a.seq, value: a.verdict };
     let reason = match pb::Verdict::try_from(a.verdict).map_err(|_| unknown.clone())? {
         pb::Verdict::Accepted => return Ok(Verdict::Accepted),
+        pb::Verdict::Retry => return Ok(Verdict::Retry(a.detail.clone())),
         pb::Verdict::Unspecified => return Err(unknown),
         pb::Verdict::Stale => RejectReason::Stale,
         pb::Verdict::Duplicate => RejectReason::Duplicate,

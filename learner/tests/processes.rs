@@ -1,0 +1,356 @@
+//! The learner and its actors as real processes: `cpl-learner serve` and
+//! `cpl-actor run`, killed, restarted and fed bad input, observed only
+//! from outside (the `Stats` service, the run folder, the exit codes).
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use cpl_common::transport::grpc::proto as pb;
+use cpl_common::transport::grpc::{GrpcClientOptions, get_stats};
+use cpl_common::transport::stats::StatsSnapshot;
+use cpl_common::transport::{LogMark, PROTOCOL_VERSION, RejectReason, TransportKind};
+use cpl_learner::config::TrainConfig;
+
+/// Generous: only a hang should hit it (the machine is shared and slow).
+const PATIENCE: Duration = Duration::from_secs(90);
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cpl-processes-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// Tiny worlds, stage 1 only, frequent checkpoints: a run that keeps
+/// going for as long as a test needs.
+fn config(root: &Path) -> PathBuf {
+    let mut c = TrainConfig::default();
+    c.env.size = 8;
+    c.env.agents = 2;
+    c.env.max_steps = 16;
+    c.replay.batch = 4;
+    c.replay.seq_len = 4;
+    c.replay.burn_in = 2;
+    c.replay.warmup_steps = 32;
+    c.train.updates_per_step = 0.05;
+    c.train.publish_every = 2;
+    c.curriculum.stage1_episodes = 1_000_000;
+    c.curriculum.last_stage = 1;
+    c.run.out_dir = root.join("run");
+    c.run.checkpoint_every = 5;
+    c.run.time_limit_secs = 0;
+    c.run.final_eval_worlds = 0;
+    c.transport.actor_timeout_secs = 2.0;
+    let path = root.join("config.toml");
+    std::fs::write(&path, toml::to_string(&c).unwrap()).unwrap();
+    path
+}
+
+fn bin(name: &str) -> PathBuf {
+    let learner = PathBuf::from(env!("CARGO_BIN_EXE_cpl-learner"));
+    learner.with_file_name(name)
+}
+
+/// A child process killed when the test ends, its stderr kept in a file.
+struct Proc {
+    child: Child,
+    log: PathBuf,
+}
+
+impl Proc {
+    fn start(exe: &str, args: &[&str], log: PathBuf, envs: &[(&str, &str)]) -> Proc {
+        let err = std::fs::File::create(&log).unwrap();
+        let mut cmd = Command::new(bin(exe));
+        cmd.args(args).stdout(Stdio::null()).stderr(err).env("RUST_LOG", "info");
+        for (k, v) in envs {
+            cmd.env(k, v);
+        }
+        Proc { child: cmd.spawn().unwrap(), log }
+    }
+
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    fn log(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits for the process to end by itself.
+    fn wait(&mut self) -> std::process::ExitStatus {
+        let deadline = Instant::now() + PATIENCE;
+        loop {
+            if let Some(s) = self.child.try_wait().unwrap() {
+                return s;
+            }
+            assert!(Instant::now() < deadline, "{} did not exit; its log:\n{}", self.log.display(), self.log());
+            std::thread::sleep(Duration::from_millis(50));
+        }
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        self.kill();
+    }
+}
+
+/// `cpl-learner serve` on a free port (and iceoryx2 under `shm`, if
+/// given); returns it with its URL once it listens.
+fn serve(root: &Path, extra: &[&str], envs: &[(&str, &str)], session: &str) -> (Proc, String) {
+    let cfg = config(root);
+    let url_file = root.join("run").join("learner.url");
+    let _ = std::fs::remove_file(&url_file);
+    let mut args = vec!["serve", "--config", cfg.to_str().unwrap(), "--grpc", "127.0.0.1:0"];
+    args.extend_from_slice(extra);
+    let learner = Proc::start("cpl-learner", &args, root.join(format!("learner-{session}.log")), envs);
+    let deadline = Instant::now() + PATIENCE;
+    let url = loop {
+        if let Ok(u) = std::fs::read_to_string(&url_file) {
+            break u.trim().to_string();
+        }
+        assert!(Instant::now() < deadline, "the learner never listened; its log:\n{}", learner.log());
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    (learner, url)
+}
+
+fn actor(root: &Path, name: &str, target: &[&str], envs: &[(&str, &str)]) -> Proc {
+    let mut args = vec!["run", "--name", name];
+    args.extend_from_slice(target);
+    Proc::start("cpl-actor", &args, root.join(format!("{name}.log")), envs)
+}
+
+fn stats(url: &str) -> StatsSnapshot {
+    get_stats(url, &GrpcClientOptions::default()).expect("stats answer")
+}
+
+/// Polls `cond` on the stats until it holds.
+fn wait_for(url: &str, what: &str, learner: &Proc, mut cond: impl FnMut(&StatsSnapshot) -> bool) -> StatsSnapshot {
+    let deadline = Instant::now() + PATIENCE;
+    loop {
+        if let Ok(s) = get_stats(url, &GrpcClientOptions::default())
+            && cond(&s)
+        {
+            return s;
+        }
+        assert!(Instant::now() < deadline, "timed out waiting for {what}; learner log:\n{}", learner.log());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+fn actor_named<'a>(s: &'a StatsSnapshot, name: &str) -> Option<&'a cpl_common::transport::stats::ActorInfo> {
+    s.actors.iter().rev().find(|a| a.name == name)
+}
+
+fn accepted(s: &StatsSnapshot) -> u64 {
+    s.transports.iter().map(|t| t.episodes).sum()
+}
+
+/// Every episode in the run's replay log.
+fn logged(root: &Path) -> Vec<cpl_common::transport::Envelope> {
+    let dir = root.join("run").join("replay-log");
+    cpl_learner::replay_log::read_after(&dir, LogMark::default()).unwrap().into_iter().map(|r| r.0).collect()
+}
+
+#[test]
+fn a_killed_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is_lost() {
+    let root = dir("kill-actor");
+    let (learner, url) = serve(&root, &[], &[], "1");
+    let mut doomed = actor(&root, "doomed", &["--learner", &url], &[]);
+    let _steady = actor(&root, "steady", &["--learner", &url], &[]);
+    let s = wait_for(&url, "both actors delivering", &learner, |s| {
+        ["doomed", "steady"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.episodes >= 3))
+    });
+    let doomed_id = actor_named(&s, "doomed").unwrap().id;
+    doomed.kill();
+    let killed_at = Instant::now();
+    let s = wait_for(&url, "the killed actor shown gone", &learner, |s| {
+        s.actors.iter().any(|a| a.id == doomed_id && !a.alive)
+    });
+    assert!(killed_at.elapsed() < Duration::from_secs(30), "took {:?}", killed_at.elapsed());
+    let updates = s.updates;
+    wait_for(&url, "training to go on", &learner, |s| s.updates > updates + 3);
+    let _again = actor(&root, "doomed", &["--learner", &url], &[]);
+    let s = wait_for(&url, "a restarted actor to join and deliver", &learner, |s| {
+        s.actors.iter().any(|a| a.name == "doomed" && a.id != doomed_id && a.alive && a.episodes >= 1)
+    });
+    // Every episode the learner acknowledged is in its log: what the
+    // killed actor delivered included.
+    drop(learner);
+    let log = logged(&root);
+    let delivered: u64 = s.actors.iter().map(|a| a.episodes).sum();
+    assert!(log.len() as u64 >= delivered, "{} logged, {delivered} acknowledged", log.len());
+    let from_doomed = log.iter().filter(|e| e.origin.actor == doomed_id).count() as u64;
+    let doomed_acked = s.actors.iter().find(|a| a.id == doomed_id).unwrap().episodes;
+    assert_eq!(from_doomed, doomed_acked, "the killed actor's acknowledged episodes are all in the log");
+}
+
+#[test]
+fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back() {
+    let root = dir("kill-learner");
+    let (mut learner, url) = serve(&root, &[], &[], "1");
+    let port = url.rsplit(':').next().unwrap().to_string();
+    let _a = actor(&root, "a", &["--learner", &url], &[]);
+    let _b = actor(&root, "b", &["--learner", &url], &[]);
+    let before = wait_for(&url, "checkpoints and episodes", &learner, |s| s.updates >= 15 && accepted(s) >= 20);
+    learner.kill();
+    let acked_before = accepted(&stats_or_last(&url, before));
+    // The same port, so the actors find it again by themselves.
+    let cfg = config(&root);
+    let addr = format!("127.0.0.1:{port}");
+    let args = ["serve", "--config", cfg.to_str().unwrap(), "--grpc", &addr, "--resume"];
+    let _ = std::fs::remove_file(root.join("run").join("learner.url"));
+    let learner = Proc::start("cpl-learner", &args, root.join("learner-2.log"), &[]);
+    let s = wait_for(&url, "the actors back", &learner, |s| {
+        ["a", "b"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.alive && a.episodes >= 2))
+    });
+    assert!(learner.log().contains("resumed"), "{}", learner.log());
+    // What the actors resend after the restart was played with weights
+    // the new session has not reached again yet: still welcome.
+    let refused: u64 = s.rejected.iter().filter(|r| r.0 != RejectReason::Duplicate).map(|r| r.1).sum();
+    assert_eq!(refused, 0, "{:?}\n{}", s.rejected, learner.log());
+    // Everything acknowledged before the kill came back: from the
+    // checkpoint's replay, or from the log after it.
+    assert!(s.episodes >= acked_before, "resumed with {} episodes, {acked_before} were acknowledged", s.episodes);
+    assert!(s.updates >= 15, "training went on from the checkpoint: {} updates", s.updates);
+    let seqs: std::collections::HashSet<_> = logged(&root).iter().map(|e| (e.origin.incarnation, e.origin.seq)).collect();
+    assert_eq!(seqs.len(), logged(&root).len(), "no episode was logged twice (resends were deduplicated)");
+}
+
+/// The stats as of the kill may be a little behind; what was
+/// acknowledged is at least what they counted.
+fn stats_or_last(_url: &str, last: StatsSnapshot) -> StatsSnapshot {
+    last
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
+}
+
+fn join_request(protocol: u32) -> pb::JoinRequest {
+    pb::JoinRequest {
+        name: "raw".into(),
+        incarnation: 77,
+        protocol,
+        obs_encoding: cpl_common::obs::ENCODING_VERSION,
+    }
+}
+
+#[test]
+fn bad_messages_and_mismatched_actors_are_refused_with_reasons_and_the_learner_goes_on() {
+    let root = dir("bad-input");
+    let (learner, url) = serve(&root, &[], &[], "1");
+    let _good = actor(&root, "good", &["--learner", &url], &[]);
+    wait_for(&url, "a good actor delivering", &learner, |s| accepted(s) >= 2);
+    runtime().block_on(async {
+        let mut client = pb::learner_client::LearnerClient::connect(url.clone()).await.unwrap();
+        // Another protocol version: refused at Join, with the reason.
+        let refused = client.join(join_request(PROTOCOL_VERSION + 1)).await.unwrap_err();
+        assert_eq!(refused.code(), tonic::Code::FailedPrecondition, "{refused:?}");
+        assert!(refused.message().contains("protocol version"), "{}", refused.message());
+        let id = client.join(join_request(PROTOCOL_VERSION)).await.unwrap().into_inner().actor_id;
+        let push = |body: Vec<u8>, seq: u64| pb::PushRequest {
+            kind: Some(pb::push_request::Kind::Episode(pb::Episode {
+                actor_id: id,
+                incarnation: 77,
+                seq,
+                weights_version: 0,
+                stage: 1,
+                body,
+            })),
+        };
+        let status = |msgs: Vec<pb::PushRequest>| {
+            let mut c = client.clone();
+            async move {
+                let mut acks = c.push_episodes(tokio_stream::iter(msgs)).await.unwrap().into_inner();
+                loop {
+                    match acks.message().await {
+                        Ok(Some(_)) => continue,
+                        Ok(None) => panic!("the stream ended without an error"),
+                        Err(s) => return s,
+                    }
+                }
+            }
+        };
+        // Bytes that do not decode as an episode.
+        let s = status(vec![push(vec![1, 2, 3], 0)]).await;
+        assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+        assert!(s.message().contains("malformed"), "{}", s.message());
+        // An episode that decodes but is not for this run: a 5x5 world
+        // with 3 agents in a run of 8x8 worlds.
+        let inst = cpl_common::WorldSpec { width: 5, height: 5, density: 0.0, agents: 3 }
+            .generate(&mut cpl_common::Rng::new(1))
+            .unwrap();
+        let mut env = cpl_common::Env::new(&inst, 2);
+        let mut rec = cpl_common::episode::EpisodeRecorder::new(&env, 0, 1);
+        let stay = [cpl_common::Action::Stay; 3];
+        while !env.is_done() {
+            let step = env.step(&stay);
+            rec.record(&stay, &env, step.team_reward);
+        }
+        let mut body = Vec::new();
+        cpl_common::codec::encode_episode(&rec.finish(&env), &mut body);
+        let s = status(vec![push(body, 1)]).await;
+        assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+        assert!(s.message().contains("agents"), "{}", s.message());
+        // Far over the learner's size limit.
+        let s = status(vec![push(vec![0; 20 << 20], 2)]).await;
+        assert_eq!(s.code(), tonic::Code::ResourceExhausted, "{s:?}");
+    });
+    let before = stats(&url);
+    let by = |r: RejectReason| before.rejected.iter().find(|x| x.0 == r).map_or(0, |x| x.1);
+    assert!(by(RejectReason::Malformed) >= 1 && by(RejectReason::Mismatch) >= 1, "{:?}", before.rejected);
+    assert!(by(RejectReason::Oversized) >= 1, "{:?}", before.rejected);
+    wait_for(&url, "the learner to go on", &learner, |s| accepted(s) > accepted(&before) && s.updates > before.updates);
+}
+
+#[test]
+fn a_token_guards_the_learner_but_not_its_stats() {
+    let root = dir("token");
+    let (learner, url) = serve(&root, &[], &[("CPL_TOKEN", "sesame")], "1");
+    // Stats and health answer without it.
+    stats(&url);
+    assert!(cpl_common::transport::grpc::check_health(&url, "", &GrpcClientOptions::default()).unwrap());
+    let mut stranger = actor(&root, "stranger", &["--learner", &url], &[("CPL_TOKEN", "")]);
+    let status = stranger.wait();
+    assert!(!status.success());
+    assert!(stranger.log().to_lowercase().contains("unauthenticated"), "{}", stranger.log());
+    let wrong = root.join("wrong.token");
+    std::fs::write(&wrong, "open barley\n").unwrap();
+    let mut guesser = actor(&root, "guesser", &["--learner", &url, "--token-file", wrong.to_str().unwrap()], &[]);
+    assert!(!guesser.wait().success());
+    let _friend = actor(&root, "friend", &["--learner", &url], &[("CPL_TOKEN", "sesame")]);
+    wait_for(&url, "the actor with the token delivering", &learner, |s| {
+        actor_named(s, "friend").is_some_and(|a| a.episodes >= 1)
+    });
+    assert!(stats(&url).actors.iter().all(|a| a.name == "friend"));
+}
+
+#[test]
+fn tls_with_a_certificate_the_test_makes() {
+    let root = dir("tls");
+    let key = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
+    let (cert, pem) = (root.join("cert.pem"), root.join("key.pem"));
+    std::fs::write(&cert, key.cert.pem()).unwrap();
+    std::fs::write(&pem, key.signing_key.serialize_pem()).unwrap();
+    let tls = ["--tls-cert", cert.to_str().unwrap(), "--tls-key", pem.to_str().unwrap()];
+    let (learner, url) = serve(&root, &tls, &[], "1");
+    assert!(url.starts_with("https://"), "{url}");
+    let url = url.replace("127.0.0.1", "localhost");
+    let _a = actor(&root, "secure", &["--learner", &url, "--tls-ca", cert.to_str().unwrap()], &[]);
+    let opts = GrpcClientOptions { tls_ca_pem: Some(cert.clone()), ..GrpcClientOptions::default() };
+    let deadline = Instant::now() + PATIENCE;
+    loop {
+        let s = get_stats(&url, &opts).expect("stats over TLS");
+        if actor_named(&s, "secure").is_some_and(|a| a.episodes >= 1 && a.transport == Some(TransportKind::Grpc)) {
+            break;
+        }
+        assert!(Instant::now() < deadline, "no episode over TLS; learner log:\n{}", learner.log());
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    // A client that does not trust the certificate gets nowhere.
+    assert!(get_stats(&url, &GrpcClientOptions::default()).is_err());
+}
