@@ -1,1 +1,0 @@
-//! iceoryx2 transport (in progress).

@@ -1,0 +1,212 @@
+//! The iceoryx2 shared-memory transport: actors and the learner on one
+//! host (or in containers sharing `/tmp/iceoryx2` and `/dev/shm`).
+//!
+//! # Services
+//!
+//! Every name starts with `cpl/<run>/`, so two runs on one host never meet.
+//! All payloads are byte slices (`[u8]`) in the small formats of [`wire`];
+//! the episode itself is [`Envelope::encode`]'s format.
+//!
+//! | service | pattern | who | why this pattern |
+//! | --- | --- | --- | --- |
+//! | `join` | request-response | actor asks, learner answers [`JoinReply`] or the [`JoinError`] text | one question, one answer, to the one who asked |
+//! | `episodes` | request-response | one request per episode, its [`Verdict`] the response | the verdict must go back to the sender only; iceoryx2 routes a response to its request's client, and a client's `max_active_requests` bounds what is in flight (set from the spool's capacity) |
+//! | `heartbeat` | request-response | actor sends its id and playing version at least every second, learner acknowledges | an unanswered heartbeat is how an actor notices its learner is gone (a learner killed with SIGKILL answers nothing); the answer also says whether the learner still knows the actor (a restarted learner does not), which triggers a rejoin |
+//! | `weights` | publish-subscribe, history 1 | learner publishes, every actor subscribes | one-to-many broadcast; history 1 hands the newest weights to an actor that subscribes later |
+//!
+//! Slices grow with [`AllocationStrategy::PowerOfTwo`], so the first
+//! guesses (episode size, weights size) only save reallocations; the
+//! learner refuses episodes over [`ShmConfig::max_episode_bytes`], and the
+//! actor refuses to send them (it learns the limit at join).
+//!
+//! # Liveness
+//!
+//! The learner lists iceoryx2's nodes every second: an actor's node is
+//! named after its incarnation, so an actor whose node is dead (or gone)
+//! has left ([`Ingest::left`]); dead nodes' stale resources are removed
+//! there, at the learner's start and at every actor (re)connect, so a
+//! process killed with SIGKILL does not block a restart (iceoryx2 issue
+//! #1584). An actor treats its learner as lost when an episode's request
+//! loses its server, a heartbeat goes unanswered for
+//! [`ShmActorConfig::learner_timeout`], or the learner no longer knows it;
+//! it then reopens the services, rejoins with the same name and
+//! incarnation and resends its spool.
+//!
+//! # Waiting
+//!
+//! Each side runs one thread that owns its iceoryx2 node and ports (they
+//! are not `Send`) and polls them, sleeping [`POLL`] on the [`Shutdown`]
+//! when nothing arrived; the learner's [`Ingest::submit`] runs on a second
+//! thread so a slow fsync never delays joins and heartbeats.
+//!
+//! [`Envelope::encode`]: super::Envelope::encode
+//! [`JoinReply`]: super::JoinReply
+//! [`JoinError`]: super::JoinError
+//! [`Verdict`]: super::Verdict
+//! [`Ingest::left`]: super::Ingest::left
+//! [`Ingest::submit`]: super::Ingest::submit
+//! [`Shutdown`]: super::Shutdown
+
+use std::sync::Once;
+use std::time::Duration;
+
+use iceoryx2::config::Config;
+use iceoryx2::node::{Node, NodeState, NodeView};
+use iceoryx2::prelude::*;
+
+mod actor;
+mod server;
+pub mod wire;
+
+pub use actor::{ShmActor, ShmActorConfig};
+pub use server::{ShmPublisher, ShmServer};
+
+/// How long a transport thread sleeps when none of its ports had anything.
+pub const POLL: Duration = Duration::from_millis(5);
+
+/// The learner's end of the transport.
+#[derive(Clone, Debug)]
+pub struct ShmConfig {
+    /// The run's name; part of every service name.
+    pub run: String,
+    /// Episodes larger than this (encoded, with their origin header) are
+    /// refused as [`RejectReason::Oversized`](super::RejectReason::Oversized).
+    pub max_episode_bytes: usize,
+    /// Actors that can be connected at once (iceoryx2 sizes its shared
+    /// memory for this many clients and subscribers).
+    pub max_actors: usize,
+    /// Unanswered episodes one actor may have in flight; an actor whose
+    /// spool is larger is refused at connect.
+    pub max_in_flight: usize,
+    /// The weights publisher's first slice size; 0 sizes it from the first
+    /// weights. Larger weights later grow it (power of two).
+    pub weights_bytes: usize,
+}
+
+impl ShmConfig {
+    pub fn new(run: impl Into<String>) -> ShmConfig {
+        ShmConfig { run: run.into(), max_episode_bytes: 4 << 20, max_actors: 16, max_in_flight: 64, weights_bytes: 0 }
+    }
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum ShmError {
+    #[error("run name {run:?} does not make a valid iceoryx2 service name ({detail})")]
+    BadName { run: String, detail: String },
+    #[error("iceoryx2 could not {what} for run {run:?}: {detail}")]
+    Iceoryx { what: &'static str, run: String, detail: String },
+    #[error("could not start the shm transport's {0} thread: {1}")]
+    Thread(&'static str, std::io::Error),
+}
+
+/// What the transport's services are called for `run`.
+pub(crate) struct Names {
+    pub run: String,
+    pub join: ServiceName,
+    pub episodes: ServiceName,
+    pub heartbeat: ServiceName,
+    pub weights: ServiceName,
+}
+
+impl Names {
+    pub fn new(run: &str) -> Result<Names, ShmError> {
+        let name = |what: &str| {
+            ServiceName::new(&format!("cpl/{run}/{what}"))
+                .map_err(|e| ShmError::BadName { run: run.to_string(), detail: format!("{e:?}") })
+        };
+        Ok(Names {
+            run: run.to_string(),
+            join: name("join")?,
+            episodes: name("episodes")?,
+            heartbeat: name("heartbeat")?,
+            weights: name("weights")?,
+        })
+    }
+
+    /// An [`ShmError::Iceoryx`] for this run.
+    pub fn err(&self, what: &'static str) -> impl Fn(&dyn std::fmt::Debug) -> ShmError + '_ {
+        move |e| ShmError::Iceoryx { what, run: self.run.clone(), detail: format!("{e:?}") }
+    }
+}
+
+/// Prefix of an actor's node name; the rest is its incarnation in hex.
+const ACTOR_NODE: &str = "cpl-actor-";
+const LEARNER_NODE: &str = "cpl-learner";
+
+pub(crate) fn actor_node_name(incarnation: u64) -> String {
+    format!("{ACTOR_NODE}{incarnation:016x}")
+}
+
+fn incarnation_of(node_name: &str) -> Option<u64> {
+    u64::from_str_radix(node_name.strip_prefix(ACTOR_NODE)?, 16).ok()
+}
+
+/// The iceoryx2 configuration both ends use, set in code: the defaults
+/// (root `/tmp/iceoryx2`, shared by containers that mount it) with dead
+/// node cleanup on. Passing it explicitly keeps iceoryx2 from looking for
+/// a config file and warning that it found none.
+pub(crate) fn iox_config() -> Config {
+    let mut c = Config::default();
+    c.global.node.cleanup_dead_nodes_on_creation = true;
+    c.global.node.cleanup_dead_nodes_on_destruction = true;
+    c.global.service.cleanup_dead_nodes_on_open = true;
+    c
+}
+
+/// iceoryx2 logs to stderr at `Info` by default; `Warn` keeps real
+/// problems visible (`IOX2_LOG_LEVEL` overrides).
+fn quiet_iceoryx() {
+    static ONCE: Once = Once::new();
+    ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Warn));
+}
+
+pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<ipc::Service>, ShmError> {
+    quiet_iceoryx();
+    let name = NodeName::new(node_name).map_err(|e| names.err("name the node")(&e))?;
+    NodeBuilder::new()
+        .config(&iox_config())
+        .name(&name)
+        // The processes handle their own signals; the node must not eat SIGINT.
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<ipc::Service>()
+        .map_err(|e| names.err("create a node")(&e))
+}
+
+/// What a look at the node list found.
+#[derive(Default)]
+pub(crate) struct NodeScan {
+    /// Incarnations of the actors whose nodes are alive.
+    pub actors_alive: Vec<u64>,
+    /// Dead nodes whose resources were removed.
+    pub removed: usize,
+}
+
+/// Lists the nodes, removing the stale resources of dead ones (a process
+/// killed with SIGKILL leaves its node, ports and services behind).
+pub(crate) fn scan_nodes() -> NodeScan {
+    let mut scan = NodeScan::default();
+    let config = iox_config();
+    let mut dead = Vec::new();
+    let listed = Node::<ipc::Service>::list(&config, |state| {
+        match state {
+            NodeState::Alive(view) => {
+                if let Some(inc) = view.details().as_ref().and_then(|d| incarnation_of(d.name().as_str())) {
+                    scan.actors_alive.push(inc);
+                }
+            }
+            NodeState::Dead(view) => dead.push(view),
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
+        }
+        CallbackProgression::Continue
+    });
+    if let Err(e) = listed {
+        tracing::warn!("shm: could not list iceoryx2 nodes: {e:?}");
+    }
+    for view in dead {
+        match view.try_remove_stale_resources() {
+            Ok(()) => scan.removed += 1,
+            Err(e) => tracing::debug!("shm: stale resources of a dead node not removed: {e:?}"),
+        }
+    }
+    scan
+}

@@ -1,0 +1,413 @@
+//! The learner's end: one thread owns the iceoryx2 node, answers joins and
+//! heartbeats, receives episodes, publishes weights and watches the node
+//! list; a second thread runs [`Ingest::submit`] on what arrived while the
+//! previous batch was being judged (group commit).
+
+use std::collections::HashMap;
+use std::sync::Arc;
+use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+
+use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::server::Server;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use super::wire::{self, Heartbeat, Joined};
+use super::{LEARNER_NODE, Names, POLL, ShmConfig, ShmError, create_node, scan_nodes};
+use crate::transport::in_process::WeightsSlot;
+use crate::transport::{
+    Envelope, Ingest, JoinRequest, LinkError, RejectReason, Shutdown, TransportKind, Verdict, Weights, WeightsPublisher,
+};
+
+const SHM: TransportKind = TransportKind::Shm;
+/// How often the node list is read for dead actors.
+const SCAN_EVERY: Duration = Duration::from_secs(1);
+
+type Srv = Server<ipc::Service, [u8], (), [u8], ()>;
+type Active = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+
+/// The learner's end, running on its own threads until dropped or until
+/// the run's [`Shutdown`].
+pub struct ShmServer {
+    stop: Shutdown,
+    weights: Arc<WeightsSlot>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl ShmServer {
+    /// Cleans up what dead processes left, creates the run's services and
+    /// starts serving. Returns once the services exist.
+    pub fn start(cfg: ShmConfig, ingest: Arc<dyn Ingest>, shutdown: Shutdown) -> Result<ShmServer, ShmError> {
+        let names = Names::new(&cfg.run)?;
+        let stop = Shutdown::new();
+        let weights = WeightsSlot::new();
+        let (ready_tx, ready_rx) = mpsc::channel();
+        let thread = {
+            let (stop, weights) = (stop.clone(), weights.clone());
+            std::thread::Builder::new()
+                .name(format!("shm-learner-{}", cfg.run))
+                .spawn(move || match Serving::open(cfg, names, ingest, weights) {
+                    Ok(mut s) => {
+                        let _ = ready_tx.send(Ok(()));
+                        s.run(&shutdown, &stop);
+                    }
+                    Err(e) => {
+                        let _ = ready_tx.send(Err(e));
+                    }
+                })
+                .map_err(|e| ShmError::Thread("learner", e))?
+        };
+        let started = ready_rx.recv().unwrap_or_else(|_| {
+            Err(ShmError::Iceoryx { what: "start", run: String::new(), detail: "the thread died".into() })
+        });
+        let server = ShmServer { stop, weights, thread: Some(thread) };
+        started.map(|()| server)
+    }
+
+    /// A handle that broadcasts weights to this server's actors.
+    pub fn publisher(&self) -> ShmPublisher {
+        ShmPublisher { weights: self.weights.clone(), stop: self.stop.clone() }
+    }
+}
+
+impl Drop for ShmServer {
+    fn drop(&mut self) {
+        self.stop.trigger();
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// Hands weights to the server thread, which publishes the newest.
+#[derive(Clone)]
+pub struct ShmPublisher {
+    weights: Arc<WeightsSlot>,
+    stop: Shutdown,
+}
+
+impl WeightsPublisher for ShmPublisher {
+    fn publish(&mut self, weights: Arc<Weights>) -> Result<(), LinkError> {
+        if self.stop.is_triggered() {
+            return Err(LinkError::Closed("the shm server has stopped".into()));
+        }
+        self.weights.set(weights);
+        Ok(())
+    }
+}
+
+/// The episodes of one batch, with the requests to answer, in order.
+type Batch = (Vec<Envelope>, Vec<Active>);
+
+struct Serving {
+    cfg: ShmConfig,
+    names: Names,
+    ingest: Arc<dyn Ingest>,
+    // Field order is drop order: ports before their services, all before the node.
+    join: Srv,
+    episodes: Srv,
+    heartbeat: Srv,
+    publisher: Option<Publisher<ipc::Service, [u8], ()>>,
+    weights_service: PubSubFactory<ipc::Service, [u8], ()>,
+    _node: Node<ipc::Service>,
+    weights: Arc<WeightsSlot>,
+    published: Option<u64>,
+    /// Joined actors: incarnation to id.
+    actors: HashMap<u64, u32>,
+    /// Valid episodes waiting for the submit thread.
+    queued: Batch,
+    /// Requests of the batch the submit thread is judging.
+    judging: Option<Vec<Active>>,
+    to_submit: Sender<Vec<Envelope>>,
+    verdicts: Receiver<Vec<Verdict>>,
+    last_scan: Instant,
+    buf: Vec<u8>,
+}
+
+impl Serving {
+    fn open(cfg: ShmConfig, names: Names, ingest: Arc<dyn Ingest>, weights: Arc<WeightsSlot>) -> Result<Serving, ShmError> {
+        let removed = scan_nodes().removed;
+        if removed > 0 {
+            tracing::info!("shm: removed the stale resources of {removed} dead iceoryx2 node(s)");
+        }
+        let node = create_node(&names, LEARNER_NODE)?;
+        let rr = |name: &ServiceName, in_flight: usize| -> Result<Srv, ShmError> {
+            let service = node
+                .service_builder(name)
+                .request_response::<[u8], [u8]>()
+                .max_active_requests_per_client(in_flight)
+                .max_clients(cfg.max_actors)
+                // A second server lets a restarted learner in while the dead one's
+                // port is still being cleaned up.
+                .max_servers(2)
+                .max_nodes(cfg.max_actors + 4)
+                .max_response_buffer_size(2)
+                .open_or_create()
+                .map_err(|e| names.err("open the request-response services")(&e))?;
+            service
+                .server_builder()
+                .initial_max_slice_len(256)
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .create()
+                .map_err(|e| names.err("create a server port")(&e))
+        };
+        let join = rr(&names.join, 2)?;
+        let episodes = rr(&names.episodes, cfg.max_in_flight)?;
+        let heartbeat = rr(&names.heartbeat, 2)?;
+        let weights_service = node
+            .service_builder(&names.weights)
+            .publish_subscribe::<[u8]>()
+            .history_size(1)
+            .subscriber_max_buffer_size(1)
+            .subscriber_max_borrowed_samples(1)
+            .max_subscribers(cfg.max_actors)
+            .max_publishers(2)
+            .max_nodes(cfg.max_actors + 4)
+            .open_or_create()
+            .map_err(|e| names.err("open the weights service")(&e))?;
+
+        let (to_submit, batches) = mpsc::channel::<Vec<Envelope>>();
+        let (verdict_tx, verdicts) = mpsc::channel();
+        {
+            let ingest = ingest.clone();
+            std::thread::Builder::new()
+                .name(format!("shm-submit-{}", cfg.run))
+                .spawn(move || {
+                    // Ends when the serving thread drops its sender.
+                    for batch in batches {
+                        if verdict_tx.send(ingest.submit(SHM, batch)).is_err() {
+                            break;
+                        }
+                    }
+                })
+                .map_err(|e| ShmError::Thread("submit", e))?;
+        }
+        Ok(Serving {
+            cfg,
+            names,
+            ingest,
+            join,
+            episodes,
+            heartbeat,
+            publisher: None,
+            weights_service,
+            _node: node,
+            weights,
+            published: None,
+            actors: HashMap::new(),
+            queued: (Vec::new(), Vec::new()),
+            judging: None,
+            to_submit,
+            verdicts,
+            last_scan: Instant::now(),
+            buf: Vec::with_capacity(4096),
+        })
+    }
+
+    fn run(&mut self, shutdown: &Shutdown, stop: &Shutdown) {
+        while !shutdown.is_triggered() && !stop.is_triggered() {
+            let mut busy = self.serve_joins();
+            busy |= self.serve_heartbeats();
+            busy |= self.receive_episodes();
+            busy |= self.collect_verdicts();
+            self.dispatch();
+            self.publish_weights();
+            if self.last_scan.elapsed() >= SCAN_EVERY {
+                self.last_scan = Instant::now();
+                self.watch_actors();
+            }
+            if !busy {
+                stop.wait_timeout(POLL);
+            }
+        }
+    }
+
+    /// Sends `bytes` as the response to `req`; a client that went away in
+    /// between is not an error worth more than a debug line.
+    fn respond(req: &Active, bytes: &[u8]) {
+        let sent = req.loan_slice_uninit(bytes.len()).map(|r| r.write_from_slice(bytes).send());
+        match sent {
+            Ok(Ok(())) => {}
+            Ok(Err(e)) => tracing::debug!("shm: response not delivered: {e:?}"),
+            Err(e) => tracing::warn!("shm: no memory for a response of {} bytes: {e:?}", bytes.len()),
+        }
+    }
+
+    fn serve_joins(&mut self) -> bool {
+        let mut any = false;
+        while let Some(req) = self.receive(&self.join) {
+            any = true;
+            let answer = match wire::decode_join_request(req.payload()) {
+                Ok(request) => self.admit(&request),
+                Err(e) => Err(format!("malformed join request: {e}")),
+            };
+            wire::encode_join_reply(&answer, &mut self.buf);
+            Self::respond(&req, &self.buf);
+        }
+        any
+    }
+
+    fn admit(&mut self, request: &JoinRequest) -> Result<Joined, String> {
+        // A (re)joining actor's node may have replaced a dead one: clean up first.
+        scan_nodes();
+        let reply = self.ingest.join(request, SHM).map_err(|e| e.to_string())?;
+        tracing::info!("shm: actor {} ({:?}) joined run {}", reply.actor, request.name, self.cfg.run);
+        self.actors.insert(request.incarnation, reply.actor);
+        Ok(Joined { reply, max_episode_bytes: self.cfg.max_episode_bytes })
+    }
+
+    fn serve_heartbeats(&mut self) -> bool {
+        let mut any = false;
+        while let Some(req) = self.receive(&self.heartbeat) {
+            any = true;
+            let known = match Heartbeat::decode(req.payload()) {
+                Ok(hb) if self.actors.get(&hb.incarnation) == Some(&hb.actor) => {
+                    self.ingest.heartbeat(hb.actor, hb.version);
+                    true
+                }
+                Ok(_) => false,
+                Err(e) => {
+                    tracing::debug!("shm: malformed heartbeat dropped: {e}");
+                    false
+                }
+            };
+            Self::respond(&req, &[u8::from(!known)]);
+        }
+        any
+    }
+
+    fn receive(&self, server: &Srv) -> Option<Active> {
+        match server.receive() {
+            Ok(r) => r,
+            Err(e) => {
+                tracing::warn!("shm: receive failed on run {}: {e:?}", self.cfg.run);
+                None
+            }
+        }
+    }
+
+    fn receive_episodes(&mut self) -> bool {
+        let mut any = false;
+        while let Some(req) = self.receive(&self.episodes) {
+            any = true;
+            let bytes = req.payload();
+            // The origin header's first field, if it names a joined actor.
+            let actor = bytes
+                .get(..4)
+                .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+                .filter(|a| self.actors.values().any(|x| x == a));
+            let refusal = if bytes.len() > self.cfg.max_episode_bytes {
+                Some((RejectReason::Oversized, format!("{} bytes, over the limit of {}", bytes.len(), self.cfg.max_episode_bytes)))
+            } else {
+                match Envelope::decode(bytes) {
+                    Ok(envelope) => {
+                        self.queued.0.push(envelope);
+                        None
+                    }
+                    Err(e) => Some((RejectReason::Malformed, format!("episode does not decode: {e}"))),
+                }
+            };
+            match refusal {
+                Some((reason, detail)) => {
+                    tracing::warn!("shm: episode from actor {actor:?} refused: {detail}");
+                    self.ingest.refuse(SHM, actor, reason, &detail);
+                    wire::encode_verdict(&Verdict::rejected(reason, detail), &mut self.buf);
+                    Self::respond(&req, &self.buf);
+                }
+                None => self.queued.1.push(req),
+            }
+        }
+        any
+    }
+
+    /// Hands what is queued to the submit thread if it is idle.
+    fn dispatch(&mut self) {
+        if self.judging.is_some() || self.queued.0.is_empty() {
+            return;
+        }
+        let (envelopes, requests) = std::mem::take(&mut self.queued);
+        if self.to_submit.send(envelopes).is_ok() {
+            self.judging = Some(requests);
+        }
+    }
+
+    fn collect_verdicts(&mut self) -> bool {
+        let verdicts = match self.verdicts.try_recv() {
+            Ok(v) => v,
+            Err(TryRecvError::Empty | TryRecvError::Disconnected) => return false,
+        };
+        let requests = self.judging.take().unwrap_or_default();
+        if verdicts.len() != requests.len() {
+            tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
+        }
+        for (i, req) in requests.iter().enumerate() {
+            let v = verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
+            wire::encode_verdict(&v, &mut self.buf);
+            Self::respond(req, &self.buf);
+        }
+        true
+    }
+
+    fn publish_weights(&mut self) {
+        let Some(w) = self.weights.get() else { return };
+        if self.published == Some(w.version) {
+            // Hands the history sample to subscribers that connected since.
+            if let Some(p) = &self.publisher {
+                let _ = p.update_connections();
+            }
+            return;
+        }
+        let len = wire::WEIGHTS_HEADER + w.safetensors.len();
+        if self.publisher.is_none() {
+            let created = self
+                .weights_service
+                .publisher_builder()
+                .initial_max_slice_len(len.max(self.cfg.weights_bytes))
+                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .max_loaned_samples(1)
+                .create();
+            match created {
+                Ok(p) => self.publisher = Some(p),
+                Err(e) => {
+                    tracing::error!("shm: {}", self.names.err("create the weights publisher")(&e));
+                    self.published = Some(w.version);
+                    return;
+                }
+            }
+        }
+        let Some(p) = &self.publisher else { return };
+        // Weights are rare and large: one reused buffer, one copy into the loan.
+        self.buf.clear();
+        self.buf.resize(wire::WEIGHTS_HEADER, 0);
+        wire::weights_header(&w, &mut self.buf);
+        self.buf.extend_from_slice(&w.safetensors);
+        match p.loan_slice_uninit(len) {
+            Ok(s) => {
+                if let Err(e) = s.write_from_slice(&self.buf).send() {
+                    tracing::warn!("shm: weights {} not sent: {e:?}", w.version);
+                }
+            }
+            Err(e) => tracing::error!("shm: no memory for weights of {len} bytes: {e:?}"),
+        }
+        // Not retried on failure: the next broadcast comes soon.
+        self.published = Some(w.version);
+    }
+
+    /// Actors whose node is dead or gone have left; dead nodes are cleaned.
+    fn watch_actors(&mut self) {
+        let alive = scan_nodes().actors_alive;
+        let ingest = &self.ingest;
+        self.actors.retain(|incarnation, actor| {
+            let keep = alive.contains(incarnation);
+            if !keep {
+                tracing::info!("shm: actor {actor}'s node is gone");
+                ingest.left(*actor);
+            }
+            keep
+        });
+    }
+}
