@@ -341,11 +341,14 @@ fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
         .spawn()
         .unwrap();
     let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut said = Vec::new();
     let child_id: u32 = loop {
-        let line = lines.next().expect("the child says READY before it ends").unwrap();
-        if let Some(id) = line.strip_prefix("READY ") {
+        let Some(Ok(line)) = lines.next() else { panic!("the child ended without READY: {said:#?}") };
+        // libtest prints the test's name on the same line.
+        if let Some((_, id)) = line.split_once("READY ") {
             break id.trim().parse().unwrap();
         }
+        said.push(line);
     };
     assert_eq!(ingest.accepted_seqs(child_id).len(), 5);
     child.kill().unwrap(); // SIGKILL
@@ -358,6 +361,12 @@ fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
     push(&mut newcomer, 10);
     assert_eq!(newcomer.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(newcomer.reply().actor).len(), 10);
+    // Still served after the newcomer's node creation cleaned up the dead node.
+    for i in 10..20 {
+        stayer.send(episode(i, 4)).unwrap();
+    }
+    assert_eq!(stayer.flush(LONG), 0);
+    assert_eq!(ingest.accepted_seqs(stayer.reply().actor).len(), 20);
     assert!(!ingest.log().left.contains(&stayer.reply().actor));
 }
 

@@ -365,8 +365,9 @@ impl Link {
             return Ended::Stopped;
         }
         // A learner killed with SIGKILL leaves its node behind; clean it up so
-        // the services can be reopened (iceoryx2 issue #1584).
-        scan_nodes();
+        // the services can be reopened (iceoryx2 issue #1584). This session's
+        // ports are not open yet (see `scan_nodes`).
+        scan_nodes(true);
         let ports = match self.open(node) {
             Ok(p) => p,
             Err(why) => return Ended::NoLearner(why),

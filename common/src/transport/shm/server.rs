@@ -130,7 +130,8 @@ struct Serving {
 
 impl Serving {
     fn open(cfg: ShmConfig, names: Names, ingest: Arc<dyn Ingest>, weights: Arc<WeightsSlot>) -> Result<Serving, ShmError> {
-        let removed = scan_nodes().removed;
+        // Before this process has ports (see `scan_nodes`).
+        let removed = scan_nodes(true).removed;
         if removed > 0 {
             tracing::info!("shm: removed the stale resources of {removed} dead iceoryx2 node(s)");
         }
@@ -252,8 +253,6 @@ impl Serving {
     }
 
     fn admit(&mut self, request: &JoinRequest) -> Result<Joined, String> {
-        // A (re)joining actor's node may have replaced a dead one: clean up first.
-        scan_nodes();
         let reply = self.ingest.join(request, SHM).map_err(|e| e.to_string())?;
         tracing::info!("shm: actor {} ({:?}) joined run {}", reply.actor, request.name, self.cfg.run);
         self.actors.insert(request.incarnation, reply.actor);
@@ -397,9 +396,11 @@ impl Serving {
         self.published = Some(w.version);
     }
 
-    /// Actors whose node is dead or gone have left; dead nodes are cleaned.
+    /// Actors whose node is dead or gone have left. Their resources are
+    /// removed by the next node created or service opened (an actor's
+    /// connect does it explicitly), not here: see `scan_nodes`.
     fn watch_actors(&mut self) {
-        let alive = scan_nodes().actors_alive;
+        let alive = scan_nodes(false).actors_alive;
         let ingest = &self.ingest;
         self.actors.retain(|incarnation, actor| {
             let keep = alive.contains(incarnation);
