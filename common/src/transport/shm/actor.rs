@@ -298,7 +298,11 @@ impl Link {
         // Dropping `first` unanswered tells `connect` we were stopped.
     }
 
-    fn open(&self, node: &Node<ipc::Service>) -> Result<Ports, String> {
+    fn open(&self, node: &Node<ipc::Service>) -> Result<Ports, Ended> {
+        self.open_ports(node).map_err(Ended::NoLearner)
+    }
+
+    fn open_ports(&self, node: &Node<ipc::Service>) -> Result<Ports, String> {
         let rr = |name: &ServiceName| {
             node.service_builder(name)
                 .request_response::<[u8], [u8]>()
@@ -370,8 +374,15 @@ impl Link {
         scan_nodes(true);
         let ports = match self.open(node) {
             Ok(p) => p,
-            Err(why) => return Ended::NoLearner(why),
+            Err(ended) => return ended,
         };
+        let limit = ports._services.1.static_config().max_active_requests_per_client();
+        if limit < self.cfg.spool_capacity {
+            return Ended::Refused(format!(
+                "the spool holds {} episodes but the learner takes at most {limit} in flight per actor (its max_in_flight)",
+                self.cfg.spool_capacity
+            ));
+        }
         let request = self.request.clone();
         let pending = match self.send(&ports.join, |b| wire::encode_join_request(&request, b)) {
             Ok(p) => p,

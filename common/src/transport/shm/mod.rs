@@ -85,7 +85,7 @@ pub struct ShmConfig {
 
 impl ShmConfig {
     pub fn new(run: impl Into<String>) -> ShmConfig {
-        ShmConfig { run: run.into(), max_episode_bytes: 4 << 20, max_actors: 16, max_in_flight: 64, weights_bytes: 0 }
+        ShmConfig { run: run.into(), max_episode_bytes: 4 << 20, max_actors: 16, max_in_flight: 32, weights_bytes: 0 }
     }
 }
 

@@ -136,7 +136,11 @@ impl Serving {
             tracing::info!("shm: removed the stale resources of {removed} dead iceoryx2 node(s)");
         }
         let node = create_node(&names, LEARNER_NODE)?;
-        let rr = |name: &ServiceName, in_flight: usize| -> Result<Srv, ShmError> {
+        // Responses are small (a verdict, a heartbeat ack, a join reply), so the
+        // server's slices are static: iceoryx2 sizes every connection's chunk
+        // bookkeeping for all segments a dynamic sender may ever have, which
+        // made each response connection 800 MB of /dev/shm and slow to open.
+        let rr = |name: &ServiceName, in_flight: usize, response_bytes: usize| -> Result<Srv, ShmError> {
             let service = node
                 .service_builder(name)
                 .request_response::<[u8], [u8]>()
@@ -151,14 +155,14 @@ impl Serving {
                 .map_err(|e| names.err("open the request-response services")(&e))?;
             service
                 .server_builder()
-                .initial_max_slice_len(256)
-                .allocation_strategy(AllocationStrategy::PowerOfTwo)
+                .initial_max_slice_len(response_bytes)
+                .allocation_strategy(AllocationStrategy::Static)
                 .create()
                 .map_err(|e| names.err("create a server port")(&e))
         };
-        let join = rr(&names.join, 2)?;
-        let episodes = rr(&names.episodes, cfg.max_in_flight)?;
-        let heartbeat = rr(&names.heartbeat, 2)?;
+        let join = rr(&names.join, 2, wire::MAX_JOIN_REPLY)?;
+        let episodes = rr(&names.episodes, cfg.max_in_flight, wire::MAX_VERDICT)?;
+        let heartbeat = rr(&names.heartbeat, 2, 1)?;
         let weights_service = node
             .service_builder(&names.weights)
             .publish_subscribe::<[u8]>()

@@ -16,6 +16,10 @@ use crate::transport::{JoinReply, JoinRequest, RejectReason, RunSpec, Verdict, W
 
 /// Verdict details are cut to this many bytes: the response slots are small.
 pub const MAX_DETAIL: usize = 200;
+/// The largest verdict response.
+pub const MAX_VERDICT: usize = 2 + MAX_DETAIL;
+/// The largest join response (the run spec's JSON is well under it).
+pub const MAX_JOIN_REPLY: usize = 16 << 10;
 pub const HEARTBEAT_LEN: usize = 4 + 8 + 8;
 pub const WEIGHTS_HEADER: usize = 8 + 1 + 4 + 4;
 
@@ -76,6 +80,12 @@ pub fn encode_join_reply(reply: &Result<Joined, String>, out: &mut Vec<u8>) {
             out.push(1);
             out.extend_from_slice(text.as_bytes());
         }
+    }
+    if out.len() > MAX_JOIN_REPLY {
+        let n = out.len();
+        out.clear();
+        out.push(1);
+        out.extend_from_slice(format!("the join reply of {n} bytes is over the shm limit of {MAX_JOIN_REPLY}").as_bytes());
     }
 }
 
