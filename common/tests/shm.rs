@@ -326,6 +326,27 @@ fn child_actor() {
     std::thread::sleep(LONG);
 }
 
+/// Starts this test binary again as `child` (a `child_*` test below),
+/// with `CPL_SHM_CHILD_RUN=run`, and waits for its `READY <n>` line.
+fn spawn_child(child: &str, run: &str) -> (std::process::Child, u32) {
+    let mut process = Command::new(std::env::current_exe().unwrap())
+        .args(["--exact", child, "--nocapture", "--test-threads=1"])
+        .env("CPL_SHM_CHILD_RUN", run)
+        .stdout(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = BufReader::new(process.stdout.take().unwrap()).lines();
+    let mut said = Vec::new();
+    loop {
+        let Some(Ok(line)) = lines.next() else { panic!("the child ended without READY: {said:#?}") };
+        // libtest prints the test's name on the same line.
+        if let Some((_, n)) = line.split_once("READY ") {
+            return (process, n.trim().parse().unwrap());
+        }
+        said.push(line);
+    }
+}
+
 #[test]
 fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
     let run = run_name("sigkill");
@@ -334,22 +355,7 @@ fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
     let shutdown = Shutdown::new();
     let mut stayer = actor(&run, "stayer", 1, &shutdown);
 
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--exact", "child_actor", "--nocapture", "--test-threads=1"])
-        .env("CPL_SHM_CHILD_RUN", &run)
-        .stdout(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut lines = BufReader::new(child.stdout.take().unwrap()).lines();
-    let mut said = Vec::new();
-    let child_id: u32 = loop {
-        let Some(Ok(line)) = lines.next() else { panic!("the child ended without READY: {said:#?}") };
-        // libtest prints the test's name on the same line.
-        if let Some((_, id)) = line.split_once("READY ") {
-            break id.trim().parse().unwrap();
-        }
-        said.push(line);
-    };
+    let (mut child, child_id) = spawn_child("child_actor", &run);
     assert_eq!(ingest.accepted_seqs(child_id).len(), 5);
     child.kill().unwrap(); // SIGKILL
     child.wait().unwrap();
@@ -401,4 +407,42 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
     all.sort();
     all.dedup();
     assert_eq!(all, (0..10).collect::<Vec<_>>());
+}
+
+/// The body of the learner process the learner SIGKILL test starts: serves
+/// with an ingest that answers two episodes, then holds the rest back.
+#[test]
+fn child_learner() {
+    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else { return };
+    let _server = server(&run, &FakeIngest::holding_after(&run, 2));
+    println!("READY 0");
+    std::thread::sleep(LONG);
+}
+
+#[test]
+fn a_learner_killed_with_sigkill_is_replaced_and_gets_the_unanswered_episodes() {
+    let run = run_name("learner-kill");
+    let (mut learner, _) = spawn_child("child_learner", &run);
+    let shutdown = Shutdown::new();
+    let mut a = actor(&run, "survivor", 77, &shutdown);
+    push(&mut a, 8);
+    // At most two are answered, whatever the batching; let them be.
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(a.counts().waiting >= 6);
+    learner.kill().unwrap(); // SIGKILL: its node, ports and services stay behind
+    learner.wait().unwrap();
+
+    // The new learner cleans up the dead one's resources and takes over.
+    let ingest = FakeIngest::new(&run);
+    let _server = server(&run, &ingest);
+    assert_eq!(a.flush(LONG), 0, "the unanswered episodes reach the new learner");
+    assert!(a.rejoins() >= 1);
+    let id = ingest.log().ids[&77];
+    let seqs = ingest.accepted_seqs(id);
+    assert!(seqs.len() >= 6 && seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    assert_eq!(seqs.last(), Some(&7));
+    // And the new learner serves new episodes.
+    a.send(episode(8, 4)).unwrap();
+    assert_eq!(a.flush(LONG), 0);
+    assert_eq!(ingest.accepted_seqs(id).last(), Some(&8));
 }

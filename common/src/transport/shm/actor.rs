@@ -369,9 +369,8 @@ impl Link {
             return Ended::Stopped;
         }
         // A learner killed with SIGKILL leaves its node behind; clean it up so
-        // the services can be reopened (iceoryx2 issue #1584). This session's
-        // ports are not open yet (see `scan_nodes`).
-        scan_nodes(true);
+        // the services can be reopened (iceoryx2 issue #1584).
+        scan_nodes();
         let ports = match self.open(node) {
             Ok(p) => p,
             Err(ended) => return ended,

@@ -157,7 +157,7 @@ pub(crate) fn iox_config() -> Config {
 /// problems visible (`IOX2_LOG_LEVEL` overrides).
 fn quiet_iceoryx() {
     static ONCE: Once = Once::new();
-    ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Error));
+    ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Warn));
 }
 
 pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<ipc::Service>, ShmError> {
@@ -181,17 +181,10 @@ pub(crate) struct NodeScan {
     pub removed: usize,
 }
 
-/// Lists the nodes and, if `remove_dead`, removes the stale resources of
-/// dead ones (a process killed with SIGKILL leaves its node, ports and
-/// services behind).
-///
-/// Only call with `remove_dead` while this process has no ports open: in
-/// iceoryx2 0.10 a learner that removed a dead client's resources itself,
-/// with its server ports open, stopped receiving requests from the other
-/// clients ("Lost chunk" warnings, heartbeats unanswered), while the same
-/// cleanup done by another node (iceoryx2 does it when a node is created
-/// or a service opened) left the server working.
-pub(crate) fn scan_nodes(remove_dead: bool) -> NodeScan {
+/// Lists the nodes and removes the stale resources of dead ones (a process killed with SIGKILL leaves its node, ports and
+/// services behind; iceoryx2 also does this when a node is created or a
+/// service opened, but a learner that only serves would never get to it).
+pub(crate) fn scan_nodes() -> NodeScan {
     let mut scan = NodeScan::default();
     let config = iox_config();
     let mut dead = Vec::new();
@@ -210,7 +203,7 @@ pub(crate) fn scan_nodes(remove_dead: bool) -> NodeScan {
     if let Err(e) = listed {
         tracing::warn!("shm: could not list iceoryx2 nodes: {e:?}");
     }
-    for view in dead.into_iter().filter(|_| remove_dead) {
+    for view in dead {
         match view.try_remove_stale_resources() {
             Ok(()) => scan.removed += 1,
             Err(e) => tracing::debug!("shm: stale resources of a dead node not removed: {e:?}"),

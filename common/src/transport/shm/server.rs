@@ -61,9 +61,7 @@ impl ShmServer {
                 })
                 .map_err(|e| ShmError::Thread("learner", e))?
         };
-        let started = ready_rx.recv().unwrap_or_else(|_| {
-            Err(ShmError::Iceoryx { what: "start", run: String::new(), detail: "the thread died".into() })
-        });
+        let started = ready_rx.recv().unwrap_or_else(|_| Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up"))));
         let server = ShmServer { stop, weights, thread: Some(thread) };
         started.map(|()| server)
     }
@@ -130,8 +128,7 @@ struct Serving {
 
 impl Serving {
     fn open(cfg: ShmConfig, names: Names, ingest: Arc<dyn Ingest>, weights: Arc<WeightsSlot>) -> Result<Serving, ShmError> {
-        // Before this process has ports (see `scan_nodes`).
-        let removed = scan_nodes(true).removed;
+        let removed = scan_nodes().removed;
         if removed > 0 {
             tracing::info!("shm: removed the stale resources of {removed} dead iceoryx2 node(s)");
         }
@@ -400,11 +397,10 @@ impl Serving {
         self.published = Some(w.version);
     }
 
-    /// Actors whose node is dead or gone have left. Their resources are
-    /// removed by the next node created or service opened (an actor's
-    /// connect does it explicitly), not here: see `scan_nodes`.
+    /// Actors whose node is dead or gone have left; a dead node's resources
+    /// are removed so a killed actor's shared memory does not linger.
     fn watch_actors(&mut self) {
-        let alive = scan_nodes(false).actors_alive;
+        let alive = scan_nodes().actors_alive;
         let ingest = &self.ingest;
         self.actors.retain(|incarnation, actor| {
             let keep = alive.contains(incarnation);
