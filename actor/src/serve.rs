@@ -17,6 +17,7 @@ use cpl_common::transport::{
 };
 
 use cpl_common::transport::grpc::{GrpcActor, GrpcClientOptions};
+use cpl_common::transport::shm::{ShmActor, ShmActorConfig};
 
 use crate::acting::{ActingConfig, Actor, ActorStats};
 
@@ -84,8 +85,12 @@ fn connect(opts: &ActorOptions, request: JoinRequest, shutdown: &Shutdown) -> Re
             Ok((Box::new(link), reply))
         }
         LearnerAddr::Shm { run } => {
-            let _ = run;
-            bail!("not wired yet")
+            let mut c = ShmActorConfig::new(run.clone());
+            c.spool_capacity = opts.spool;
+            let link = ShmActor::connect(c, request, shutdown.clone())
+                .with_context(|| format!("joining run {run:?} over iceoryx2"))?;
+            let reply = link.reply().clone();
+            Ok((Box::new(link), reply))
         }
     }
 }

@@ -6,8 +6,9 @@ use std::net::{SocketAddr, ToSocketAddrs};
 use std::path::PathBuf;
 use std::sync::Arc;
 
-use anyhow::{Context, Result, bail};
+use anyhow::{Context, Result};
 use cpl_common::transport::grpc::{GrpcError, GrpcServer, GrpcServerConfig, TlsFiles, serve};
+use cpl_common::transport::shm::{ShmConfig, ShmServer};
 use cpl_common::transport::stats::StatsSource;
 use cpl_common::transport::{Ingest, Shutdown, WeightsPublisher};
 
@@ -35,6 +36,7 @@ pub struct GrpcListen {
 
 pub struct Endpoints {
     grpc: Option<GrpcServer>,
+    shm: Option<ShmServer>,
 }
 
 fn resolve(addr: &str) -> Result<SocketAddr> {
@@ -54,7 +56,7 @@ impl Endpoints {
         stats: Arc<dyn StatsSource>,
         shutdown: &Shutdown,
     ) -> Result<Endpoints> {
-        let mut endpoints = Endpoints { grpc: None };
+        let mut endpoints = Endpoints { grpc: None, shm: None };
         if let Some(listen) = grpc {
             let mut c = GrpcServerConfig::new(resolve(&listen.addr)?);
             c.token = access.token.clone();
@@ -78,9 +80,14 @@ impl Endpoints {
             tracing::info!(%url, "gRPC: Learner, Stats, health and reflection");
             endpoints.grpc = Some(server);
         }
-        if let Some(name) = shm {
-            let _ = name;
-            bail!("the iceoryx2 endpoint is not wired yet");
+        if let Some(run) = shm {
+            let mut c = ShmConfig::new(run.clone());
+            c.max_episode_bytes = cfg.transport.max_episode_bytes;
+            c.max_in_flight = c.max_in_flight.max(cfg.transport.spool);
+            let server = ShmServer::start(c, ingest.clone(), shutdown.clone())
+                .with_context(|| format!("serving iceoryx2 actors of run {run:?}"))?;
+            tracing::info!(%run, "iceoryx2: actors on this host join with `cpl-actor run --shm {run}`");
+            endpoints.shm = Some(server);
         }
         Ok(endpoints)
     }
@@ -94,10 +101,14 @@ impl Endpoints {
         if let Some(g) = &self.grpc {
             out.push(Box::new(g.publisher()));
         }
+        if let Some(s) = &self.shm {
+            out.push(Box::new(s.publisher()));
+        }
         out
     }
 
     pub fn stop(&mut self) {
+        drop(self.shm.take());
         if let Some(g) = self.grpc.take()
             && let Err(e) = g.stop()
         {

@@ -155,16 +155,29 @@ fn logged(root: &Path) -> Vec<cpl_common::transport::Envelope> {
     cpl_learner::replay_log::read_after(&dir, LogMark::default()).unwrap().into_iter().map(|r| r.0).collect()
 }
 
-#[test]
-fn a_killed_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is_lost() {
-    let root = dir("kill-actor");
-    let (learner, url) = serve(&root, &[], &[], "1");
-    let mut doomed = actor(&root, "doomed", &["--learner", &url], &[]);
-    let _steady = actor(&root, "steady", &["--learner", &url], &[]);
-    let s = wait_for(&url, "both actors delivering", &learner, |s| {
-        ["doomed", "steady"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.episodes >= 3))
+/// The iceoryx2 run name of a test: unique on the host.
+fn shm_name(test: &str) -> String {
+    format!("t{}-{test}", std::process::id())
+}
+
+/// Kills an actor over `via` beside a steady one over each transport.
+fn a_killed_actor(via: TransportKind) {
+    let name = format!("kill-actor-{via}");
+    let root = dir(&name);
+    let shm = shm_name(&name);
+    let (learner, url) = serve(&root, &["--shm", &shm], &[], "1");
+    let target = |kind: TransportKind| match kind {
+        TransportKind::Shm => vec!["--shm", shm.as_str()],
+        _ => vec!["--learner", url.as_str()],
+    };
+    let mut doomed = actor(&root, "doomed", &target(via), &[]);
+    let _steady_grpc = actor(&root, "steady-grpc", &target(TransportKind::Grpc), &[]);
+    let _steady_shm = actor(&root, "steady-shm", &target(TransportKind::Shm), &[]);
+    let s = wait_for(&url, "every actor delivering", &learner, |s| {
+        ["doomed", "steady-grpc", "steady-shm"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.episodes >= 3))
     });
     let doomed_id = actor_named(&s, "doomed").unwrap().id;
+    assert_eq!(actor_named(&s, "doomed").unwrap().transport, Some(via));
     doomed.kill();
     let killed_at = Instant::now();
     let s = wait_for(&url, "the killed actor shown gone", &learner, |s| {
@@ -172,8 +185,10 @@ fn a_killed_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is_los
     });
     assert!(killed_at.elapsed() < Duration::from_secs(30), "took {:?}", killed_at.elapsed());
     let updates = s.updates;
-    wait_for(&url, "training to go on", &learner, |s| s.updates > updates + 3);
-    let _again = actor(&root, "doomed", &["--learner", &url], &[]);
+    wait_for(&url, "training to go on", &learner, |s| {
+        s.updates > updates + 3 && s.actors.iter().filter(|a| a.alive).count() == 2
+    });
+    let _again = actor(&root, "doomed", &target(via), &[]);
     let s = wait_for(&url, "a restarted actor to join and deliver", &learner, |s| {
         s.actors.iter().any(|a| a.name == "doomed" && a.id != doomed_id && a.alive && a.episodes >= 1)
     });
@@ -189,19 +204,30 @@ fn a_killed_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is_los
 }
 
 #[test]
+fn a_killed_grpc_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is_lost() {
+    a_killed_actor(TransportKind::Grpc);
+}
+
+#[test]
+fn a_killed_shm_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is_lost() {
+    a_killed_actor(TransportKind::Shm);
+}
+
+#[test]
 fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back() {
     let root = dir("kill-learner");
-    let (mut learner, url) = serve(&root, &[], &[], "1");
+    let shm = shm_name("kill-learner");
+    let (mut learner, url) = serve(&root, &["--shm", &shm], &[], "1");
     let port = url.rsplit(':').next().unwrap().to_string();
     let _a = actor(&root, "a", &["--learner", &url], &[]);
-    let _b = actor(&root, "b", &["--learner", &url], &[]);
+    let _b = actor(&root, "b", &["--shm", &shm], &[]);
     let before = wait_for(&url, "checkpoints and episodes", &learner, |s| s.updates >= 15 && accepted(s) >= 20);
     learner.kill();
     let acked_before = accepted(&stats_or_last(&url, before));
     // The same port, so the actors find it again by themselves.
     let cfg = config(&root);
     let addr = format!("127.0.0.1:{port}");
-    let args = ["serve", "--config", cfg.to_str().unwrap(), "--grpc", &addr, "--resume"];
+    let args = ["serve", "--config", cfg.to_str().unwrap(), "--grpc", &addr, "--shm", &shm, "--resume"];
     let _ = std::fs::remove_file(root.join("run").join("learner.url"));
     let learner = Proc::start("cpl-learner", &args, root.join("learner-2.log"), &[]);
     let s = wait_for(&url, "the actors back", &learner, |s| {

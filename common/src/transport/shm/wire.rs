@@ -110,17 +110,25 @@ fn reason_code(r: RejectReason) -> u8 {
 
 pub fn encode_verdict(v: &Verdict, out: &mut Vec<u8>) {
     out.clear();
-    match v {
-        Verdict::Accepted => out.push(0),
+    let detail = match v {
+        Verdict::Accepted => {
+            out.push(0);
+            return;
+        }
         Verdict::Rejected { reason, detail } => {
             out.extend_from_slice(&[1, reason_code(*reason)]);
-            let mut cut = detail.len().min(MAX_DETAIL);
-            while !detail.is_char_boundary(cut) {
-                cut -= 1;
-            }
-            out.extend_from_slice(&detail.as_bytes()[..cut]);
+            detail
         }
+        Verdict::Retry(why) => {
+            out.push(2);
+            why
+        }
+    };
+    let mut cut = detail.len().min(MAX_DETAIL);
+    while !detail.is_char_boundary(cut) {
+        cut -= 1;
     }
+    out.extend_from_slice(&detail.as_bytes()[..cut]);
 }
 
 pub fn decode_verdict(b: &[u8]) -> Result<Verdict, String> {
@@ -130,6 +138,7 @@ pub fn decode_verdict(b: &[u8]) -> Result<Verdict, String> {
             let reason = *RejectReason::ALL.get(*code as usize).ok_or_else(|| format!("unknown reject reason {code}"))?;
             Ok(Verdict::rejected(reason, String::from_utf8_lossy(detail)))
         }
+        [2, why @ ..] => Ok(Verdict::Retry(String::from_utf8_lossy(why).into_owned())),
         _ => Err(format!("verdict of {} bytes starting {:?}", b.len(), b.first())),
     }
 }
