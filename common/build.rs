@@ -6,6 +6,8 @@
 //! service. Without the feature this does nothing.
 
 fn main() {
+    // Without it cargo would rerun this on any change in the package.
+    println!("cargo:rerun-if-changed=build.rs");
     #[cfg(feature = "grpc")]
     if let Err(e) = grpc::compile() {
         // A build script reports failure by panicking; say what and where.

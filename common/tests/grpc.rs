@@ -434,12 +434,35 @@ fn an_oversized_episode_is_resource_exhausted() {
     assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
     assert_eq!(status.metadata().get(REJECTED_SEQ).unwrap(), "0");
     assert_eq!(ingest.refused_reasons(), vec![RejectReason::Oversized]);
+    // Far over the limit, tonic refuses the message before the service
+    // sees it; the status is the same (without a seq: it was not read).
+    let status = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let id = client.join(raw_join(5)).await.unwrap().into_inner().actor_id;
+        let huge = vec![0u8; 1 << 20];
+        raw_push(&mut client, vec![raw_episode(id, 1, huge, &e)]).await.1.expect("an error status")
+    });
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert_eq!(ingest.refused_reasons(), vec![RejectReason::Oversized; 2]);
     // The actor knows the limit from its join and drops such an episode.
     let mut actor = GrpcActor::connect(&url(&server), request(46), options(), watchdog()).unwrap();
     actor.send(e).unwrap();
     assert_eq!(actor.flush(PATIENCE), 0);
     assert_eq!(actor.counts().rejected, 1);
     assert!(ingest.accepted_seqs().is_empty());
+}
+
+#[test]
+fn a_silent_push_stream_is_ended() {
+    let ingest = FakeIngest::new();
+    let cfg = GrpcServerConfig { idle_timeout: Duration::from_millis(300), ..local() };
+    let server = start(&ingest, cfg, Shutdown::new());
+    let status = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let mut acks = client.push_episodes(tokio_stream::pending()).await.unwrap().into_inner();
+        tokio::time::timeout(PATIENCE, acks.message()).await.expect("ended in time").expect_err("an error")
+    });
+    assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
 }
 
 #[test]

@@ -547,6 +547,8 @@ impl Link {
 
         let mut assembler = WeightsAssembler::default();
         let mut heartbeat = tokio::time::interval(HEARTBEAT);
+        // After a busy stretch, one beat, not a burst of the missed ones.
+        heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut progress = false;
         loop {
             tokio::select! {
