@@ -335,3 +335,89 @@ impl TryFrom<pb::StatsReply> for StatsSnapshot {
         }))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn weights(bytes: usize) -> Weights {
+        let data = (0..bytes).map(|i| i as u8).collect();
+        Weights { version: 3, stage: 2, agents: 4, epsilon: 0.5, safetensors: Arc::new(data) }
+    }
+
+    fn reassemble(chunks: impl IntoIterator<Item = pb::WeightsChunk>) -> Result<Option<Weights>, ConvertError> {
+        let mut a = WeightsAssembler::default();
+        let mut out = None;
+        for c in chunks {
+            out = a.push(c)?;
+        }
+        Ok(out)
+    }
+
+    #[test]
+    fn weights_survive_chunking_at_every_boundary() {
+        for bytes in [0, 1, 9, 10, 11, 30] {
+            let w = weights(bytes);
+            let chunks: Vec<_> = weights_chunks(&w, 10).collect();
+            assert_eq!(chunks.len(), bytes.div_ceil(10).max(1), "{bytes} bytes");
+            assert!(chunks.iter().all(|c| c.data.len() <= 10));
+            assert_eq!(chunks.iter().filter(|c| c.last).count(), 1);
+            assert_eq!(reassemble(chunks).unwrap(), Some(w));
+        }
+    }
+
+    #[test]
+    fn a_gap_a_lie_about_the_size_or_a_huge_announcement_is_refused() {
+        let w = weights(30);
+        let mut gap: Vec<_> = weights_chunks(&w, 10).collect();
+        gap.remove(1);
+        assert!(matches!(reassemble(gap), Err(ConvertError::Chunk { version: 3, .. })));
+        let mut long: Vec<_> = weights_chunks(&w, 10).collect();
+        long[2].data.push(0);
+        assert!(reassemble(long).unwrap_err().to_string().contains("past the announced 30 bytes"));
+        let mut huge: Vec<_> = weights_chunks(&w, 10).collect();
+        huge[0].total_bytes = MAX_WEIGHTS_BYTES + 1;
+        assert!(reassemble(huge).is_err());
+        // A new broadcast after a broken one starts over.
+        let mut a = WeightsAssembler::default();
+        let chunks: Vec<_> = weights_chunks(&w, 10).collect();
+        a.push(chunks[0].clone()).unwrap();
+        assert_eq!(reassemble(chunks).unwrap(), Some(w));
+    }
+
+    #[test]
+    fn a_join_reply_round_trips_and_a_bad_model_is_named() {
+        let reply = JoinReply {
+            actor: 7,
+            spec: RunSpec {
+                run: "r".into(),
+                size: 10,
+                density_min: 0.1,
+                density_max: 0.3,
+                max_steps: 64,
+                layout: ObsLayout { fov: 9, index_width: 4 },
+                model: AgentNetConfig::default(),
+                stage1_linger: 2,
+                seed: 5,
+                max_policy_lag: 3,
+            },
+        };
+        let wire = pb::JoinReply::from(&reply);
+        assert_eq!(JoinReply::try_from(wire.clone()).unwrap(), reply);
+        let mut bad = wire;
+        bad.spec.as_mut().unwrap().model_json = "{\"layers\": 3}".into();
+        assert!(matches!(JoinReply::try_from(bad), Err(ConvertError::ModelJson(_))));
+    }
+
+    #[test]
+    fn every_rejection_survives_an_ack() {
+        for reason in RejectReason::ALL {
+            let v = Verdict::rejected(reason, "why");
+            assert_eq!(verdict_from_ack(&ack(4, &v)).unwrap(), v);
+            assert_eq!(reason_from_name(reason.name()), Some(reason));
+        }
+        assert_eq!(verdict_from_ack(&ack(4, &Verdict::Accepted)).unwrap(), Verdict::Accepted);
+        let unknown = pb::Ack { seq: 4, verdict: 99, detail: String::new() };
+        assert!(verdict_from_ack(&unknown).is_err());
+    }
+}
