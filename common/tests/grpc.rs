@@ -545,6 +545,8 @@ fn stats_round_trip_and_watch() {
     let ingest = FakeIngest::new();
     let server = start(&ingest, local(), Shutdown::new());
     assert_eq!(grpc::get_stats(&url(&server), &options()).unwrap(), full_snapshot());
+    // A bare host:port is taken as http://.
+    assert_eq!(grpc::get_stats(&server.local_addr().to_string(), &options()).unwrap(), full_snapshot());
     let mut seen = 0;
     grpc::watch_stats(&url(&server), &options(), Duration::from_millis(100), &watchdog(), |s| {
         assert_eq!(s, full_snapshot());
@@ -566,37 +568,53 @@ fn health_reports_serving() {
     assert!(unknown.to_string().contains("NotFound"), "{unknown}");
 }
 
-#[test]
-fn reflection_lists_the_services() {
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
-    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-
-    let ingest = FakeIngest::new();
-    let server = start(&ingest, local(), Shutdown::new());
-    let ask = |m: MessageRequest| ServerReflectionRequest { host: String::new(), message_request: Some(m) };
-    let answers = runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
-        let mut client = ServerReflectionClient::new(channel);
+/// Asks the reflection service of version `$v` (`v1`, `v1alpha`) what it
+/// serves and for the file that defines `cpl.v1.Stats`, as `grpcurl list`
+/// and `grpcurl ... cpl.v1.Stats/GetStats` do; returns the service names
+/// and the descriptor files' bytes.
+macro_rules! reflect {
+    ($v:ident, $url:expr) => {{
+        use tonic_reflection::pb::$v::ServerReflectionRequest;
+        use tonic_reflection::pb::$v::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::$v::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::$v::server_reflection_response::MessageResponse;
+        let ask = |m| ServerReflectionRequest { host: String::new(), message_request: Some(m) };
         let requests = vec![
             ask(MessageRequest::ListServices(String::new())),
             ask(MessageRequest::FileContainingSymbol("cpl.v1.Stats".into())),
         ];
-        let mut stream = client.server_reflection_info(tokio_stream::iter(requests)).await.unwrap().into_inner();
-        let mut answers = Vec::new();
-        while let Some(r) = stream.message().await.unwrap() {
-            answers.push(r.message_response.unwrap());
+        runtime().block_on(async {
+            let channel = tonic::transport::Endpoint::from_shared($url).unwrap().connect().await.unwrap();
+            let mut stream = ServerReflectionClient::new(channel)
+                .server_reflection_info(tokio_stream::iter(requests))
+                .await
+                .unwrap()
+                .into_inner();
+            let (mut names, mut files) = (Vec::new(), Vec::new());
+            while let Some(r) = stream.message().await.unwrap() {
+                match r.message_response {
+                    Some(MessageResponse::ListServicesResponse(l)) => {
+                        names.extend(l.service.into_iter().map(|s| s.name))
+                    }
+                    Some(MessageResponse::FileDescriptorResponse(f)) => files.extend(f.file_descriptor_proto),
+                    other => panic!("unexpected reflection answer {other:?}"),
+                }
+            }
+            (names, files)
+        })
+    }};
+}
+
+#[test]
+fn reflection_v1_and_v1alpha_list_the_services() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    for (names, files) in [reflect!(v1, url(&server)), reflect!(v1alpha, url(&server))] {
+        for name in ["cpl.v1.Learner", "cpl.v1.Stats", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
         }
-        answers
-    });
-    let MessageResponse::ListServicesResponse(list) = &answers[0] else { panic!("{:?}", answers[0]) };
-    let names: Vec<&str> = list.service.iter().map(|s| s.name.as_str()).collect();
-    for name in ["cpl.v1.Learner", "cpl.v1.Stats", "grpc.health.v1.Health"] {
-        assert!(names.contains(&name), "{name} missing from {names:?}");
+        assert!(files.iter().any(|f| f.windows(9).any(|w| w == b"cpl.proto")), "no cpl.proto descriptor");
     }
-    let MessageResponse::FileDescriptorResponse(files) = &answers[1] else { panic!("{:?}", answers[1]) };
-    assert!(!files.file_descriptor_proto.is_empty());
 }
 
 #[test]

@@ -137,12 +137,16 @@ type Authed = InterceptedService<Channel, Auth>;
 
 /// A connection to `url` with the options' TLS, and the token interceptor.
 async fn connect_channel(url: &str, opts: &GrpcClientOptions) -> Result<(Channel, Auth), ClientError> {
+    // A bare `host:port` (what a command line is given) gets the scheme
+    // the options imply.
+    let scheme = if opts.tls_ca_pem.is_some() { "https" } else { "http" };
+    let full = if url.contains("://") { url.to_string() } else { format!("{scheme}://{url}") };
     let bad_url = |detail: String| ClientError::Url { url: url.to_string(), detail };
     let auth = match &opts.token {
         None => Auth(None),
         Some(t) => Auth(Some(format!("Bearer {t}").parse().map_err(|e| ClientError::Token(format!("{e}")))?)),
     };
-    let mut endpoint = Endpoint::from_shared(url.to_string())
+    let mut endpoint = Endpoint::from_shared(full)
         .map_err(|e| bad_url(e.to_string()))?
         .connect_timeout(opts.request_timeout)
         .tcp_nodelay(true)
