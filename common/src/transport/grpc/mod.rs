@@ -11,6 +11,26 @@
 //! every episode in its [`Spool`](crate::transport::spool::Spool) until the
 //! learner acknowledged it (after the replay log's fsync), and resends the
 //! unacknowledged ones after a reconnect.
+//!
+//! Both ends run their own tokio runtime on a background thread and offer
+//! blocking calls: call them from plain threads, not from inside a runtime.
+//!
+//! # Wiring
+//!
+//! ```ignore
+//! // Learner:
+//! let server = grpc::serve(GrpcServerConfig::new(addr), ingest, stats, shutdown.clone())?;
+//! let mut publisher = server.publisher(); // a WeightsPublisher
+//! // ... training; publisher.publish(weights) after each broadcast point ...
+//! server.wait()?; // returns once `shutdown` triggered and the server stopped
+//!
+//! // Actor:
+//! let mut link = GrpcActor::connect("http://learner:50051", join, GrpcClientOptions::default(), shutdown)?;
+//! let spec = &link.reply().spec;
+//! let weights = link.latest(None)?; // WeightsSource: waits for the first broadcast
+//! link.send(episode)?;              // EpisodeSink: waits while the spool is full
+//! link.playing(version);            // goes out with the next heartbeat
+//! ```
 
 mod client;
 pub mod convert;
