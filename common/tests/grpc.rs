@@ -645,6 +645,33 @@ fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
 }
 
 #[test]
+fn connect_waits_for_a_learner_that_is_not_up_yet() {
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let connecting =
+        std::thread::spawn(move || GrpcActor::connect(&format!("http://{addr}"), request(52), options(), watchdog()));
+    // Let it fail a few times first.
+    std::thread::sleep(Duration::from_millis(200));
+    let ingest = FakeIngest::new();
+    let _server = start(&ingest, GrpcServerConfig::new(addr), Shutdown::new());
+    let mut actor = connecting.join().unwrap().expect("joined once the learner came up");
+    actor.send(episode(1)).unwrap();
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(ingest.accepted_seqs(), vec![0]);
+}
+
+#[test]
+fn a_shutdown_while_connecting_gives_up() {
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let shutdown = Shutdown::new();
+    let connecting = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || GrpcActor::connect(&format!("http://{addr}"), request(53), options(), shutdown))
+    };
+    shutdown.trigger();
+    assert!(matches!(connecting.join().unwrap(), Err(LinkError::Shutdown)));
+}
+
+#[test]
 fn the_run_shutdown_stops_server_and_actor() {
     let ingest = FakeIngest::new();
     let shutdown = Shutdown::new();
