@@ -251,7 +251,8 @@ pub fn watch_stats(
 }
 
 /// Whether the learner at `url` reports `service` SERVING (`""`: the whole
-/// server; or `cpl.v1.Learner`, `cpl.v1.Stats`). Blocking.
+/// server; or `cpl.v1.Learner`, `cpl.v1.Stats`); false while it stops. A
+/// service the server does not know is an error (NOT_FOUND). Blocking.
 pub fn check_health(url: &str, service: &str, opts: &GrpcClientOptions) -> Result<bool, ClientError> {
     block_on(async {
         let (channel, auth) = connect_channel(url, opts).await?;
