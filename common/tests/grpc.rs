@@ -320,6 +320,7 @@ fn episodes_are_acked_in_order_with_their_origin() {
     let mut actor = GrpcActor::connect(&url(&server), request(41), options(), watchdog()).unwrap();
     assert_eq!(actor.reply().spec, spec());
     let id = actor.reply().actor;
+    assert_eq!(actor.actor(), id);
     let sent: Vec<Episode> = (0..20).map(episode).collect();
     for e in &sent {
         actor.send(e.clone()).unwrap();

@@ -11,7 +11,7 @@
 //! learner has not acknowledged is lost.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -268,16 +268,23 @@ pub fn check_health(url: &str, service: &str, opts: &GrpcClientOptions) -> Resul
 /// An actor joined to a learner over gRPC: an [`EpisodeSink`] and a
 /// [`WeightsSource`]. Dropping it closes the connection.
 pub struct GrpcActor {
-    spool: Arc<Spool>,
-    slot: Arc<WeightsSlot>,
+    shared: Arc<Shared>,
     reply: JoinReply,
-    playing: Arc<AtomicU64>,
     episodes: mpsc::UnboundedSender<Envelope>,
-    /// Triggered by the run's shutdown, a refusal, or dropping this.
+    thread: Option<JoinHandle<()>>,
+}
+
+/// What the actor's handle and its connection thread share.
+struct Shared {
+    spool: Spool,
+    slot: WeightsSlot,
+    playing: AtomicU64,
+    /// The id of the latest join (a restarted learner may hand out another).
+    actor: AtomicU32,
+    /// Triggered by the run's shutdown, a refusal, or dropping the handle.
     stop: Shutdown,
     /// Why the connection gave up, if it did.
-    failure: Arc<Mutex<Option<LinkError>>>,
-    thread: Option<JoinHandle<()>>,
+    failure: Mutex<Option<LinkError>>,
 }
 
 impl GrpcActor {
@@ -295,27 +302,29 @@ impl GrpcActor {
             .enable_all()
             .build()
             .map_err(|e| LinkError::Closed(ClientError::Runtime(e).to_string()))?;
+        let shared = Arc::new(Shared {
+            spool: Spool::new(opts.spool_capacity, request.incarnation),
+            slot: WeightsSlot::default(),
+            playing: AtomicU64::new(0),
+            actor: AtomicU32::new(0),
+            stop: Shutdown::new(),
+            failure: Mutex::new(None),
+        });
         let link = Link {
             url: url.to_string(),
-            spool: Arc::new(Spool::new(opts.spool_capacity, request.incarnation)),
             backoff: Backoff::new(opts.backoff_min, opts.backoff_max, request.incarnation),
             request,
             opts,
-            slot: WeightsSlot::new(),
-            playing: Arc::new(AtomicU64::new(0)),
-            stop: Shutdown::new(),
-            failure: Arc::new(Mutex::new(None)),
+            shared: shared.clone(),
             sent_up_to: None,
         };
-        let (spool, slot, playing, stop, failure) =
-            (link.spool.clone(), link.slot.clone(), link.playing.clone(), link.stop.clone(), link.failure.clone());
         let (episodes, rx) = mpsc::unbounded_channel();
         let (joined_tx, joined_rx) = oneshot::channel();
         let thread = std::thread::Builder::new()
             .name("cpl-grpc-actor".into())
             .spawn(move || {
                 runtime.block_on(async move {
-                    let stop = link.stop.clone();
+                    let stop = link.shared.stop.clone();
                     tokio::spawn(async move {
                         shutdown.triggered().await;
                         stop.trigger();
@@ -325,13 +334,11 @@ impl GrpcActor {
             })
             .map_err(|e| LinkError::Closed(format!("cannot start the gRPC client thread: {e}")))?;
         match joined_rx.blocking_recv() {
-            Ok(Ok(reply)) => {
-                Ok(GrpcActor { spool, slot, reply, playing, episodes, stop, failure, thread: Some(thread) })
-            }
+            Ok(Ok(reply)) => Ok(GrpcActor { shared, reply, episodes, thread: Some(thread) }),
             answer => {
-                stop.trigger();
+                shared.stop.trigger();
                 let _ = thread.join();
-                let failure = failure.lock().unwrap_or_else(|e| e.into_inner()).clone();
+                let failure = shared.failure.lock().unwrap_or_else(|e| e.into_inner()).clone();
                 Err(match answer {
                     Ok(Err(e)) => e,
                     _ => failure.unwrap_or_else(|| LinkError::Closed("the client thread ended".into())),
@@ -345,13 +352,18 @@ impl GrpcActor {
         &self.reply
     }
 
+    /// The id the learner gave at the latest (re)join.
+    pub fn actor(&self) -> u32 {
+        self.shared.actor.load(Ordering::Relaxed)
+    }
+
     /// What the spool holds and has seen.
     pub fn counts(&self) -> crate::transport::spool::SpoolCounts {
-        self.spool.counts()
+        self.shared.spool.counts()
     }
 
     fn failure(&self) -> Option<LinkError> {
-        self.failure.lock().unwrap_or_else(|e| e.into_inner()).clone()
+        self.shared.failure.lock().unwrap_or_else(|e| e.into_inner()).clone()
     }
 
     fn stopped(&self) -> LinkError {
@@ -361,32 +373,32 @@ impl GrpcActor {
 
 impl EpisodeSink for GrpcActor {
     fn send(&mut self, episode: Episode) -> Result<(), LinkError> {
-        if self.stop.is_triggered() {
+        if self.shared.stop.is_triggered() {
             return Err(self.stopped());
         }
-        let envelope = self.spool.push(episode, &self.stop).map_err(|_| self.stopped())?;
+        let envelope = self.shared.spool.push(episode, &self.shared.stop).map_err(|_| self.stopped())?;
         // Fails only once the connection thread is gone (then `stop` is set).
         self.episodes.send(envelope).map_err(|_| self.stopped())
     }
 
     fn flush(&mut self, timeout: Duration) -> usize {
-        self.spool.wait_empty(timeout)
+        self.shared.spool.wait_empty(timeout)
     }
 
     fn playing(&mut self, version: u64) {
-        self.playing.store(version, Ordering::Relaxed);
+        self.shared.playing.store(version, Ordering::Relaxed);
     }
 }
 
 impl WeightsSource for GrpcActor {
     fn latest(&mut self, have: Option<u64>) -> Result<Option<Arc<Weights>>, LinkError> {
-        self.slot.latest(have, &self.stop).map_err(|_| self.stopped())
+        self.shared.slot.latest(have, &self.shared.stop).map_err(|_| self.stopped())
     }
 }
 
 impl Drop for GrpcActor {
     fn drop(&mut self) {
-        self.stop.trigger();
+        self.shared.stop.trigger();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -436,11 +448,7 @@ struct Link {
     url: String,
     request: JoinRequest,
     opts: GrpcClientOptions,
-    spool: Arc<Spool>,
-    slot: Arc<WeightsSlot>,
-    playing: Arc<AtomicU64>,
-    stop: Shutdown,
-    failure: Arc<Mutex<Option<LinkError>>>,
+    shared: Arc<Shared>,
     backoff: Backoff,
     /// The highest seq ever sent: an episode still queued with a seq up to
     /// it went out already in a resend.
@@ -463,7 +471,8 @@ impl Link {
         loop {
             let progress = match self.join().await {
                 Ok((session, reply)) => {
-                    self.spool.set_actor(session.actor);
+                    self.shared.spool.set_actor(session.actor);
+                    self.shared.actor.store(session.actor, Ordering::Relaxed);
                     if let Some(j) = joined.take() {
                         let _ = j.send(Ok(reply));
                     }
@@ -476,7 +485,7 @@ impl Link {
                         }
                     }
                 }
-                Err(_) if self.stop.is_triggered() => return self.fail(LinkError::Shutdown, joined),
+                Err(_) if self.shared.stop.is_triggered() => return self.fail(LinkError::Shutdown, joined),
                 Err(e) if e.is_transient() => {
                     tracing::debug!("joining {}: {e}; retrying", self.url);
                     false
@@ -488,7 +497,7 @@ impl Link {
             }
             let delay = self.backoff.next_delay();
             tokio::select! {
-                _ = self.stop.triggered() => return self.fail(LinkError::Shutdown, joined),
+                _ = self.shared.stop.triggered() => return self.fail(LinkError::Shutdown, joined),
                 _ = tokio::time::sleep(delay) => {}
             }
         }
@@ -498,17 +507,17 @@ impl Link {
     fn fail(&self, e: LinkError, joined: Option<oneshot::Sender<Result<JoinReply, LinkError>>>) {
         if e != LinkError::Shutdown {
             tracing::error!("gRPC link to {}: {e}", self.url);
-            *self.failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.clone());
+            *self.shared.failure.lock().unwrap_or_else(|p| p.into_inner()) = Some(e.clone());
         }
         if let Some(j) = joined {
             let _ = j.send(Err(e));
         }
-        self.stop.trigger();
+        self.shared.stop.trigger();
     }
 
     async fn join(&self) -> Result<(Joined, JoinReply), ClientError> {
         let (channel, auth) = tokio::select! {
-            _ = self.stop.triggered() => return Err(ClientError::Connect { url: self.url.clone(), detail: "stopped".into() }),
+            _ = self.shared.stop.triggered() => return Err(ClientError::Connect { url: self.url.clone(), detail: "stopped".into() }),
             c = connect_channel(&self.url, &self.opts) => c?,
         };
         let mut client = LearnerClient::with_interceptor(channel, auth);
@@ -539,12 +548,12 @@ impl Link {
                 Ok(Err(status)) => return self.stream_error("PushEpisodes", status, false),
                 Err(_) => return broken("the episode stream did not open in time".into()),
             };
-        let have_version = self.slot.get().map(|w| w.version);
+        let have_version = self.shared.slot.get().map(|w| w.version);
         let mut weights = match client.subscribe_weights(pb::SubscribeRequest { actor_id: actor, have_version }).await {
             Ok(r) => r.into_inner(),
             Err(status) => return self.stream_error("SubscribeWeights", status, false),
         };
-        for envelope in self.spool.unanswered() {
+        for envelope in self.shared.spool.unanswered() {
             if !self.send_episode(&out, envelope, actor, max_episode_bytes).await {
                 return broken("the episode stream closed while resending".into());
             }
@@ -557,7 +566,7 @@ impl Link {
         let mut progress = false;
         loop {
             tokio::select! {
-                _ = self.stop.triggered() => return End::Stopped,
+                _ = self.shared.stop.triggered() => return End::Stopped,
                 next = episodes.recv() => {
                     let Some(envelope) = next else { return End::Stopped };
                     if self.sent_up_to.is_some_and(|s| envelope.origin.seq <= s) {
@@ -568,7 +577,7 @@ impl Link {
                     }
                 }
                 _ = heartbeat.tick() => {
-                    let playing_version = self.playing.load(Ordering::Relaxed);
+                    let playing_version = self.shared.playing.load(Ordering::Relaxed);
                     let beat = pb::PushRequest { kind: Some(Kind::Heartbeat(pb::Heartbeat { actor_id: actor, playing_version })) };
                     // A full queue is traffic enough to show we are alive.
                     let _ = out.try_send(beat);
@@ -576,7 +585,7 @@ impl Link {
                 ack = acks.message() => match ack {
                     Ok(Some(ack)) => match verdict_from_ack(&ack) {
                         Ok(verdict) => {
-                            self.spool.settle(ack.seq, &verdict);
+                            self.shared.spool.settle(ack.seq, &verdict);
                             progress = true;
                         }
                         Err(e) => return End::Broken { why: e.to_string(), progress },
@@ -587,7 +596,7 @@ impl Link {
                 chunk = weights.message() => match chunk {
                     Ok(Some(chunk)) => match assembler.push(chunk) {
                         Ok(Some(w)) => {
-                            self.slot.set(Arc::new(w));
+                            self.shared.slot.set(Arc::new(w));
                             progress = true;
                         }
                         Ok(None) => {}
@@ -617,7 +626,7 @@ impl Link {
         if max > 0 && episode.body.len() as u64 > max {
             let detail = format!("{} bytes, over the learner's limit of {max}", episode.body.len());
             tracing::warn!("episode seq {seq} not sent: {detail}");
-            self.spool.settle(seq, &Verdict::rejected(RejectReason::Oversized, detail));
+            self.shared.spool.settle(seq, &Verdict::rejected(RejectReason::Oversized, detail));
             return true;
         }
         out.send(pb::PushRequest { kind: Some(Kind::Episode(episode)) }).await.is_ok()
@@ -629,7 +638,7 @@ impl Link {
     fn stream_error(&self, call: &'static str, status: Status, progress: bool) -> End {
         if let Some((seq, reason)) = rejected_episode(&status) {
             tracing::warn!("the learner refused episode seq {seq}: {}", status.message());
-            self.spool.settle(seq, &Verdict::rejected(reason, status.message()));
+            self.shared.spool.settle(seq, &Verdict::rejected(reason, status.message()));
             return End::Broken { why: format!("episode seq {seq} refused"), progress: true };
         }
         let e = ClientError::Call { call, url: self.url.clone(), status };
