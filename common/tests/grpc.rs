@@ -47,6 +47,9 @@ struct FakeIngest {
     hold: Mutex<bool>,
     released: Condvar,
     mismatch_seq: Option<u64>,
+    /// Hold after taking the episodes in, not before: taken, unanswered.
+    hold_answers: bool,
+    duplicates: AtomicU64,
 }
 
 impl FakeIngest {
@@ -58,6 +61,20 @@ impl FakeIngest {
         let f = FakeIngest::default();
         *f.hold.lock().unwrap() = true;
         Arc::new(f)
+    }
+
+    /// Takes episodes in but holds the answers until released.
+    fn holding_answers() -> Arc<FakeIngest> {
+        let f = FakeIngest { hold_answers: true, ..FakeIngest::default() };
+        *f.hold.lock().unwrap() = true;
+        Arc::new(f)
+    }
+
+    fn wait_released(&self) {
+        let mut held = self.hold.lock().unwrap();
+        while *held {
+            held = self.released.wait(held).unwrap();
+        }
     }
 
     fn release(&self) {
@@ -110,24 +127,27 @@ impl Ingest for FakeIngest {
 
     fn submit(&self, via: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict> {
         self.submits.fetch_add(1, Ordering::SeqCst);
-        let mut held = self.hold.lock().unwrap();
-        while *held {
-            held = self.released.wait(held).unwrap();
+        if !self.hold_answers {
+            self.wait_released();
         }
-        drop(held);
-        batch
+        let verdicts = batch
             .into_iter()
             .map(|e| {
                 if Some(e.origin.seq) == self.mismatch_seq {
                     return Verdict::rejected(RejectReason::Mismatch, "not for this run");
                 }
                 if !self.seen.lock().unwrap().insert((e.origin.incarnation, e.origin.seq)) {
+                    self.duplicates.fetch_add(1, Ordering::SeqCst);
                     return Verdict::rejected(RejectReason::Duplicate, "seen");
                 }
                 self.got.lock().unwrap().push((via, e));
                 Verdict::Accepted
             })
-            .collect()
+            .collect();
+        if self.hold_answers {
+            self.wait_released();
+        }
+        verdicts
     }
 
     fn refuse(&self, _via: TransportKind, actor: Option<u32>, reason: RejectReason, detail: &str) {
@@ -643,6 +663,26 @@ fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
     let joins = second.joins.lock().unwrap().clone();
     assert!(!joins.is_empty() && joins.iter().all(|j| j.incarnation == 50 && j.name == "test-50"), "{joins:?}");
     drop(restarted);
+}
+
+#[test]
+fn an_episode_taken_in_but_not_acked_comes_again_and_is_answered_duplicate() {
+    let ingest = FakeIngest::holding_answers();
+    let server = start(&ingest, local(), Shutdown::new());
+    let addr = server.local_addr();
+    let mut actor = GrpcActor::connect(&url(&server), request(54), options(), watchdog()).unwrap();
+    for i in 0..4 {
+        actor.send(episode(i)).unwrap();
+    }
+    eventually("the learner to take an episode in", || !ingest.accepted_seqs().is_empty());
+    server.stop().unwrap();
+    ingest.release();
+    // The learner comes back with what it had logged (the same ingest).
+    let _restarted = start(&ingest, GrpcServerConfig::new(addr), Shutdown::new());
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(ingest.accepted_seqs(), vec![0, 1, 2, 3], "each taken in once");
+    assert!(ingest.duplicates.load(Ordering::SeqCst) >= 1, "the resent ones were recognised");
+    assert_eq!(actor.counts().rejected, 0, "a duplicate is no fault");
 }
 
 #[test]
