@@ -638,19 +638,32 @@ fn reflection_v1_and_v1alpha_list_the_services() {
     }
 }
 
+/// Sends `n` episodes through an actor to a server on `held` (an ingest
+/// that holds), stops the server once `stuck(held)` says the ingest is
+/// holding, then releases it: its answers go nowhere. Returns the actor,
+/// with every episode unanswered, and the address to restart on.
+fn stranded(
+    held: &Arc<FakeIngest>,
+    incarnation: u64,
+    n: u64,
+    stuck: impl Fn(&FakeIngest) -> bool,
+) -> (GrpcActor, SocketAddr) {
+    let server = start(held, local(), Shutdown::new());
+    let mut actor = GrpcActor::connect(&url(&server), request(incarnation), options(), watchdog()).unwrap();
+    for i in 0..n {
+        actor.send(episode(i)).unwrap();
+    }
+    eventually("the ingest to hold", || stuck(held));
+    let addr = server.local_addr();
+    server.stop().unwrap();
+    held.release();
+    (actor, addr)
+}
+
 #[test]
 fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
     let first = FakeIngest::holding();
-    let server = start(&first, local(), Shutdown::new());
-    let addr = server.local_addr();
-    let mut actor = GrpcActor::connect(&url(&server), request(50), options(), watchdog()).unwrap();
-    for i in 0..5 {
-        actor.send(episode(i)).unwrap();
-    }
-    eventually("the first learner to hold a submit", || first.submits.load(Ordering::SeqCst) > 0);
-    server.stop().unwrap();
-    // Its answers, if it ever gives them, go nowhere.
-    first.release();
+    let (mut actor, addr) = stranded(&first, 50, 5, |f| f.submits.load(Ordering::SeqCst) > 0);
     assert_eq!(actor.counts().waiting, 5, "nothing was acknowledged");
 
     let second = FakeIngest::new();
@@ -668,15 +681,7 @@ fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
 #[test]
 fn an_episode_taken_in_but_not_acked_comes_again_and_is_answered_duplicate() {
     let ingest = FakeIngest::holding_answers();
-    let server = start(&ingest, local(), Shutdown::new());
-    let addr = server.local_addr();
-    let mut actor = GrpcActor::connect(&url(&server), request(54), options(), watchdog()).unwrap();
-    for i in 0..4 {
-        actor.send(episode(i)).unwrap();
-    }
-    eventually("the learner to take an episode in", || !ingest.accepted_seqs().is_empty());
-    server.stop().unwrap();
-    ingest.release();
+    let (mut actor, addr) = stranded(&ingest, 54, 4, |f| !f.accepted_seqs().is_empty());
     // The learner comes back with what it had logged (the same ingest).
     let _restarted = start(&ingest, GrpcServerConfig::new(addr), Shutdown::new());
     assert_eq!(actor.flush(PATIENCE), 0);
