@@ -152,7 +152,9 @@ async fn connect_channel(url: &str, opts: &GrpcClientOptions) -> Result<(Channel
         .tcp_nodelay(true)
         .http2_keep_alive_interval(Duration::from_secs(10))
         .keep_alive_timeout(Duration::from_secs(20))
-        .keep_alive_while_idle(true);
+        .keep_alive_while_idle(true)
+        // Episodes and weights are large: see the server's setting.
+        .http2_adaptive_window(true);
     if let Some(path) = &opts.tls_ca_pem {
         let pem = std::fs::read(path).map_err(|source| ClientError::CaFile { path: path.clone(), source })?;
         let tls = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(pem));

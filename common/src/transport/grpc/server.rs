@@ -206,7 +206,10 @@ pub fn serve(
     let mut builder = Server::builder()
         .timeout(cfg.request_timeout)
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
-        .http2_keepalive_timeout(Some(Duration::from_secs(20)));
+        .http2_keepalive_timeout(Some(Duration::from_secs(20)))
+        // Weights are megabytes: let the flow-control window grow to the
+        // link's bandwidth-delay product instead of 64 KiB per round trip.
+        .http2_adaptive_window(Some(true));
     if let Some(identity) = tls {
         builder = builder.tls_config(ServerTlsConfig::new().identity(identity)).map_err(GrpcError::Tls)?;
     }
