@@ -29,8 +29,11 @@ const BATCH_MAX: usize = 64;
 /// Episodes decoded off the wire and waiting for `submit`; beyond that the
 /// stream stops being read, and HTTP/2 flow control holds the actor back.
 const QUEUE: usize = 64;
-/// Acks and weights chunks waiting to be written to a slow peer.
+/// Acks waiting to be written to a slow peer.
 const OUT_QUEUE: usize = 64;
+/// Weights chunks (1 MiB copies each) made ahead of a subscriber: few, so
+/// a hundred slow actors do not hold a hundred copies of the network.
+const WEIGHTS_QUEUE: usize = 2;
 
 /// What the service needs to know of the server's configuration.
 #[derive(Clone, Debug)]
@@ -105,7 +108,7 @@ impl pb::learner_server::Learner for LearnerService {
         &self,
         request: Request<pb::SubscribeRequest>,
     ) -> Result<Response<Self::SubscribeWeightsStream>, Status> {
-        let (tx, out) = mpsc::channel(OUT_QUEUE);
+        let (tx, out) = mpsc::channel(WEIGHTS_QUEUE);
         tokio::spawn(send_weights(self.weights.clone(), request.into_inner().have_version, tx, self.stop.clone()));
         Ok(Response::new(ReceiverStream::new(out)))
     }
