@@ -47,6 +47,9 @@ struct FakeIngest {
     hold: Mutex<bool>,
     released: Condvar,
     mismatch_seq: Option<u64>,
+    /// Hold after taking the episodes in, not before: taken, unanswered.
+    hold_answers: bool,
+    duplicates: AtomicU64,
 }
 
 impl FakeIngest {
@@ -58,6 +61,20 @@ impl FakeIngest {
         let f = FakeIngest::default();
         *f.hold.lock().unwrap() = true;
         Arc::new(f)
+    }
+
+    /// Takes episodes in but holds the answers until released.
+    fn holding_answers() -> Arc<FakeIngest> {
+        let f = FakeIngest { hold_answers: true, ..FakeIngest::default() };
+        *f.hold.lock().unwrap() = true;
+        Arc::new(f)
+    }
+
+    fn wait_released(&self) {
+        let mut held = self.hold.lock().unwrap();
+        while *held {
+            held = self.released.wait(held).unwrap();
+        }
     }
 
     fn release(&self) {
@@ -110,24 +127,27 @@ impl Ingest for FakeIngest {
 
     fn submit(&self, via: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict> {
         self.submits.fetch_add(1, Ordering::SeqCst);
-        let mut held = self.hold.lock().unwrap();
-        while *held {
-            held = self.released.wait(held).unwrap();
+        if !self.hold_answers {
+            self.wait_released();
         }
-        drop(held);
-        batch
+        let verdicts = batch
             .into_iter()
             .map(|e| {
                 if Some(e.origin.seq) == self.mismatch_seq {
                     return Verdict::rejected(RejectReason::Mismatch, "not for this run");
                 }
                 if !self.seen.lock().unwrap().insert((e.origin.incarnation, e.origin.seq)) {
+                    self.duplicates.fetch_add(1, Ordering::SeqCst);
                     return Verdict::rejected(RejectReason::Duplicate, "seen");
                 }
                 self.got.lock().unwrap().push((via, e));
                 Verdict::Accepted
             })
-            .collect()
+            .collect();
+        if self.hold_answers {
+            self.wait_released();
+        }
+        verdicts
     }
 
     fn refuse(&self, _via: TransportKind, actor: Option<u32>, reason: RejectReason, detail: &str) {
@@ -320,6 +340,7 @@ fn episodes_are_acked_in_order_with_their_origin() {
     let mut actor = GrpcActor::connect(&url(&server), request(41), options(), watchdog()).unwrap();
     assert_eq!(actor.reply().spec, spec());
     let id = actor.reply().actor;
+    assert_eq!(actor.actor(), id);
     let sent: Vec<Episode> = (0..20).map(episode).collect();
     for e in &sent {
         actor.send(e.clone()).unwrap();
@@ -434,12 +455,35 @@ fn an_oversized_episode_is_resource_exhausted() {
     assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
     assert_eq!(status.metadata().get(REJECTED_SEQ).unwrap(), "0");
     assert_eq!(ingest.refused_reasons(), vec![RejectReason::Oversized]);
+    // Far over the limit, tonic refuses the message before the service
+    // sees it; the status is the same (without a seq: it was not read).
+    let status = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let id = client.join(raw_join(5)).await.unwrap().into_inner().actor_id;
+        let huge = vec![0u8; 1 << 20];
+        raw_push(&mut client, vec![raw_episode(id, 1, huge, &e)]).await.1.expect("an error status")
+    });
+    assert_eq!(status.code(), tonic::Code::ResourceExhausted, "{status:?}");
+    assert_eq!(ingest.refused_reasons(), vec![RejectReason::Oversized; 2]);
     // The actor knows the limit from its join and drops such an episode.
     let mut actor = GrpcActor::connect(&url(&server), request(46), options(), watchdog()).unwrap();
     actor.send(e).unwrap();
     assert_eq!(actor.flush(PATIENCE), 0);
     assert_eq!(actor.counts().rejected, 1);
     assert!(ingest.accepted_seqs().is_empty());
+}
+
+#[test]
+fn a_silent_push_stream_is_ended() {
+    let ingest = FakeIngest::new();
+    let cfg = GrpcServerConfig { idle_timeout: Duration::from_millis(300), ..local() };
+    let server = start(&ingest, cfg, Shutdown::new());
+    let status = runtime().block_on(async {
+        let mut client = raw(server.local_addr()).await;
+        let mut acks = client.push_episodes(tokio_stream::pending()).await.unwrap().into_inner();
+        tokio::time::timeout(PATIENCE, acks.message()).await.expect("ended in time").expect_err("an error")
+    });
+    assert_eq!(status.code(), tonic::Code::DeadlineExceeded, "{status:?}");
 }
 
 #[test]
@@ -522,6 +566,8 @@ fn stats_round_trip_and_watch() {
     let ingest = FakeIngest::new();
     let server = start(&ingest, local(), Shutdown::new());
     assert_eq!(grpc::get_stats(&url(&server), &options()).unwrap(), full_snapshot());
+    // A bare host:port is taken as http://.
+    assert_eq!(grpc::get_stats(&server.local_addr().to_string(), &options()).unwrap(), full_snapshot());
     let mut seen = 0;
     grpc::watch_stats(&url(&server), &options(), Duration::from_millis(100), &watchdog(), |s| {
         assert_eq!(s, full_snapshot());
@@ -543,52 +589,81 @@ fn health_reports_serving() {
     assert!(unknown.to_string().contains("NotFound"), "{unknown}");
 }
 
-#[test]
-fn reflection_lists_the_services() {
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
-    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
-    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-
-    let ingest = FakeIngest::new();
-    let server = start(&ingest, local(), Shutdown::new());
-    let ask = |m: MessageRequest| ServerReflectionRequest { host: String::new(), message_request: Some(m) };
-    let answers = runtime().block_on(async {
-        let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
-        let mut client = ServerReflectionClient::new(channel);
+/// Asks the reflection service of version `$v` (`v1`, `v1alpha`) what it
+/// serves and for the file that defines `cpl.v1.Stats`, as `grpcurl list`
+/// and `grpcurl ... cpl.v1.Stats/GetStats` do; returns the service names
+/// and the descriptor files' bytes.
+macro_rules! reflect {
+    ($v:ident, $url:expr) => {{
+        use tonic_reflection::pb::$v::ServerReflectionRequest;
+        use tonic_reflection::pb::$v::server_reflection_client::ServerReflectionClient;
+        use tonic_reflection::pb::$v::server_reflection_request::MessageRequest;
+        use tonic_reflection::pb::$v::server_reflection_response::MessageResponse;
+        let ask = |m| ServerReflectionRequest { host: String::new(), message_request: Some(m) };
         let requests = vec![
             ask(MessageRequest::ListServices(String::new())),
             ask(MessageRequest::FileContainingSymbol("cpl.v1.Stats".into())),
         ];
-        let mut stream = client.server_reflection_info(tokio_stream::iter(requests)).await.unwrap().into_inner();
-        let mut answers = Vec::new();
-        while let Some(r) = stream.message().await.unwrap() {
-            answers.push(r.message_response.unwrap());
+        runtime().block_on(async {
+            let channel = tonic::transport::Endpoint::from_shared($url).unwrap().connect().await.unwrap();
+            let mut stream = ServerReflectionClient::new(channel)
+                .server_reflection_info(tokio_stream::iter(requests))
+                .await
+                .unwrap()
+                .into_inner();
+            let (mut names, mut files) = (Vec::new(), Vec::new());
+            while let Some(r) = stream.message().await.unwrap() {
+                match r.message_response {
+                    Some(MessageResponse::ListServicesResponse(l)) => {
+                        names.extend(l.service.into_iter().map(|s| s.name))
+                    }
+                    Some(MessageResponse::FileDescriptorResponse(f)) => files.extend(f.file_descriptor_proto),
+                    other => panic!("unexpected reflection answer {other:?}"),
+                }
+            }
+            (names, files)
+        })
+    }};
+}
+
+#[test]
+fn reflection_v1_and_v1alpha_list_the_services() {
+    let ingest = FakeIngest::new();
+    let server = start(&ingest, local(), Shutdown::new());
+    for (names, files) in [reflect!(v1, url(&server)), reflect!(v1alpha, url(&server))] {
+        for name in ["cpl.v1.Learner", "cpl.v1.Stats", "grpc.health.v1.Health"] {
+            assert!(names.iter().any(|n| n == name), "{name} missing from {names:?}");
         }
-        answers
-    });
-    let MessageResponse::ListServicesResponse(list) = &answers[0] else { panic!("{:?}", answers[0]) };
-    let names: Vec<&str> = list.service.iter().map(|s| s.name.as_str()).collect();
-    for name in ["cpl.v1.Learner", "cpl.v1.Stats", "grpc.health.v1.Health"] {
-        assert!(names.contains(&name), "{name} missing from {names:?}");
+        assert!(files.iter().any(|f| f.windows(9).any(|w| w == b"cpl.proto")), "no cpl.proto descriptor");
     }
-    let MessageResponse::FileDescriptorResponse(files) = &answers[1] else { panic!("{:?}", answers[1]) };
-    assert!(!files.file_descriptor_proto.is_empty());
+}
+
+/// Sends `n` episodes through an actor to a server on `held` (an ingest
+/// that holds), stops the server once `stuck(held)` says the ingest is
+/// holding, then releases it: its answers go nowhere. Returns the actor,
+/// with every episode unanswered, and the address to restart on.
+fn stranded(
+    held: &Arc<FakeIngest>,
+    incarnation: u64,
+    n: u64,
+    stuck: impl Fn(&FakeIngest) -> bool,
+) -> (GrpcActor, SocketAddr) {
+    let server = start(held, local(), Shutdown::new());
+    let mut actor = GrpcActor::connect(&url(&server), request(incarnation), options(), watchdog()).unwrap();
+    for i in 0..n {
+        actor.send(episode(i)).unwrap();
+    }
+    eventually("the ingest to hold", || stuck(held));
+    let addr = server.local_addr();
+    server.stop().unwrap();
+    held.release();
+    (actor, addr)
 }
 
 #[test]
 fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
     let first = FakeIngest::holding();
-    let server = start(&first, local(), Shutdown::new());
-    let addr = server.local_addr();
-    let mut actor = GrpcActor::connect(&url(&server), request(50), options(), watchdog()).unwrap();
-    for i in 0..5 {
-        actor.send(episode(i)).unwrap();
-    }
-    eventually("the first learner to hold a submit", || first.submits.load(Ordering::SeqCst) > 0);
-    server.stop().unwrap();
-    // Its answers, if it ever gives them, go nowhere.
-    first.release();
+    let (mut actor, addr) = stranded(&first, 50, 5, |f| f.submits.load(Ordering::SeqCst) > 0);
     assert_eq!(actor.counts().waiting, 5, "nothing was acknowledged");
 
     let second = FakeIngest::new();
@@ -601,6 +676,45 @@ fn an_actor_reconnects_to_a_restarted_server_and_resends_what_was_unanswered() {
     let joins = second.joins.lock().unwrap().clone();
     assert!(!joins.is_empty() && joins.iter().all(|j| j.incarnation == 50 && j.name == "test-50"), "{joins:?}");
     drop(restarted);
+}
+
+#[test]
+fn an_episode_taken_in_but_not_acked_comes_again_and_is_answered_duplicate() {
+    let ingest = FakeIngest::holding_answers();
+    let (mut actor, addr) = stranded(&ingest, 54, 4, |f| !f.accepted_seqs().is_empty());
+    // The learner comes back with what it had logged (the same ingest).
+    let _restarted = start(&ingest, GrpcServerConfig::new(addr), Shutdown::new());
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(ingest.accepted_seqs(), vec![0, 1, 2, 3], "each taken in once");
+    assert!(ingest.duplicates.load(Ordering::SeqCst) >= 1, "the resent ones were recognised");
+    assert_eq!(actor.counts().rejected, 0, "a duplicate is no fault");
+}
+
+#[test]
+fn connect_waits_for_a_learner_that_is_not_up_yet() {
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let connecting =
+        std::thread::spawn(move || GrpcActor::connect(&format!("http://{addr}"), request(52), options(), watchdog()));
+    // Let it fail a few times first.
+    std::thread::sleep(Duration::from_millis(200));
+    let ingest = FakeIngest::new();
+    let _server = start(&ingest, GrpcServerConfig::new(addr), Shutdown::new());
+    let mut actor = connecting.join().unwrap().expect("joined once the learner came up");
+    actor.send(episode(1)).unwrap();
+    assert_eq!(actor.flush(PATIENCE), 0);
+    assert_eq!(ingest.accepted_seqs(), vec![0]);
+}
+
+#[test]
+fn a_shutdown_while_connecting_gives_up() {
+    let addr = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap();
+    let shutdown = Shutdown::new();
+    let connecting = {
+        let shutdown = shutdown.clone();
+        std::thread::spawn(move || GrpcActor::connect(&format!("http://{addr}"), request(53), options(), shutdown))
+    };
+    shutdown.trigger();
+    assert!(matches!(connecting.join().unwrap(), Err(LinkError::Shutdown)));
 }
 
 #[test]
