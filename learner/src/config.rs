@@ -294,13 +294,26 @@ impl Default for TransportConfig {
 }
 
 impl TrainConfig {
-    /// The run's name for iceoryx2 services and stats.
+    /// The run's name for iceoryx2 services and stats: `transport.name`,
+    /// or else the run folder's name and a hash of its absolute path, so
+    /// two runs in folders of the same name do not meet, and a resumed run
+    /// (same folder) keeps its name and its actors.
     pub fn run_name(&self) -> String {
         if !self.transport.name.is_empty() {
             return self.transport.name.clone();
         }
-        let name = self.run.out_dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-        if name.is_empty() { "default".into() } else { name }
+        let dir = &self.run.out_dir;
+        let absolute = std::path::absolute(dir).unwrap_or_else(|_| dir.clone());
+        let mut h = 0xcbf2_9ce4_8422_2325u64;
+        for b in absolute.as_os_str().as_encoded_bytes() {
+            h = (h ^ *b as u64).wrapping_mul(0x0000_0100_0000_01B3);
+        }
+        let base: String = dir
+            .file_name()
+            .map(|n| n.to_string_lossy().chars().filter(|c| c.is_ascii_alphanumeric() || "-_.".contains(*c)).take(40).collect())
+            .unwrap_or_default();
+        let base = if base.is_empty() { "run".to_string() } else { base };
+        format!("{base}-{:08x}", h as u32)
     }
 }
 

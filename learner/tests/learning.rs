@@ -42,6 +42,7 @@ fn small(out: &Path, agents: usize) -> TrainConfig {
     c.train.epsilon_anneal_episodes = 150;
     c.run.out_dir = out.to_path_buf();
     c.run.checkpoint_every = 10_000;
+    c.run.time_limit_secs = 0;
     // Repeatable: the same seed gives the same run.
     c.run.lockstep = true;
     c
@@ -81,21 +82,42 @@ fn fresh_worlds(name: &str, agents: usize) -> PathBuf {
     d
 }
 
-#[test]
-fn stage_one_learns_single_agent_path_finding() {
-    let out = dir("stage1");
+/// Stage 1 for 600 episodes, acted as `acting` says; the same bar either
+/// way.
+fn stage_one_learns(name: &str, acting: impl FnOnce(&mut TrainConfig)) {
+    let out = dir(name);
     let mut cfg = small(&out, 2);
     cfg.curriculum.stage1_episodes = 600;
     cfg.curriculum.last_stage = 1;
-    let base = untrained(small(&dir("stage1-untrained"), 2), 1);
+    acting(&mut cfg);
+    let base = untrained(small(&dir(&format!("{name}-untrained")), 2), 1);
     let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
     assert!(summary.progress.updates > 500, "{summary:?}");
-    let worlds = fresh_worlds("stage1-worlds", 1);
-    let before = evaluate_on(&base, &worlds, &dir("stage1-eval-before"), 40, 0.0);
-    let after = evaluate_on(&summary.checkpoint, &worlds, &dir("stage1-eval-after"), 40, 0.0);
-    eprintln!("stage 1, greedy SR on 100 fresh 10x10 worlds: untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
+    let worlds = fresh_worlds(&format!("{name}-worlds"), 1);
+    let before = evaluate_on(&base, &worlds, &dir(&format!("{name}-eval-before")), 40, 0.0);
+    let after = evaluate_on(&summary.checkpoint, &worlds, &dir(&format!("{name}-eval-after")), 40, 0.0);
+    eprintln!("{name}, greedy SR on 100 fresh 10x10 worlds: untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
     assert!(after.sr >= 75.0, "trained stage 1 solves only {:.0} % (untrained {:.0} %)", after.sr, before.sr);
     assert!(after.sr >= before.sr + 30.0, "untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
+}
+
+#[test]
+fn stage_one_learns_single_agent_path_finding() {
+    stage_one_learns("stage1", |_| {});
+}
+
+/// The same stage 1 through the product's own path: two `cpl-actor run`
+/// processes over iceoryx2, the replay log, the ingest's queue. Not
+/// repeatable like lock-step, so only the bar is the same.
+#[test]
+fn stage_one_learns_the_same_through_two_actor_processes_over_shm() {
+    stage_one_learns("stage1-shm", |c| {
+        c.run.lockstep = false;
+        c.run.actors = 2;
+        c.transport.kind = cpl_learner::config::TransportChoice::Shm;
+        c.transport.name = format!("t{}-stage1-shm", std::process::id());
+        c.transport.grpc_addr = "127.0.0.1:0".into();
+    });
 }
 
 // Stage 2 starts from a stage 1 that has learned: the stage ends on 80 %
