@@ -172,12 +172,26 @@ impl ChildActor {
         Ok(())
     }
 
+    /// Asks the child to stop (SIGTERM: it flushes its spool and exits).
+    fn terminate(&mut self) {
+        if let Some(c) = &self.child {
+            // SAFETY: kill(2) on our own child's pid, which `wait` has not
+            // reaped yet, so it cannot name another process.
+            unsafe {
+                libc::kill(c.id() as i32, libc::SIGTERM);
+            }
+        }
+    }
+
+    /// Whether the child has ended (or was never running).
+    fn exited(&mut self) -> bool {
+        self.child.as_mut().is_none_or(|c| matches!(c.try_wait(), Ok(Some(_)) | Err(_)))
+    }
+
     /// SIGTERM, a grace period to flush its spool, then SIGKILL.
     fn stop(&mut self) {
+        self.terminate();
         let Some(mut c) = self.child.take() else { return };
-        unsafe {
-            libc::kill(c.id() as i32, libc::SIGTERM);
-        }
         let deadline = Instant::now() + Duration::from_secs(5);
         while Instant::now() < deadline {
             if let Ok(Some(_)) = c.try_wait() {
@@ -352,24 +366,49 @@ impl Acting {
         Ok(())
     }
 
-    pub(crate) fn stop(&mut self) {
-        if let Acting::Fleet(f) = self {
-            f.shutdown.trigger();
-            // Unblocks an ingest waiting on a full queue; what it holds is
-            // in the log for the next session.
-            f.queue = None;
-            for c in &mut f.children {
-                c.stop();
-            }
-            for h in f.threads.drain(..) {
-                match h.join() {
-                    Ok(Ok(_)) => {}
-                    Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
-                    Err(_) => tracing::warn!("actor thread panicked"),
+    /// Stops every actor and server, taking in on the way what the ingest
+    /// had already acknowledged, so the final checkpoint holds it all.
+    pub(crate) fn stop(&mut self, run: &mut Run) -> Result<()> {
+        let Acting::Fleet(f) = self else { return Ok(()) };
+        f.shutdown.trigger();
+        for c in &mut f.children {
+            c.terminate();
+        }
+        // Drain while they wind down: an ingest blocked on the full queue
+        // finishes its submit, and actors flush their spools.
+        let deadline = Instant::now() + Duration::from_secs(10);
+        let mut result = Ok(());
+        while Instant::now() < deadline {
+            match f.queue.as_mut().and_then(|q| q.recv(Duration::from_millis(100))) {
+                Some(a) => {
+                    if let Err(e) = run.arrive(a) {
+                        result = Err(e);
+                        break;
+                    }
+                }
+                None => {
+                    let children_done = f.children.iter_mut().all(|c| c.exited());
+                    let threads_done = f.threads.iter().all(|h| h.is_finished());
+                    if children_done && threads_done {
+                        break;
+                    }
                 }
             }
-            f.endpoints.stop();
         }
+        // What is still queued is in the log for the next session.
+        f.queue = None;
+        for c in &mut f.children {
+            c.stop();
+        }
+        for h in f.threads.drain(..) {
+            match h.join() {
+                Ok(Ok(_)) => {}
+                Ok(Err(e)) => tracing::warn!(error = %e, "actor stopped with an error"),
+                Err(_) => tracing::warn!("actor thread panicked"),
+            }
+        }
+        f.endpoints.stop();
+        result
     }
 }
 

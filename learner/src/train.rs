@@ -106,7 +106,7 @@ impl Run {
     }
 
     /// Takes an arrival in; true if the stage changed.
-    fn arrive(&mut self, a: Arrival) -> Result<bool> {
+    pub(crate) fn arrive(&mut self, a: Arrival) -> Result<bool> {
         if let Some(mark) = a.logged {
             self.log_consumed = self.log_consumed.max(mark);
         }
@@ -375,6 +375,11 @@ impl Run {
 /// `shutdown` is triggered. Always leaves a checkpoint behind.
 pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Result<TrainSummary> {
     let mut run = Run::open(cfg, opts.resume)?;
+    if run.curriculum.finished() {
+        tracing::info!("the run has finished its curriculum: nothing to do");
+        let checkpoint = run.checkpoint()?;
+        return Ok(TrainSummary { progress: run.progress.clone(), stage: run.curriculum.stage(), finished: true, checkpoint });
+    }
     let mut acting = Acting::start(&run, &opts.mode, shutdown.clone())?;
     let limit = match run.cfg.run.time_limit_secs {
         0 => None,
@@ -426,10 +431,11 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
         Ok(())
     })();
     acting.tick(&run)?;
-    acting.stop();
+    let stopped = acting.stop(&mut run);
     // Checkpoint even after an error: whatever was learned is kept.
     let path = checkpoint(&mut run, &acting)?;
     result?;
+    stopped?;
     Ok(TrainSummary {
         progress: run.progress.clone(),
         stage: run.curriculum.stage(),
