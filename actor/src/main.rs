@@ -9,7 +9,7 @@ use cpl_actor::eval::{EvalOptions, evaluate};
 use cpl_actor::generate::generate;
 use cpl_actor::instances::{Filter, discover};
 use cpl_actor::policy::PolicySpec;
-use cpl_actor::serve::{ActorOptions, LearnerAddr};
+use cpl_actor::serve::RunArgs;
 use cpl_actor::summary::{Reference, summarize, write_summaries};
 use cpl_common::{DEFAULT_MAX_STEPS, WorldSpec};
 
@@ -24,29 +24,7 @@ struct Cli {
 enum Command {
     /// Play for a learner: join it, act with its newest weights, send it
     /// every episode, reconnect when it goes away.
-    Run {
-        /// The learner's gRPC address (http://host:port, https:// for TLS).
-        #[arg(long, conflicts_with = "shm", required_unless_present = "shm")]
-        learner: Option<String>,
-        /// The learner's iceoryx2 run name (same host).
-        #[arg(long)]
-        shm: Option<String>,
-        /// Environments played at once, each on a thread.
-        #[arg(long, default_value_t = 1)]
-        envs: usize,
-        /// Shown in the learner's stats (default: actor-<pid>).
-        #[arg(long)]
-        name: Option<String>,
-        /// Episodes kept unanswered before the actor waits.
-        #[arg(long, default_value_t = 8)]
-        spool: usize,
-        /// A file holding the learner's token (or set CPL_TOKEN).
-        #[arg(long)]
-        token_file: Option<PathBuf>,
-        /// PEM certificate to trust for an https:// learner.
-        #[arg(long)]
-        tls_ca: Option<PathBuf>,
-    },
+    Run(RunArgs),
     /// Write seeded random worlds as MovingAI .map/.scen pairs named {agents}_{density}_{id}.
     Generate {
         /// Grid side (square worlds).
@@ -124,19 +102,7 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Run { learner, shm, envs, name, spool, token_file, tls_ca } => {
-            let token = cpl_common::transport::read_token(token_file.as_deref())?;
-            let learner = match (learner, shm) {
-                (Some(url), None) => LearnerAddr::Grpc { url, token, tls_ca },
-                (None, Some(run)) => LearnerAddr::Shm { run },
-                _ => bail!("give the learner as --learner URL or --shm NAME"),
-            };
-            let name = name.unwrap_or_else(|| format!("actor-{}", std::process::id()));
-            let shutdown = cpl_common::transport::Shutdown::new();
-            shutdown.on_signals().context("installing the signal handler")?;
-            let stats = cpl_actor::serve::run(&ActorOptions { learner, name, envs, spool }, shutdown)?;
-            tracing::info!(episodes = stats.episodes, steps = stats.steps, "stopped");
-        }
+        Command::Run(args) => cpl_actor::serve::run_command(args)?,
         Command::Generate { size, density, agents, count, seed, out } => {
             let spec = WorldSpec { width: size, height: size, density, agents };
             let maps = generate(&spec, count, seed, &out).context("generating instances")?;

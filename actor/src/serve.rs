@@ -41,6 +41,57 @@ pub struct ActorOptions {
     pub spool: usize,
 }
 
+/// `cpl-actor run`'s flags (also `cpl-learner run-actor`'s, so `train`
+/// can start actors from its own binary).
+#[derive(Clone, Debug, clap::Args)]
+pub struct RunArgs {
+    /// The learner's gRPC address (http://host:port, https:// for TLS).
+    #[arg(long, conflicts_with = "shm", required_unless_present = "shm")]
+    pub learner: Option<String>,
+    /// The learner's iceoryx2 run name (same host).
+    #[arg(long)]
+    pub shm: Option<String>,
+    /// Environments played at once, each on a thread.
+    #[arg(long, default_value_t = 1)]
+    pub envs: usize,
+    /// Shown in the learner's stats (default: actor-<pid>).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Episodes kept unanswered before the actor waits.
+    #[arg(long, default_value_t = 8)]
+    pub spool: usize,
+    /// A file holding the learner's token (or set CPL_TOKEN).
+    #[arg(long)]
+    pub token_file: Option<std::path::PathBuf>,
+    /// PEM certificate to trust for an https:// learner.
+    #[arg(long)]
+    pub tls_ca: Option<std::path::PathBuf>,
+}
+
+impl RunArgs {
+    pub fn options(self) -> Result<ActorOptions> {
+        let token = cpl_common::transport::read_token(self.token_file.as_deref())?;
+        let learner = match (self.learner, self.shm) {
+            (Some(url), None) => LearnerAddr::Grpc { url, token, tls_ca: self.tls_ca },
+            (None, Some(run)) => LearnerAddr::Shm { run },
+            _ => bail!("give the learner as --learner URL or --shm NAME"),
+        };
+        let name = self.name.unwrap_or_else(|| format!("actor-{}", std::process::id()));
+        Ok(ActorOptions { learner, name, envs: self.envs, spool: self.spool })
+    }
+}
+
+/// The whole command: parse, install the signal handler, play until told
+/// to stop.
+pub fn run_command(args: RunArgs) -> Result<()> {
+    let opts = args.options()?;
+    let shutdown = Shutdown::new();
+    shutdown.on_signals().context("installing the signal handler")?;
+    let stats = run(&opts, shutdown)?;
+    tracing::info!(episodes = stats.episodes, steps = stats.steps, "stopped");
+    Ok(())
+}
+
 /// A connection shared by the process's environment threads.
 struct Shared(Arc<Mutex<Box<dyn ActorLink>>>);
 

@@ -76,6 +76,9 @@ enum Command {
     },
     /// Print the default config as TOML.
     DefaultConfig,
+    /// One actor process, as `cpl-actor run` (what `train` starts).
+    #[command(hide = true)]
+    RunActor(cpl_actor::serve::RunArgs),
 }
 
 fn main() -> ExitCode {
@@ -149,6 +152,7 @@ fn run(cli: Cli) -> Result<()> {
             let opts = cpl_common::transport::grpc::GrpcClientOptions { tls_ca_pem: tls_ca, ..Default::default() };
             cpl_learner::stats_cli::print(&addr, watch, &opts)?
         }
+        Command::RunActor(args) => cpl_actor::serve::run_command(args)?,
         Command::DefaultConfig => print!("{}", toml::to_string(&TrainConfig::default())?),
     }
     Ok(())

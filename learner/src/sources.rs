@@ -96,14 +96,19 @@ const QUICK_DEATH: Duration = Duration::from_secs(10);
 /// Quick deaths in a row that fail the run.
 const MAX_QUICK_DEATHS: u32 = 5;
 
-/// The `cpl-actor` binary: `CPL_ACTOR_BIN`, or beside this executable.
-fn actor_binary() -> Result<std::path::PathBuf> {
+/// How to start an actor process: `CPL_ACTOR_BIN` (`cpl-actor run`), or
+/// this very binary when it is `cpl-learner` (`cpl-learner run-actor`, so
+/// `cargo run -p cpl-learner -- train` needs nothing else built), or the
+/// `cpl-actor` beside it (a test binary in `deps/` looks one folder up).
+fn actor_command() -> Result<(std::path::PathBuf, &'static str)> {
     if let Some(p) = std::env::var_os("CPL_ACTOR_BIN") {
-        return Ok(p.into());
+        return Ok((p.into(), "run"));
     }
     let me = std::env::current_exe().context("locating this executable")?;
+    if me.file_name().is_some_and(|n| n.to_string_lossy().starts_with("cpl-learner")) {
+        return Ok((me, "run-actor"));
+    }
     let mut dir = me.parent().context("this executable has no folder")?.to_path_buf();
-    // Test binaries sit one level down, in deps/.
     if dir.ends_with("deps") {
         dir.pop();
     }
@@ -114,14 +119,14 @@ fn actor_binary() -> Result<std::path::PathBuf> {
             me.display()
         );
     }
-    Ok(path)
+    Ok((path, "run"))
 }
 
 impl ChildActor {
     fn spawn(&mut self) -> Result<()> {
-        let bin = actor_binary()?;
+        let (bin, subcommand) = actor_command()?;
         let mut cmd = Command::new(&bin);
-        cmd.args(&self.command);
+        cmd.arg(subcommand).args(&self.command);
         if std::env::var_os("RUST_LOG").is_none() {
             cmd.env("RUST_LOG", "warn");
         }
@@ -283,7 +288,7 @@ impl Acting {
                     };
                     for id in 0..run.cfg.run.actors {
                         let name = format!("{}-actor-{id}", spec.run);
-                        let mut command = vec!["run".to_string(), "--name".to_string(), name.clone()];
+                        let mut command = vec!["--name".to_string(), name.clone()];
                         command.extend(target.iter().cloned());
                         command.extend(["--spool".to_string(), t.spool.to_string()]);
                         let now = Instant::now();
