@@ -182,22 +182,28 @@ fn actor(run: &str, name: &str, incarnation: u64, shutdown: &Shutdown) -> ShmAct
     ShmActor::connect(ShmActorConfig::new(run), request(name, incarnation), shutdown.clone()).expect("the actor joins")
 }
 
-fn push(actor: &mut ShmActor, n: u64) {
-    for i in 0..n {
+/// Sends the episodes numbered `seqs` (each one's seed is its number).
+fn push(actor: &mut ShmActor, seqs: std::ops::Range<u64>) {
+    for i in seqs {
         actor.send(episode(i, 4)).expect("the episode is spooled");
     }
 }
 
+/// A learner for a run of this test's own, and a shutdown for its actors.
+fn learner(test: &str) -> (String, Arc<FakeIngest>, ShmServer, Shutdown) {
+    let run = run_name(test);
+    let ingest = FakeIngest::new(&run);
+    let server = server(&run, &ingest);
+    (run, ingest, server, Shutdown::new())
+}
+
 #[test]
 fn episodes_arrive_in_order_stamped_and_every_one_gets_its_verdict() {
-    let run = run_name("basic");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("basic");
     let mut a = actor(&run, "basic", 0xb0b, &shutdown);
     assert_eq!(a.reply().spec.run, run);
     a.playing(7);
-    push(&mut a, 50);
+    push(&mut a, 0..50);
     assert_eq!(a.flush(LONG), 0, "every episode has its verdict");
     let id = a.reply().actor;
     assert_eq!(ingest.accepted_seqs(id), (0..50).collect::<Vec<_>>());
@@ -258,10 +264,7 @@ fn raw_verdict(run: &str, bytes: &[u8]) -> Verdict {
 
 #[test]
 fn malformed_and_oversized_episodes_are_refused_and_the_server_keeps_serving() {
-    let run = run_name("malformed");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("malformed");
     let mut a = actor(&run, "good", 5, &shutdown);
     let id = a.reply().actor;
 
@@ -284,23 +287,20 @@ fn malformed_and_oversized_episodes_are_refused_and_the_server_keeps_serving() {
         Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("over the learner's shm limit"), "{m}"),
         other => panic!("an oversized episode was not refused: {other:?}"),
     }
-    push(&mut a, 5);
+    push(&mut a, 0..5);
     assert_eq!(a.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(id), (0..5).collect::<Vec<_>>());
 }
 
 #[test]
 fn two_actors_are_served_at_once() {
-    let run = run_name("two");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("two");
     let threads: Vec<_> = (0..2u64)
         .map(|k| {
             let (run, shutdown) = (run.clone(), shutdown.clone());
             std::thread::spawn(move || {
                 let mut a = actor(&run, &format!("actor{k}"), 100 + k, &shutdown);
-                push(&mut a, 30);
+                push(&mut a, 0..30);
                 assert_eq!(a.flush(LONG), 0);
                 a.reply().actor
             })
@@ -320,7 +320,7 @@ fn child_actor() {
     let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else { return };
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "child", 0xc41d, &shutdown);
-    push(&mut a, 5);
+    push(&mut a, 0..5);
     assert_eq!(a.flush(LONG), 0);
     println!("READY {}", a.reply().actor);
     std::thread::sleep(LONG);
@@ -338,7 +338,11 @@ fn spawn_child(child: &str, run: &str) -> (std::process::Child, u32) {
     let mut lines = BufReader::new(process.stdout.take().unwrap()).lines();
     let mut said = Vec::new();
     loop {
-        let Some(Ok(line)) = lines.next() else { panic!("the child ended without READY: {said:#?}") };
+        let Some(Ok(line)) = lines.next() else {
+            let _ = process.kill();
+            let _ = process.wait();
+            panic!("the child ended without READY: {said:#?}")
+        };
         // libtest prints the test's name on the same line.
         if let Some((_, n)) = line.split_once("READY ") {
             return (process, n.trim().parse().unwrap());
@@ -349,10 +353,7 @@ fn spawn_child(child: &str, run: &str) -> (std::process::Child, u32) {
 
 #[test]
 fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
-    let run = run_name("sigkill");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("sigkill");
     let mut stayer = actor(&run, "stayer", 1, &shutdown);
 
     let (mut child, child_id) = spawn_child("child_actor", &run);
@@ -361,16 +362,14 @@ fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
     child.wait().unwrap();
 
     assert!(wait_until(LONG, || ingest.log().left.contains(&child_id)), "the dead actor's node is noticed");
-    push(&mut stayer, 10);
+    push(&mut stayer, 0..10);
     assert_eq!(stayer.flush(LONG), 0);
     let mut newcomer = actor(&run, "newcomer", 3, &shutdown);
-    push(&mut newcomer, 10);
+    push(&mut newcomer, 0..10);
     assert_eq!(newcomer.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(newcomer.reply().actor).len(), 10);
     // Still served after the newcomer's node creation cleaned up the dead node.
-    for i in 10..20 {
-        stayer.send(episode(i, 4)).unwrap();
-    }
+    push(&mut stayer, 10..20);
     assert_eq!(stayer.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(stayer.reply().actor).len(), 20);
     assert!(!ingest.log().left.contains(&stayer.reply().actor));
@@ -384,7 +383,7 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "faithful", 42, &shutdown);
     let id1 = a.reply().actor;
-    push(&mut a, 10);
+    push(&mut a, 0..10);
     // The first learner answers a few, then holds the rest back.
     // Whatever the batching, at most 3 are answered; let them be.
     std::thread::sleep(Duration::from_millis(500));
@@ -425,7 +424,7 @@ fn a_learner_killed_with_sigkill_is_replaced_and_gets_the_unanswered_episodes() 
     let (mut learner, _) = spawn_child("child_learner", &run);
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "survivor", 77, &shutdown);
-    push(&mut a, 8);
+    push(&mut a, 0..8);
     // At most two are answered, whatever the batching; let them be.
     std::thread::sleep(Duration::from_millis(500));
     assert!(a.counts().waiting >= 6);
