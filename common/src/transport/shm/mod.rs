@@ -177,26 +177,29 @@ pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<ipc::Se
 pub(crate) struct NodeScan {
     /// Incarnations of the actors whose nodes are alive.
     pub actors_alive: Vec<u64>,
+    /// Nodes this process may not read (another user's, in another
+    /// container): an actor missing from `actors_alive` may be one of them.
+    pub unreadable: usize,
     /// Dead nodes whose resources were removed.
     pub removed: usize,
 }
 
-/// Lists the nodes and removes the stale resources of dead ones (a process killed with SIGKILL leaves its node, ports and
-/// services behind; iceoryx2 also does this when a node is created or a
-/// service opened, but a learner that only serves would never get to it).
+/// Lists the nodes and removes the stale resources of dead ones (a process
+/// killed with SIGKILL leaves its node, ports and services behind; iceoryx2
+/// also does this when a node is created or a service opened, but a learner
+/// that only serves would never get to it).
 pub(crate) fn scan_nodes() -> NodeScan {
     let mut scan = NodeScan::default();
     let config = iox_config();
     let mut dead = Vec::new();
     let listed = Node::<ipc::Service>::list(&config, |state| {
         match state {
-            NodeState::Alive(view) => {
-                if let Some(inc) = view.details().as_ref().and_then(|d| incarnation_of(d.name().as_str())) {
-                    scan.actors_alive.push(inc);
-                }
-            }
+            NodeState::Alive(view) => match view.details() {
+                Some(d) => scan.actors_alive.extend(incarnation_of(d.name().as_str())),
+                None => scan.unreadable += 1,
+            },
             NodeState::Dead(view) => dead.push(view),
-            NodeState::Inaccessible(_) | NodeState::Undefined(_) => {}
+            NodeState::Inaccessible(_) | NodeState::Undefined(_) => scan.unreadable += 1,
         }
         CallbackProgression::Continue
     });

@@ -26,6 +26,9 @@ use crate::transport::{
 const SHM: TransportKind = TransportKind::Shm;
 /// How often the node list is read for dead actors.
 const SCAN_EVERY: Duration = Duration::from_secs(1);
+/// An actor silent this long has left, even if its node cannot be seen
+/// (another user's node is unreadable) or still looks alive (hung).
+const SILENT_FOR: Duration = Duration::from_secs(10);
 
 type Srv = Server<ipc::Service, [u8], (), [u8], ()>;
 type Active = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
@@ -114,8 +117,8 @@ struct Serving {
     _node: Node<ipc::Service>,
     weights: Arc<WeightsSlot>,
     published: Option<u64>,
-    /// Joined actors: incarnation to id.
-    actors: HashMap<u64, u32>,
+    /// Joined actors by incarnation: their id and when last heard from.
+    actors: HashMap<u64, (u32, Instant)>,
     /// Valid episodes waiting for the submit thread.
     queued: Batch,
     /// Requests of the batch the submit thread is judging.
@@ -256,7 +259,7 @@ impl Serving {
     fn admit(&mut self, request: &JoinRequest) -> Result<Joined, String> {
         let reply = self.ingest.join(request, SHM).map_err(|e| e.to_string())?;
         tracing::info!("shm: actor {} ({:?}) joined run {}", reply.actor, request.name, self.cfg.run);
-        self.actors.insert(request.incarnation, reply.actor);
+        self.actors.insert(request.incarnation, (reply.actor, Instant::now()));
         Ok(Joined { reply, max_episode_bytes: self.cfg.max_episode_bytes })
     }
 
@@ -265,11 +268,14 @@ impl Serving {
         while let Some(req) = self.receive(&self.heartbeat) {
             any = true;
             let known = match Heartbeat::decode(req.payload()) {
-                Ok(hb) if self.actors.get(&hb.incarnation) == Some(&hb.actor) => {
-                    self.ingest.heartbeat(hb.actor, hb.version);
-                    true
-                }
-                Ok(_) => false,
+                Ok(hb) => match self.actors.get_mut(&hb.incarnation) {
+                    Some((actor, seen)) if *actor == hb.actor => {
+                        *seen = Instant::now();
+                        self.ingest.heartbeat(hb.actor, hb.version);
+                        true
+                    }
+                    _ => false,
+                },
                 Err(e) => {
                     tracing::debug!("shm: malformed heartbeat dropped: {e}");
                     false
@@ -299,7 +305,7 @@ impl Serving {
             let actor = bytes
                 .get(..4)
                 .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .filter(|a| self.actors.values().any(|x| x == a));
+                .filter(|a| self.actors.values().any(|(x, _)| x == a));
             let refusal = if bytes.len() > self.cfg.max_episode_bytes {
                 Some((RejectReason::Oversized, format!("{} bytes, over the limit of {}", bytes.len(), self.cfg.max_episode_bytes)))
             } else {
@@ -397,18 +403,21 @@ impl Serving {
         self.published = Some(w.version);
     }
 
-    /// Actors whose node is dead or gone have left; a dead node's resources
-    /// are removed so a killed actor's shared memory does not linger.
+    /// Actors whose node is dead or gone, or that fell silent, have left; a
+    /// dead node's resources are removed so a killed actor's shared memory
+    /// does not linger.
     fn watch_actors(&mut self) {
-        let alive = scan_nodes().actors_alive;
+        let scan = scan_nodes();
         let ingest = &self.ingest;
-        self.actors.retain(|incarnation, actor| {
-            let keep = alive.contains(incarnation);
-            if !keep {
-                tracing::info!("shm: actor {actor}'s node is gone");
+        self.actors.retain(|incarnation, (actor, seen)| {
+            // An unreadable node may be this actor's: then only silence counts.
+            let gone = !scan.actors_alive.contains(incarnation) && scan.unreadable == 0;
+            let silent = seen.elapsed() > SILENT_FOR;
+            if gone || silent {
+                tracing::info!("shm: actor {actor} left ({})", if gone { "its node is gone" } else { "silent" });
                 ingest.left(*actor);
             }
-            keep
+            !(gone || silent)
         });
     }
 }
