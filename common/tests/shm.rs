@@ -445,3 +445,27 @@ fn a_learner_killed_with_sigkill_is_replaced_and_gets_the_unanswered_episodes() 
     assert_eq!(a.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(id).last(), Some(&8));
 }
+
+#[test]
+fn a_spool_larger_than_the_learners_in_flight_limit_is_refused_at_connect() {
+    let (run, _ingest, _server, shutdown) = learner("spool-limit");
+    let mut cfg = ShmActorConfig::new(&run);
+    cfg.spool_capacity = ShmConfig::new(&run).max_in_flight + 1;
+    match ShmActor::connect(cfg, request("greedy", 9), shutdown) {
+        Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("in flight"), "{m}"),
+        Err(e) => panic!("refused for the wrong reason: {e}"),
+        Ok(_) => panic!("an actor whose spool the learner cannot take joined"),
+    }
+}
+
+#[test]
+fn a_protocol_mismatch_is_refused_with_the_learners_reason() {
+    let (run, _ingest, _server, shutdown) = learner("protocol");
+    let mut req = request("old", 10);
+    req.protocol = PROTOCOL_VERSION + 1;
+    match ShmActor::connect(ShmActorConfig::new(&run), req, shutdown) {
+        Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("protocol version"), "{m}"),
+        Err(e) => panic!("refused for the wrong reason: {e}"),
+        Ok(_) => panic!("an actor of another protocol joined"),
+    }
+}

@@ -299,17 +299,25 @@ impl Link {
     }
 
     fn open(&self, node: &Node<ipc::Service>) -> Result<Ports, Ended> {
-        self.open_ports(node).map_err(Ended::NoLearner)
-    }
-
-    fn open_ports(&self, node: &Node<ipc::Service>) -> Result<Ports, String> {
         let rr = |name: &ServiceName| {
             node.service_builder(name)
                 .request_response::<[u8], [u8]>()
                 .open()
-                .map_err(|e| format!("service {} does not open: {e:?}", name.as_str()))
+                .map_err(|e| Ended::NoLearner(format!("service {} does not open: {e:?}", name.as_str())))
         };
         let (join_s, episodes_s, heartbeat_s) = (rr(&self.names.join)?, rr(&self.names.episodes)?, rr(&self.names.heartbeat)?);
+        // A client asking for more in flight than the service allows is not created.
+        let limit = episodes_s.static_config().max_active_requests_per_client();
+        if limit < self.cfg.spool_capacity {
+            return Err(Ended::Refused(format!(
+                "the spool holds {} episodes but the learner takes at most {limit} in flight per actor (its max_in_flight)",
+                self.cfg.spool_capacity
+            )));
+        }
+        self.open_ports(join_s, episodes_s, heartbeat_s, node).map_err(Ended::NoLearner)
+    }
+
+    fn open_ports(&self, join_s: ReqRes, episodes_s: ReqRes, heartbeat_s: ReqRes, node: &Node<ipc::Service>) -> Result<Ports, String> {
         let weights_s = node
             .service_builder(&self.names.weights)
             .publish_subscribe::<[u8]>()
@@ -375,13 +383,6 @@ impl Link {
             Ok(p) => p,
             Err(ended) => return ended,
         };
-        let limit = ports._services.1.static_config().max_active_requests_per_client();
-        if limit < self.cfg.spool_capacity {
-            return Ended::Refused(format!(
-                "the spool holds {} episodes but the learner takes at most {limit} in flight per actor (its max_in_flight)",
-                self.cfg.spool_capacity
-            ));
-        }
         let request = self.request.clone();
         let pending = match self.send(&ports.join, |b| wire::encode_join_request(&request, b)) {
             Ok(p) => p,
