@@ -14,23 +14,36 @@
 //! | `heartbeat` | request-response | actor sends its id and playing version at least every second, learner acknowledges | an unanswered heartbeat is how an actor notices its learner is gone (a learner killed with SIGKILL answers nothing); the answer also says whether the learner still knows the actor (a restarted learner does not), which triggers a rejoin |
 //! | `weights` | publish-subscribe, history 1 | learner publishes, every actor subscribes | one-to-many broadcast; history 1 hands the newest weights to an actor that subscribes later |
 //!
-//! Slices grow with [`AllocationStrategy::PowerOfTwo`], so the first
-//! guesses (episode size, weights size) only save reallocations; the
-//! learner refuses episodes over [`ShmConfig::max_episode_bytes`], and the
-//! actor refuses to send them (it learns the limit at join).
+//! # Sizes
+//!
+//! What actors send (episodes, joins) and the weights grow with
+//! [`AllocationStrategy::PowerOfTwo`], so the first guesses (64 KiB per
+//! episode, the first weights' size) only save reallocations; the learner
+//! refuses episodes over [`ShmConfig::max_episode_bytes`], and the actor
+//! refuses to send them (it learns the limit at join). What the learner
+//! answers is small and static ([`wire::MAX_VERDICT`],
+//! [`wire::MAX_JOIN_REPLY`]): iceoryx2 0.10 sizes a connection's chunk
+//! bookkeeping for every segment a dynamic sender may ever allocate, and
+//! dynamic responses made each learner-to-actor connection about 800 MB of
+//! `/dev/shm`, taking seconds to set up while the learner's thread stalled.
+//! Sixty 6 MiB weights broadcasts to one actor leave about 18 MB in
+//! `/dev/shm` (the publisher reuses its few chunks).
 //!
 //! # Liveness
 //!
 //! The learner lists iceoryx2's nodes every second: an actor's node is
-//! named after its incarnation, so an actor whose node is dead (or gone)
-//! has left ([`Ingest::left`]); dead nodes' stale resources are removed
-//! there, at the learner's start and at every actor (re)connect, so a
-//! process killed with SIGKILL does not block a restart (iceoryx2 issue
-//! #1584). An actor treats its learner as lost when an episode's request
-//! loses its server, a heartbeat goes unanswered for
+//! named after its incarnation, so an actor whose node is dead or gone has
+//! left ([`Ingest::left`]); so has one silent for 10 s (its node may be
+//! another user's and unreadable, or its process hung). Dead nodes' stale
+//! resources are removed there, at the learner's start and at every actor
+//! (re)connect, so a process killed with SIGKILL neither blocks a restart
+//! (iceoryx2 issue #1584) nor leaves its shared memory behind. An actor
+//! treats its learner as lost when an episode's request loses its server,
+//! a join or heartbeat goes unanswered for
 //! [`ShmActorConfig::learner_timeout`], or the learner no longer knows it;
 //! it then reopens the services, rejoins with the same name and
-//! incarnation and resends its spool.
+//! incarnation, re-stamps its spool with the new id and resends it, oldest
+//! first.
 //!
 //! # Waiting
 //!
@@ -154,7 +167,9 @@ pub(crate) fn iox_config() -> Config {
 }
 
 /// iceoryx2 logs to stderr at `Info` by default; `Warn` keeps real
-/// problems visible (`IOX2_LOG_LEVEL` overrides).
+/// problems visible (`IOX2_LOG_LEVEL` overrides). Its one benign warning
+/// seen in the tests, "Lost chunk" (a request whose client went away
+/// before the learner read it), is rare but a long line.
 fn quiet_iceoryx() {
     static ONCE: Once = Once::new();
     ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Warn));
