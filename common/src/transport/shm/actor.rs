@@ -82,7 +82,9 @@ pub struct ShmActor {
 impl ShmActor {
     /// Joins the learner of `cfg.run`, waiting (with backoff) while there is
     /// none, until joined, refused, or `shutdown`.
-    pub fn connect(cfg: ShmActorConfig, request: JoinRequest, shutdown: Shutdown) -> Result<ShmActor, LinkError> {
+    pub fn connect(mut cfg: ShmActorConfig, request: JoinRequest, shutdown: Shutdown) -> Result<ShmActor, LinkError> {
+        // The learner counts on a heartbeat at least every second.
+        cfg.heartbeat = cfg.heartbeat.min(Duration::from_secs(1));
         let names = Names::new(&cfg.run).map_err(|e| LinkError::Refused(e.to_string()))?;
         let shared = Arc::new(Shared {
             spool: Spool::new(cfg.spool_capacity, request.incarnation),
@@ -108,23 +110,25 @@ impl ShmActor {
             .name("shm-actor".into())
             .spawn(move || link.run(joined_tx))
             .map_err(|e| LinkError::Closed(format!("could not start the shm link thread: {e}")))?;
-        let mut actor = ShmActor {
-            shared,
-            outbox,
-            shutdown,
-            stop,
-            reply: JoinReply { actor: 0, spec: placeholder_spec() },
-            max_episode_bytes: 0,
-            thread: Some(thread),
-        };
         match joined_rx.recv() {
-            Ok(Ok(joined)) => {
-                actor.reply = joined.reply;
-                actor.max_episode_bytes = joined.max_episode_bytes;
-                Ok(actor)
+            Ok(Ok(joined)) => Ok(ShmActor {
+                shared,
+                outbox,
+                shutdown,
+                stop,
+                reply: joined.reply,
+                max_episode_bytes: joined.max_episode_bytes,
+                thread: Some(thread),
+            }),
+            // The link thread has ended (refused, or stopped before joining).
+            Ok(Err(e)) => {
+                let _ = thread.join();
+                Err(e)
             }
-            Ok(Err(e)) => Err(e),
-            Err(_) => Err(LinkError::Shutdown),
+            Err(_) => {
+                let _ = thread.join();
+                Err(LinkError::Shutdown)
+            }
         }
     }
 
@@ -144,22 +148,6 @@ impl ShmActor {
 
     fn fatal(&self) -> Option<LinkError> {
         self.shared.fatal.lock().unwrap_or_else(|e| e.into_inner()).clone()
-    }
-}
-
-/// Only ever seen if `connect` fails, and then never returned.
-fn placeholder_spec() -> crate::transport::RunSpec {
-    crate::transport::RunSpec {
-        run: String::new(),
-        size: 0,
-        density_min: 0.0,
-        density_max: 0.0,
-        max_steps: 0,
-        layout: Default::default(),
-        model: Default::default(),
-        stage1_linger: 0,
-        seed: 0,
-        max_policy_lag: 0,
     }
 }
 

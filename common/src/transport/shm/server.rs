@@ -57,6 +57,8 @@ impl ShmServer {
                     Ok(mut s) => {
                         let _ = ready_tx.send(Ok(()));
                         s.run(&shutdown, &stop);
+                        // Publishers learn that nobody publishes any more.
+                        stop.trigger();
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
