@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::transport::shm::{ShmActor, ShmActorConfig, ShmConfig, ShmServer, wire};
 use cpl_common::transport::{
-    Envelope, EpisodeSink, Ingest, JoinError, JoinReply, JoinRequest, PROTOCOL_VERSION, RejectReason, RunSpec, Shutdown,
-    TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
+    Envelope, EpisodeSink, Ingest, JoinError, JoinReply, JoinRequest, PROTOCOL_VERSION, RejectReason, RunSpec,
+    Shutdown, TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
 };
 use cpl_common::{Action, Env, Rng, WorldSpec};
 use iceoryx2::prelude::*;
@@ -145,7 +145,10 @@ impl Ingest for FakeIngest {
         batch
             .into_iter()
             .map(|e| {
-                let seen = log.accepted.iter().any(|a| a.origin.incarnation == e.origin.incarnation && a.origin.seq == e.origin.seq);
+                let seen = log
+                    .accepted
+                    .iter()
+                    .any(|a| a.origin.incarnation == e.origin.incarnation && a.origin.seq == e.origin.seq);
                 if seen {
                     Verdict::rejected(RejectReason::Duplicate, "seen")
                 } else if !log.ids.values().any(|&id| id == e.origin.actor) {
@@ -207,7 +210,9 @@ fn episodes_arrive_in_order_stamped_and_every_one_gets_its_verdict() {
     assert_eq!(a.flush(LONG), 0, "every episode has its verdict");
     let id = a.reply().actor;
     assert_eq!(ingest.accepted_seqs(id), (0..50).collect::<Vec<_>>());
-    assert!(ingest.log().accepted.iter().all(|e| e.origin.incarnation == 0xb0b && e.episode == episode(e.origin.seq, 4)));
+    assert!(
+        ingest.log().accepted.iter().all(|e| e.origin.incarnation == 0xb0b && e.episode == episode(e.origin.seq, 4))
+    );
     assert!(wait_until(LONG, || ingest.log().heartbeats.contains(&(id, 7))), "a heartbeat carries the version");
     assert_eq!(a.counts().rejected, 0);
 }
@@ -284,7 +289,9 @@ fn malformed_and_oversized_episodes_are_refused_and_the_server_keeps_serving() {
     // The actor refuses to send what the learner would refuse.
     let big = episode(1, 200);
     match a.send(big) {
-        Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("over the learner's shm limit"), "{m}"),
+        Err(cpl_common::transport::LinkError::Refused(m)) => {
+            assert!(m.contains("over the learner's shm limit"), "{m}")
+        }
         other => panic!("an oversized episode was not refused: {other:?}"),
     }
     push(&mut a, 0..5);
@@ -317,7 +324,9 @@ fn two_actors_are_served_at_once() {
 /// starts. Joins, sends a few episodes, says so, and waits to be killed.
 #[test]
 fn child_actor() {
-    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else { return };
+    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else {
+        return;
+    };
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "child", 0xc41d, &shutdown);
     push(&mut a, 0..5);
@@ -412,7 +421,9 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
 /// with an ingest that answers two episodes, then holds the rest back.
 #[test]
 fn child_learner() {
-    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else { return };
+    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else {
+        return;
+    };
     let _server = server(&run, &FakeIngest::holding_after(&run, 2));
     println!("READY 0");
     std::thread::sleep(LONG);
@@ -452,7 +463,9 @@ fn a_spool_larger_than_the_learners_in_flight_limit_is_refused_at_connect() {
     let mut cfg = ShmActorConfig::new(&run);
     cfg.spool_capacity = ShmConfig::new(&run).max_in_flight + 1;
     match ShmActor::connect(cfg, request("greedy", 9), shutdown) {
-        Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("in flight"), "{m}"),
+        Err(cpl_common::transport::LinkError::Refused(m)) => {
+            assert!(m.contains("in flight"), "{m}")
+        }
         Err(e) => panic!("refused for the wrong reason: {e}"),
         Ok(_) => panic!("an actor whose spool the learner cannot take joined"),
     }
@@ -464,7 +477,9 @@ fn a_protocol_mismatch_is_refused_with_the_learners_reason() {
     let mut req = request("old", 10);
     req.protocol = PROTOCOL_VERSION + 1;
     match ShmActor::connect(ShmActorConfig::new(&run), req, shutdown) {
-        Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("protocol version"), "{m}"),
+        Err(cpl_common::transport::LinkError::Refused(m)) => {
+            assert!(m.contains("protocol version"), "{m}")
+        }
         Err(e) => panic!("refused for the wrong reason: {e}"),
         Ok(_) => panic!("an actor of another protocol joined"),
     }

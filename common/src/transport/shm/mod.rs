@@ -68,6 +68,7 @@ use iceoryx2::node::{Node, NodeState, NodeView};
 use iceoryx2::prelude::*;
 
 mod actor;
+mod link;
 mod server;
 pub mod wire;
 

@@ -66,7 +66,9 @@ impl ShmServer {
                 })
                 .map_err(|e| ShmError::Thread("learner", e))?
         };
-        let started = ready_rx.recv().unwrap_or_else(|_| Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up"))));
+        let started = ready_rx.recv().unwrap_or_else(|_| {
+            Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up")))
+        });
         let server = ShmServer { stop, weights, thread: Some(thread) };
         started.map(|()| server)
     }
@@ -132,7 +134,12 @@ struct Serving {
 }
 
 impl Serving {
-    fn open(cfg: ShmConfig, names: Names, ingest: Arc<dyn Ingest>, weights: Arc<WeightsSlot>) -> Result<Serving, ShmError> {
+    fn open(
+        cfg: ShmConfig,
+        names: Names,
+        ingest: Arc<dyn Ingest>,
+        weights: Arc<WeightsSlot>,
+    ) -> Result<Serving, ShmError> {
         let removed = scan_nodes().removed;
         if removed > 0 {
             tracing::info!("shm: removed the stale resources of {removed} dead iceoryx2 node(s)");
@@ -309,7 +316,10 @@ impl Serving {
                 .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                 .filter(|a| self.actors.values().any(|(x, _)| x == a));
             let refusal = if bytes.len() > self.cfg.max_episode_bytes {
-                Some((RejectReason::Oversized, format!("{} bytes, over the limit of {}", bytes.len(), self.cfg.max_episode_bytes)))
+                Some((
+                    RejectReason::Oversized,
+                    format!("{} bytes, over the limit of {}", bytes.len(), self.cfg.max_episode_bytes),
+                ))
             } else {
                 match Envelope::decode(bytes) {
                     Ok(envelope) => {
@@ -353,7 +363,8 @@ impl Serving {
             tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
         }
         for (i, req) in requests.iter().enumerate() {
-            let v = verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
+            let v =
+                verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
             wire::encode_verdict(&v, &mut self.buf);
             Self::respond(req, &self.buf);
         }

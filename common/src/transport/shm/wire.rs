@@ -24,9 +24,7 @@ pub const HEARTBEAT_LEN: usize = 4 + 8 + 8;
 pub const WEIGHTS_HEADER: usize = 8 + 1 + 4 + 4;
 
 fn take<const N: usize>(b: &[u8], at: usize, what: &str) -> Result<[u8; N], String> {
-    b.get(at..at + N)
-        .and_then(|s| s.try_into().ok())
-        .ok_or_else(|| format!("{} bytes end before the {what}", b.len()))
+    b.get(at..at + N).and_then(|s| s.try_into().ok()).ok_or_else(|| format!("{} bytes end before the {what}", b.len()))
 }
 
 fn u32_at(b: &[u8], at: usize, what: &str) -> Result<u32, String> {
@@ -85,7 +83,9 @@ pub fn encode_join_reply(reply: &Result<Joined, String>, out: &mut Vec<u8>) {
         let n = out.len();
         out.clear();
         out.push(1);
-        out.extend_from_slice(format!("the join reply of {n} bytes is over the shm limit of {MAX_JOIN_REPLY}").as_bytes());
+        out.extend_from_slice(
+            format!("the join reply of {n} bytes is over the shm limit of {MAX_JOIN_REPLY}").as_bytes(),
+        );
     }
 }
 
@@ -127,7 +127,8 @@ pub fn decode_verdict(b: &[u8]) -> Result<Verdict, String> {
     match b {
         [0] => Ok(Verdict::Accepted),
         [1, code, detail @ ..] => {
-            let reason = *RejectReason::ALL.get(*code as usize).ok_or_else(|| format!("unknown reject reason {code}"))?;
+            let reason =
+                *RejectReason::ALL.get(*code as usize).ok_or_else(|| format!("unknown reject reason {code}"))?;
             Ok(Verdict::rejected(reason, String::from_utf8_lossy(detail)))
         }
         _ => Err(format!("verdict of {} bytes starting {:?}", b.len(), b.first())),
