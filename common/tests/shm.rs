@@ -408,6 +408,7 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
     assert!(a.rejoins() >= 1);
     let log = second.log();
     let id2 = log.ids[&42];
+    assert_eq!(a.actor(), id2);
     let resent: Vec<u64> = log.accepted.iter().map(|e| e.origin.seq).collect();
     assert!(log.accepted.iter().all(|e| e.origin.actor == id2 && e.origin.incarnation == 42));
     assert!(resent.windows(2).all(|w| w[0] < w[1]), "resent in order: {resent:?}");
@@ -482,5 +483,15 @@ fn a_protocol_mismatch_is_refused_with_the_learners_reason() {
         }
         Err(e) => panic!("refused for the wrong reason: {e}"),
         Ok(_) => panic!("an actor of another protocol joined"),
+    }
+}
+
+#[test]
+fn a_second_learner_for_a_run_is_refused() {
+    let (run, _ingest, _server, _shutdown) = learner("second");
+    let other = FakeIngest::new(&run);
+    match ShmServer::start(ShmConfig::new(&run), other, Shutdown::new()) {
+        Err(e) => assert!(e.to_string().contains("already has a live learner"), "{e}"),
+        Ok(_) => panic!("two learners serve one run"),
     }
 }

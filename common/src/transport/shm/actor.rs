@@ -1,7 +1,7 @@
 //! The actor's end: [`ShmActor`] is what the actor's loop holds; the
 //! [`Link`] thread does the talking.
 
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Sender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -47,6 +47,8 @@ pub(super) struct Shared {
     pub(super) fatal: Mutex<Option<LinkError>>,
     /// Joins after the first: how often the learner was lost.
     pub(super) rejoins: AtomicU64,
+    /// The id of the latest join (a restarted learner may assign another).
+    pub(super) actor: AtomicU32,
 }
 
 /// An actor joined to a learner over shared memory.
@@ -73,6 +75,7 @@ impl ShmActor {
             playing: AtomicU64::new(0),
             fatal: Mutex::new(None),
             rejoins: AtomicU64::new(0),
+            actor: AtomicU32::new(0),
         });
         let stop = Shutdown::new();
         let (outbox, inbox) = mpsc::channel();
@@ -113,7 +116,8 @@ impl ShmActor {
         }
     }
 
-    /// The learner's answer to the first join.
+    /// The learner's answer to the first join (see [`ShmActor::actor`] for
+    /// the id after a rejoin).
     pub fn reply(&self) -> &JoinReply {
         &self.reply
     }
@@ -123,6 +127,11 @@ impl ShmActor {
     }
 
     /// How often the link rejoined a learner after losing one.
+    /// The id the learner gave at the latest (re)join.
+    pub fn actor(&self) -> u32 {
+        self.shared.actor.load(Ordering::Relaxed)
+    }
+
     pub fn rejoins(&self) -> u64 {
         self.shared.rejoins.load(Ordering::Relaxed)
     }

@@ -236,6 +236,7 @@ impl Link {
         };
         let actor = joined.reply.actor;
         self.shared.spool.set_actor(actor);
+        self.shared.actor.store(actor, Ordering::Relaxed);
         match first.take() {
             Some(tx) => {
                 let _ = tx.send(Ok(joined));

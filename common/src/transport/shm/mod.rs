@@ -109,6 +109,8 @@ pub enum ShmError {
     BadName { run: String, detail: String },
     #[error("iceoryx2 could not {what} for run {run:?}: {detail}")]
     Iceoryx { what: &'static str, run: String, detail: String },
+    #[error("run {run:?} already has a live learner: {service} has {servers} server port(s)")]
+    AlreadyServed { run: String, service: String, servers: usize },
     #[error("could not start the shm transport's {0} thread: {1}")]
     Thread(&'static str, std::io::Error),
 }

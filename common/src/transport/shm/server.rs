@@ -155,13 +155,23 @@ impl Serving {
                 .request_response::<[u8], [u8]>()
                 .max_active_requests_per_client(in_flight)
                 .max_clients(cfg.max_actors)
-                // A second server lets a restarted learner in while the dead one's
-                // port is still being cleaned up.
+                // Room for a restarted learner while a dead one's port is
+                // still being cleaned up by someone else.
                 .max_servers(2)
                 .max_nodes(cfg.max_actors + 4)
                 .max_response_buffer_size(2)
                 .open_or_create()
                 .map_err(|e| names.err("open the request-response services")(&e))?;
+            // Every server gets every request: a second live learner would
+            // take the same episodes. Dead ones were removed above.
+            let servers = service.dynamic_config().number_of_servers();
+            if servers > 0 {
+                return Err(ShmError::AlreadyServed {
+                    run: cfg.run.clone(),
+                    service: name.as_str().to_string(),
+                    servers,
+                });
+            }
             service
                 .server_builder()
                 .initial_max_slice_len(response_bytes)
