@@ -315,9 +315,11 @@ fn two_actors_are_served_at_once() {
         .collect();
     let ids: Vec<u32> = threads.into_iter().map(|t| t.join().unwrap()).collect();
     assert_ne!(ids[0], ids[1]);
-    for id in ids {
+    for &id in &ids {
         assert_eq!(ingest.accepted_seqs(id), (0..30).collect::<Vec<_>>());
     }
+    // Both actors were dropped: their nodes are gone, so they have left.
+    assert!(wait_until(LONG, || ids.iter().all(|id| ingest.log().left.contains(id))));
 }
 
 /// Not a test on its own: the body of the child process the SIGKILL test
