@@ -497,3 +497,32 @@ fn a_second_learner_for_a_run_is_refused() {
         Ok(_) => panic!("two learners serve one run"),
     }
 }
+
+#[test]
+fn wire_decoders_refuse_every_truncation_without_panicking() {
+    let mut b = Vec::new();
+    wire::encode_join_request(&request("trunc", 3), &mut b);
+    assert_eq!(wire::decode_join_request(&b).unwrap(), request("trunc", 3));
+    for n in 0..16 {
+        assert!(wire::decode_join_request(&b[..n]).is_err());
+    }
+    let joined = wire::Joined { reply: JoinReply { actor: 4, spec: spec("trunc") }, max_episode_bytes: 99 };
+    wire::encode_join_reply(&Ok(joined.clone()), &mut b);
+    assert_eq!(wire::decode_join_reply(&b).unwrap(), Ok(joined));
+    for n in 0..b.len() {
+        assert!(wire::decode_join_reply(&b[..n]).is_err(), "a join reply cut at {n} decodes");
+    }
+    let v = Verdict::rejected(RejectReason::Stale, "é".repeat(300));
+    wire::encode_verdict(&v, &mut b);
+    assert!(b.len() <= wire::MAX_VERDICT);
+    assert!(matches!(wire::decode_verdict(&b).unwrap(), Verdict::Rejected { reason: RejectReason::Stale, .. }));
+    assert!(wire::decode_verdict(&[]).is_err() && wire::decode_verdict(&[1, 200]).is_err());
+    assert!(wire::Heartbeat::decode(&[0; wire::HEARTBEAT_LEN - 1]).is_err());
+    let w = weights(3, 10);
+    let mut sample = wire::weights_header(&w).to_vec();
+    sample.extend_from_slice(&w.safetensors);
+    assert_eq!(wire::decode_weights(&sample).unwrap(), *w);
+    for n in 0..wire::WEIGHTS_HEADER {
+        assert!(wire::decode_weights(&sample[..n]).is_err());
+    }
+}

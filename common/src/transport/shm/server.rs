@@ -411,8 +411,7 @@ impl Serving {
         let Some(p) = &self.publisher else { return };
         // Weights are rare and large: one reused buffer, one copy into the loan.
         self.buf.clear();
-        self.buf.resize(wire::WEIGHTS_HEADER, 0);
-        wire::weights_header(&w, &mut self.buf);
+        self.buf.extend_from_slice(&wire::weights_header(&w));
         self.buf.extend_from_slice(&w.safetensors);
         match p.loan_slice_uninit(len) {
             Ok(s) => {

@@ -164,12 +164,14 @@ impl Heartbeat {
     }
 }
 
-/// Writes the weights header into the first [`WEIGHTS_HEADER`] bytes of `out`.
-pub fn weights_header(w: &Weights, out: &mut [u8]) {
-    out[..8].copy_from_slice(&w.version.to_le_bytes());
-    out[8] = w.stage;
-    out[9..13].copy_from_slice(&(w.agents as u32).to_le_bytes());
-    out[13..17].copy_from_slice(&w.epsilon.to_le_bytes());
+/// The header in front of the safetensors bytes of a weights sample.
+pub fn weights_header(w: &Weights) -> [u8; WEIGHTS_HEADER] {
+    let mut b = [0; WEIGHTS_HEADER];
+    b[..8].copy_from_slice(&w.version.to_le_bytes());
+    b[8] = w.stage;
+    b[9..13].copy_from_slice(&(w.agents as u32).to_le_bytes());
+    b[13..17].copy_from_slice(&w.epsilon.to_le_bytes());
+    b
 }
 
 pub fn weights_version(b: &[u8]) -> Result<u64, String> {
