@@ -126,12 +126,12 @@ impl ShmActor {
         self.shared.spool.counts()
     }
 
-    /// How often the link rejoined a learner after losing one.
     /// The id the learner gave at the latest (re)join.
     pub fn actor(&self) -> u32 {
         self.shared.actor.load(Ordering::Relaxed)
     }
 
+    /// How often the link rejoined a learner after losing one.
     pub fn rejoins(&self) -> u64 {
         self.shared.rejoins.load(Ordering::Relaxed)
     }
