@@ -1,7 +1,7 @@
 //! The actor's end: [`ShmActor`] is what the actor's loop holds; the
 //! [`Link`] thread does the talking.
 
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, Sender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -49,6 +49,8 @@ pub(super) struct Shared {
     pub(super) rejoins: AtomicU64,
     /// The id of the latest join (a restarted learner may assign another).
     pub(super) actor: AtomicU32,
+    /// The latest learner's episode limit.
+    pub(super) max_episode_bytes: AtomicUsize,
 }
 
 /// An actor joined to a learner over shared memory.
@@ -58,7 +60,6 @@ pub struct ShmActor {
     shutdown: Shutdown,
     stop: Shutdown,
     reply: JoinReply,
-    max_episode_bytes: usize,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -76,6 +77,7 @@ impl ShmActor {
             fatal: Mutex::new(None),
             rejoins: AtomicU64::new(0),
             actor: AtomicU32::new(0),
+            max_episode_bytes: AtomicUsize::new(0),
         });
         let stop = Shutdown::new();
         let (outbox, inbox) = mpsc::channel();
@@ -95,15 +97,9 @@ impl ShmActor {
             .spawn(move || link.run(joined_tx))
             .map_err(|e| LinkError::Closed(format!("could not start the shm link thread: {e}")))?;
         match joined_rx.recv() {
-            Ok(Ok(joined)) => Ok(ShmActor {
-                shared,
-                outbox,
-                shutdown,
-                stop,
-                reply: joined.reply,
-                max_episode_bytes: joined.max_episode_bytes,
-                thread: Some(thread),
-            }),
+            Ok(Ok(joined)) => {
+                Ok(ShmActor { shared, outbox, shutdown, stop, reply: joined.reply, thread: Some(thread) })
+            }
             // The link thread has ended (refused, or stopped before joining).
             Ok(Err(e)) => {
                 let _ = thread.join();
@@ -147,10 +143,10 @@ impl EpisodeSink for ShmActor {
             return Err(e);
         }
         let len = Envelope::HEADER + codec::encoded_len(&episode);
-        if len > self.max_episode_bytes {
+        let max = self.shared.max_episode_bytes.load(Ordering::Relaxed);
+        if len > max {
             return Err(LinkError::Refused(format!(
-                "episode of {len} bytes is over the learner's shm limit of {} bytes",
-                self.max_episode_bytes
+                "episode of {len} bytes is over the learner's shm limit of {max} bytes"
             )));
         }
         let envelope = self.shared.spool.push(episode, &self.shutdown)?;

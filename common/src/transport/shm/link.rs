@@ -237,6 +237,7 @@ impl Link {
         let actor = joined.reply.actor;
         self.shared.spool.set_actor(actor);
         self.shared.actor.store(actor, Ordering::Relaxed);
+        self.shared.max_episode_bytes.store(joined.max_episode_bytes, Ordering::Relaxed);
         match first.take() {
             Some(tx) => {
                 let _ = tx.send(Ok(joined));
