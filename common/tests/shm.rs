@@ -13,8 +13,8 @@ use std::time::{Duration, Instant};
 use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::transport::shm::{ShmActor, ShmActorConfig, ShmConfig, ShmServer, wire};
 use cpl_common::transport::{
-    Envelope, EpisodeSink, Ingest, JoinError, JoinReply, JoinRequest, PROTOCOL_VERSION, RejectReason, RunSpec, Shutdown,
-    TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
+    Envelope, EpisodeSink, Ingest, JoinError, JoinReply, JoinRequest, PROTOCOL_VERSION, RejectReason, RunSpec,
+    Shutdown, TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
 };
 use cpl_common::{Action, Env, Rng, WorldSpec};
 use iceoryx2::prelude::*;
@@ -145,7 +145,10 @@ impl Ingest for FakeIngest {
         batch
             .into_iter()
             .map(|e| {
-                let seen = log.accepted.iter().any(|a| a.origin.incarnation == e.origin.incarnation && a.origin.seq == e.origin.seq);
+                let seen = log
+                    .accepted
+                    .iter()
+                    .any(|a| a.origin.incarnation == e.origin.incarnation && a.origin.seq == e.origin.seq);
                 if seen {
                     Verdict::rejected(RejectReason::Duplicate, "seen")
                 } else if !log.ids.values().any(|&id| id == e.origin.actor) {
@@ -182,26 +185,34 @@ fn actor(run: &str, name: &str, incarnation: u64, shutdown: &Shutdown) -> ShmAct
     ShmActor::connect(ShmActorConfig::new(run), request(name, incarnation), shutdown.clone()).expect("the actor joins")
 }
 
-fn push(actor: &mut ShmActor, n: u64) {
-    for i in 0..n {
+/// Sends the episodes numbered `seqs` (each one's seed is its number).
+fn push(actor: &mut ShmActor, seqs: std::ops::Range<u64>) {
+    for i in seqs {
         actor.send(episode(i, 4)).expect("the episode is spooled");
     }
 }
 
+/// A learner for a run of this test's own, and a shutdown for its actors.
+fn learner(test: &str) -> (String, Arc<FakeIngest>, ShmServer, Shutdown) {
+    let run = run_name(test);
+    let ingest = FakeIngest::new(&run);
+    let server = server(&run, &ingest);
+    (run, ingest, server, Shutdown::new())
+}
+
 #[test]
 fn episodes_arrive_in_order_stamped_and_every_one_gets_its_verdict() {
-    let run = run_name("basic");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("basic");
     let mut a = actor(&run, "basic", 0xb0b, &shutdown);
     assert_eq!(a.reply().spec.run, run);
     a.playing(7);
-    push(&mut a, 50);
+    push(&mut a, 0..50);
     assert_eq!(a.flush(LONG), 0, "every episode has its verdict");
     let id = a.reply().actor;
     assert_eq!(ingest.accepted_seqs(id), (0..50).collect::<Vec<_>>());
-    assert!(ingest.log().accepted.iter().all(|e| e.origin.incarnation == 0xb0b && e.episode == episode(e.origin.seq, 4)));
+    assert!(
+        ingest.log().accepted.iter().all(|e| e.origin.incarnation == 0xb0b && e.episode == episode(e.origin.seq, 4))
+    );
     assert!(wait_until(LONG, || ingest.log().heartbeats.contains(&(id, 7))), "a heartbeat carries the version");
     assert_eq!(a.counts().rejected, 0);
 }
@@ -258,10 +269,7 @@ fn raw_verdict(run: &str, bytes: &[u8]) -> Verdict {
 
 #[test]
 fn malformed_and_oversized_episodes_are_refused_and_the_server_keeps_serving() {
-    let run = run_name("malformed");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("malformed");
     let mut a = actor(&run, "good", 5, &shutdown);
     let id = a.reply().actor;
 
@@ -281,26 +289,25 @@ fn malformed_and_oversized_episodes_are_refused_and_the_server_keeps_serving() {
     // The actor refuses to send what the learner would refuse.
     let big = episode(1, 200);
     match a.send(big) {
-        Err(cpl_common::transport::LinkError::Refused(m)) => assert!(m.contains("over the learner's shm limit"), "{m}"),
+        Err(cpl_common::transport::LinkError::Refused(m)) => {
+            assert!(m.contains("over the learner's shm limit"), "{m}")
+        }
         other => panic!("an oversized episode was not refused: {other:?}"),
     }
-    push(&mut a, 5);
+    push(&mut a, 0..5);
     assert_eq!(a.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(id), (0..5).collect::<Vec<_>>());
 }
 
 #[test]
 fn two_actors_are_served_at_once() {
-    let run = run_name("two");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("two");
     let threads: Vec<_> = (0..2u64)
         .map(|k| {
             let (run, shutdown) = (run.clone(), shutdown.clone());
             std::thread::spawn(move || {
                 let mut a = actor(&run, &format!("actor{k}"), 100 + k, &shutdown);
-                push(&mut a, 30);
+                push(&mut a, 0..30);
                 assert_eq!(a.flush(LONG), 0);
                 a.reply().actor
             })
@@ -308,19 +315,23 @@ fn two_actors_are_served_at_once() {
         .collect();
     let ids: Vec<u32> = threads.into_iter().map(|t| t.join().unwrap()).collect();
     assert_ne!(ids[0], ids[1]);
-    for id in ids {
+    for &id in &ids {
         assert_eq!(ingest.accepted_seqs(id), (0..30).collect::<Vec<_>>());
     }
+    // Both actors were dropped: their nodes are gone, so they have left.
+    assert!(wait_until(LONG, || ids.iter().all(|id| ingest.log().left.contains(id))));
 }
 
 /// Not a test on its own: the body of the child process the SIGKILL test
 /// starts. Joins, sends a few episodes, says so, and waits to be killed.
 #[test]
 fn child_actor() {
-    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else { return };
+    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else {
+        return;
+    };
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "child", 0xc41d, &shutdown);
-    push(&mut a, 5);
+    push(&mut a, 0..5);
     assert_eq!(a.flush(LONG), 0);
     println!("READY {}", a.reply().actor);
     std::thread::sleep(LONG);
@@ -338,7 +349,11 @@ fn spawn_child(child: &str, run: &str) -> (std::process::Child, u32) {
     let mut lines = BufReader::new(process.stdout.take().unwrap()).lines();
     let mut said = Vec::new();
     loop {
-        let Some(Ok(line)) = lines.next() else { panic!("the child ended without READY: {said:#?}") };
+        let Some(Ok(line)) = lines.next() else {
+            let _ = process.kill();
+            let _ = process.wait();
+            panic!("the child ended without READY: {said:#?}")
+        };
         // libtest prints the test's name on the same line.
         if let Some((_, n)) = line.split_once("READY ") {
             return (process, n.trim().parse().unwrap());
@@ -349,10 +364,7 @@ fn spawn_child(child: &str, run: &str) -> (std::process::Child, u32) {
 
 #[test]
 fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
-    let run = run_name("sigkill");
-    let ingest = FakeIngest::new(&run);
-    let _server = server(&run, &ingest);
-    let shutdown = Shutdown::new();
+    let (run, ingest, _server, shutdown) = learner("sigkill");
     let mut stayer = actor(&run, "stayer", 1, &shutdown);
 
     let (mut child, child_id) = spawn_child("child_actor", &run);
@@ -361,16 +373,14 @@ fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
     child.wait().unwrap();
 
     assert!(wait_until(LONG, || ingest.log().left.contains(&child_id)), "the dead actor's node is noticed");
-    push(&mut stayer, 10);
+    push(&mut stayer, 0..10);
     assert_eq!(stayer.flush(LONG), 0);
     let mut newcomer = actor(&run, "newcomer", 3, &shutdown);
-    push(&mut newcomer, 10);
+    push(&mut newcomer, 0..10);
     assert_eq!(newcomer.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(newcomer.reply().actor).len(), 10);
     // Still served after the newcomer's node creation cleaned up the dead node.
-    for i in 10..20 {
-        stayer.send(episode(i, 4)).unwrap();
-    }
+    push(&mut stayer, 10..20);
     assert_eq!(stayer.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(stayer.reply().actor).len(), 20);
     assert!(!ingest.log().left.contains(&stayer.reply().actor));
@@ -384,7 +394,7 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "faithful", 42, &shutdown);
     let id1 = a.reply().actor;
-    push(&mut a, 10);
+    push(&mut a, 0..10);
     // The first learner answers a few, then holds the rest back.
     // Whatever the batching, at most 3 are answered; let them be.
     std::thread::sleep(Duration::from_millis(500));
@@ -400,6 +410,7 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
     assert!(a.rejoins() >= 1);
     let log = second.log();
     let id2 = log.ids[&42];
+    assert_eq!(a.actor(), id2);
     let resent: Vec<u64> = log.accepted.iter().map(|e| e.origin.seq).collect();
     assert!(log.accepted.iter().all(|e| e.origin.actor == id2 && e.origin.incarnation == 42));
     assert!(resent.windows(2).all(|w| w[0] < w[1]), "resent in order: {resent:?}");
@@ -413,7 +424,9 @@ fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
 /// with an ingest that answers two episodes, then holds the rest back.
 #[test]
 fn child_learner() {
-    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else { return };
+    let Ok(run) = std::env::var("CPL_SHM_CHILD_RUN") else {
+        return;
+    };
     let _server = server(&run, &FakeIngest::holding_after(&run, 2));
     println!("READY 0");
     std::thread::sleep(LONG);
@@ -425,7 +438,7 @@ fn a_learner_killed_with_sigkill_is_replaced_and_gets_the_unanswered_episodes() 
     let (mut learner, _) = spawn_child("child_learner", &run);
     let shutdown = Shutdown::new();
     let mut a = actor(&run, "survivor", 77, &shutdown);
-    push(&mut a, 8);
+    push(&mut a, 0..8);
     // At most two are answered, whatever the batching; let them be.
     std::thread::sleep(Duration::from_millis(500));
     assert!(a.counts().waiting >= 6);
@@ -445,4 +458,71 @@ fn a_learner_killed_with_sigkill_is_replaced_and_gets_the_unanswered_episodes() 
     a.send(episode(8, 4)).unwrap();
     assert_eq!(a.flush(LONG), 0);
     assert_eq!(ingest.accepted_seqs(id).last(), Some(&8));
+}
+
+#[test]
+fn a_spool_larger_than_the_learners_in_flight_limit_is_refused_at_connect() {
+    let (run, _ingest, _server, shutdown) = learner("spool-limit");
+    let mut cfg = ShmActorConfig::new(&run);
+    cfg.spool_capacity = ShmConfig::new(&run).max_in_flight + 1;
+    match ShmActor::connect(cfg, request("greedy", 9), shutdown) {
+        Err(cpl_common::transport::LinkError::Refused(m)) => {
+            assert!(m.contains("in flight"), "{m}")
+        }
+        Err(e) => panic!("refused for the wrong reason: {e}"),
+        Ok(_) => panic!("an actor whose spool the learner cannot take joined"),
+    }
+}
+
+#[test]
+fn a_protocol_mismatch_is_refused_with_the_learners_reason() {
+    let (run, _ingest, _server, shutdown) = learner("protocol");
+    let mut req = request("old", 10);
+    req.protocol = PROTOCOL_VERSION + 1;
+    match ShmActor::connect(ShmActorConfig::new(&run), req, shutdown) {
+        Err(cpl_common::transport::LinkError::Refused(m)) => {
+            assert!(m.contains("protocol version"), "{m}")
+        }
+        Err(e) => panic!("refused for the wrong reason: {e}"),
+        Ok(_) => panic!("an actor of another protocol joined"),
+    }
+}
+
+#[test]
+fn a_second_learner_for_a_run_is_refused() {
+    let (run, _ingest, _server, _shutdown) = learner("second");
+    let other = FakeIngest::new(&run);
+    match ShmServer::start(ShmConfig::new(&run), other, Shutdown::new()) {
+        Err(e) => assert!(e.to_string().contains("already has a live learner"), "{e}"),
+        Ok(_) => panic!("two learners serve one run"),
+    }
+}
+
+#[test]
+fn wire_decoders_refuse_every_truncation_without_panicking() {
+    let mut b = Vec::new();
+    wire::encode_join_request(&request("trunc", 3), &mut b);
+    assert_eq!(wire::decode_join_request(&b).unwrap(), request("trunc", 3));
+    for n in 0..16 {
+        assert!(wire::decode_join_request(&b[..n]).is_err());
+    }
+    let joined = wire::Joined { reply: JoinReply { actor: 4, spec: spec("trunc") }, max_episode_bytes: 99 };
+    wire::encode_join_reply(&Ok(joined.clone()), &mut b);
+    assert_eq!(wire::decode_join_reply(&b).unwrap(), Ok(joined));
+    for n in 0..b.len() {
+        assert!(wire::decode_join_reply(&b[..n]).is_err(), "a join reply cut at {n} decodes");
+    }
+    let v = Verdict::rejected(RejectReason::Stale, "é".repeat(300));
+    wire::encode_verdict(&v, &mut b);
+    assert!(b.len() <= wire::MAX_VERDICT);
+    assert!(matches!(wire::decode_verdict(&b).unwrap(), Verdict::Rejected { reason: RejectReason::Stale, .. }));
+    assert!(wire::decode_verdict(&[]).is_err() && wire::decode_verdict(&[1, 200]).is_err());
+    assert!(wire::Heartbeat::decode(&[0; wire::HEARTBEAT_LEN - 1]).is_err());
+    let w = weights(3, 10);
+    let mut sample = wire::weights_header(&w).to_vec();
+    sample.extend_from_slice(&w.safetensors);
+    assert_eq!(wire::decode_weights(&sample).unwrap(), *w);
+    for n in 0..wire::WEIGHTS_HEADER {
+        assert!(wire::decode_weights(&sample[..n]).is_err());
+    }
 }

@@ -26,6 +26,9 @@ use crate::transport::{
 const SHM: TransportKind = TransportKind::Shm;
 /// How often the node list is read for dead actors.
 const SCAN_EVERY: Duration = Duration::from_secs(1);
+/// An actor silent this long has left, even if its node cannot be seen
+/// (another user's node is unreadable) or still looks alive (hung).
+const SILENT_FOR: Duration = Duration::from_secs(10);
 
 type Srv = Server<ipc::Service, [u8], (), [u8], ()>;
 type Active = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
@@ -54,6 +57,8 @@ impl ShmServer {
                     Ok(mut s) => {
                         let _ = ready_tx.send(Ok(()));
                         s.run(&shutdown, &stop);
+                        // Publishers learn that nobody publishes any more.
+                        stop.trigger();
                     }
                     Err(e) => {
                         let _ = ready_tx.send(Err(e));
@@ -61,7 +66,9 @@ impl ShmServer {
                 })
                 .map_err(|e| ShmError::Thread("learner", e))?
         };
-        let started = ready_rx.recv().unwrap_or_else(|_| Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up"))));
+        let started = ready_rx.recv().unwrap_or_else(|_| {
+            Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up")))
+        });
         let server = ShmServer { stop, weights, thread: Some(thread) };
         started.map(|()| server)
     }
@@ -114,8 +121,8 @@ struct Serving {
     _node: Node<ipc::Service>,
     weights: Arc<WeightsSlot>,
     published: Option<u64>,
-    /// Joined actors: incarnation to id.
-    actors: HashMap<u64, u32>,
+    /// Joined actors by incarnation: their id and when last heard from.
+    actors: HashMap<u64, (u32, Instant)>,
     /// Valid episodes waiting for the submit thread.
     queued: Batch,
     /// Requests of the batch the submit thread is judging.
@@ -127,7 +134,12 @@ struct Serving {
 }
 
 impl Serving {
-    fn open(cfg: ShmConfig, names: Names, ingest: Arc<dyn Ingest>, weights: Arc<WeightsSlot>) -> Result<Serving, ShmError> {
+    fn open(
+        cfg: ShmConfig,
+        names: Names,
+        ingest: Arc<dyn Ingest>,
+        weights: Arc<WeightsSlot>,
+    ) -> Result<Serving, ShmError> {
         let removed = scan_nodes().removed;
         if removed > 0 {
             tracing::info!("shm: removed the stale resources of {removed} dead iceoryx2 node(s)");
@@ -143,13 +155,23 @@ impl Serving {
                 .request_response::<[u8], [u8]>()
                 .max_active_requests_per_client(in_flight)
                 .max_clients(cfg.max_actors)
-                // A second server lets a restarted learner in while the dead one's
-                // port is still being cleaned up.
+                // Room for a restarted learner while a dead one's port is
+                // still being cleaned up by someone else.
                 .max_servers(2)
                 .max_nodes(cfg.max_actors + 4)
                 .max_response_buffer_size(2)
                 .open_or_create()
                 .map_err(|e| names.err("open the request-response services")(&e))?;
+            // Every server gets every request: a second live learner would
+            // take the same episodes. Dead ones were removed above.
+            let servers = service.dynamic_config().number_of_servers();
+            if servers > 0 {
+                return Err(ShmError::AlreadyServed {
+                    run: cfg.run.clone(),
+                    service: name.as_str().to_string(),
+                    servers,
+                });
+            }
             service
                 .server_builder()
                 .initial_max_slice_len(response_bytes)
@@ -256,7 +278,7 @@ impl Serving {
     fn admit(&mut self, request: &JoinRequest) -> Result<Joined, String> {
         let reply = self.ingest.join(request, SHM).map_err(|e| e.to_string())?;
         tracing::info!("shm: actor {} ({:?}) joined run {}", reply.actor, request.name, self.cfg.run);
-        self.actors.insert(request.incarnation, reply.actor);
+        self.actors.insert(request.incarnation, (reply.actor, Instant::now()));
         Ok(Joined { reply, max_episode_bytes: self.cfg.max_episode_bytes })
     }
 
@@ -265,11 +287,14 @@ impl Serving {
         while let Some(req) = self.receive(&self.heartbeat) {
             any = true;
             let known = match Heartbeat::decode(req.payload()) {
-                Ok(hb) if self.actors.get(&hb.incarnation) == Some(&hb.actor) => {
-                    self.ingest.heartbeat(hb.actor, hb.version);
-                    true
-                }
-                Ok(_) => false,
+                Ok(hb) => match self.actors.get_mut(&hb.incarnation) {
+                    Some((actor, seen)) if *actor == hb.actor => {
+                        *seen = Instant::now();
+                        self.ingest.heartbeat(hb.actor, hb.version);
+                        true
+                    }
+                    _ => false,
+                },
                 Err(e) => {
                     tracing::debug!("shm: malformed heartbeat dropped: {e}");
                     false
@@ -299,9 +324,12 @@ impl Serving {
             let actor = bytes
                 .get(..4)
                 .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .filter(|a| self.actors.values().any(|x| x == a));
+                .filter(|a| self.actors.values().any(|(x, _)| x == a));
             let refusal = if bytes.len() > self.cfg.max_episode_bytes {
-                Some((RejectReason::Oversized, format!("{} bytes, over the limit of {}", bytes.len(), self.cfg.max_episode_bytes)))
+                Some((
+                    RejectReason::Oversized,
+                    format!("{} bytes, over the limit of {}", bytes.len(), self.cfg.max_episode_bytes),
+                ))
             } else {
                 match Envelope::decode(bytes) {
                     Ok(envelope) => {
@@ -345,7 +373,8 @@ impl Serving {
             tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
         }
         for (i, req) in requests.iter().enumerate() {
-            let v = verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
+            let v =
+                verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
             wire::encode_verdict(&v, &mut self.buf);
             Self::respond(req, &self.buf);
         }
@@ -382,8 +411,7 @@ impl Serving {
         let Some(p) = &self.publisher else { return };
         // Weights are rare and large: one reused buffer, one copy into the loan.
         self.buf.clear();
-        self.buf.resize(wire::WEIGHTS_HEADER, 0);
-        wire::weights_header(&w, &mut self.buf);
+        self.buf.extend_from_slice(&wire::weights_header(&w));
         self.buf.extend_from_slice(&w.safetensors);
         match p.loan_slice_uninit(len) {
             Ok(s) => {
@@ -397,18 +425,21 @@ impl Serving {
         self.published = Some(w.version);
     }
 
-    /// Actors whose node is dead or gone have left; a dead node's resources
-    /// are removed so a killed actor's shared memory does not linger.
+    /// Actors whose node is dead or gone, or that fell silent, have left; a
+    /// dead node's resources are removed so a killed actor's shared memory
+    /// does not linger.
     fn watch_actors(&mut self) {
-        let alive = scan_nodes().actors_alive;
+        let scan = scan_nodes();
         let ingest = &self.ingest;
-        self.actors.retain(|incarnation, actor| {
-            let keep = alive.contains(incarnation);
-            if !keep {
-                tracing::info!("shm: actor {actor}'s node is gone");
+        self.actors.retain(|incarnation, (actor, seen)| {
+            // An unreadable node may be this actor's: then only silence counts.
+            let gone = !scan.actors_alive.contains(incarnation) && scan.unreadable == 0;
+            let silent = seen.elapsed() > SILENT_FOR;
+            if gone || silent {
+                tracing::info!("shm: actor {actor} left ({})", if gone { "its node is gone" } else { "silent" });
                 ingest.left(*actor);
             }
-            keep
+            !(gone || silent)
         });
     }
 }
