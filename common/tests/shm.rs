@@ -17,7 +17,6 @@ use cpl_common::transport::{
     Shutdown, TransportKind, Verdict, Weights, WeightsPublisher, WeightsSource,
 };
 use cpl_common::{Action, Env, Rng, WorldSpec};
-use iceoryx2::prelude::*;
 
 /// Generous: the machine is shared and the tests run in parallel.
 const LONG: Duration = Duration::from_secs(60);
@@ -249,22 +248,7 @@ fn large_weights_arrive_intact_and_a_late_joiner_gets_the_newest() {
 
 /// A raw iceoryx2 client on the episodes service, sending whatever bytes.
 fn raw_verdict(run: &str, bytes: &[u8]) -> Verdict {
-    let node = NodeBuilder::new().config(&iceoryx2::config::Config::default()).create::<ipc::Service>().unwrap();
-    let service = node
-        .service_builder(&ServiceName::new(&format!("cpl/{run}/episodes")).unwrap())
-        .request_response::<[u8], [u8]>()
-        .open()
-        .unwrap();
-    let client = service.client_builder().initial_max_slice_len(4096).create().unwrap();
-    let pending = client.loan_slice_uninit(bytes.len()).unwrap().write_from_slice(bytes).send().unwrap();
-    let end = Instant::now() + LONG;
-    loop {
-        if let Some(r) = pending.receive().unwrap() {
-            return wire::decode_verdict(r.payload()).unwrap();
-        }
-        assert!(Instant::now() < end, "no verdict for raw bytes");
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    cpl_common::transport::shm::send_raw_episode(run, bytes, LONG).expect("a verdict for raw bytes")
 }
 
 #[test]

@@ -310,7 +310,13 @@ impl TrainConfig {
         }
         let base: String = dir
             .file_name()
-            .map(|n| n.to_string_lossy().chars().filter(|c| c.is_ascii_alphanumeric() || "-_.".contains(*c)).take(40).collect())
+            .map(|n| {
+                n.to_string_lossy()
+                    .chars()
+                    .filter(|c| c.is_ascii_alphanumeric() || "-_.".contains(*c))
+                    .take(40)
+                    .collect()
+            })
             .unwrap_or_default();
         let base = if base.is_empty() { "run".to_string() } else { base };
         format!("{base}-{:08x}", h as u32)
@@ -403,8 +409,11 @@ impl TrainConfig {
         if tr.queue == 0 || tr.spool == 0 {
             return bad("transport.queue and transport.spool must be at least 1".into());
         }
-        if !(tr.actor_timeout_secs > 0.0) {
-            return bad(format!("transport.actor_timeout_secs = {}: expected a positive number", tr.actor_timeout_secs));
+        if tr.actor_timeout_secs.is_nan() || tr.actor_timeout_secs <= 0.0 {
+            return bad(format!(
+                "transport.actor_timeout_secs = {}: expected a positive number",
+                tr.actor_timeout_secs
+            ));
         }
         let name = self.run_name();
         if !name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) || name.len() > 64 {

@@ -11,7 +11,7 @@
 
 use std::collections::{BTreeSet, HashMap, VecDeque};
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender, sync_channel};
+use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
@@ -103,8 +103,17 @@ fn lag_bucket(lag: u64) -> usize {
     if lag == 0 { 0 } else { (64 - (lag - 1).leading_zeros() as usize + 1).min(LAG_BUCKETS - 1) }
 }
 
+/// The ingest's part of the stats.
+#[derive(Clone, Debug, Default)]
+pub struct Books {
+    pub transports: Vec<TransportStats>,
+    pub lag: Vec<LagBucket>,
+    pub rejected: Vec<(RejectReason, u64)>,
+    pub actors: Vec<ActorInfo>,
+}
+
 #[derive(Default)]
-struct Books {
+struct Ledger {
     actors: HashMap<u32, ActorEntry>,
     by_incarnation: HashMap<u64, u32>,
     next_id: u32,
@@ -139,7 +148,7 @@ pub struct LearnerIngest {
     log_dir: std::path::PathBuf,
     version: AtomicU64,
     writer: Mutex<Writer>,
-    books: Mutex<Books>,
+    books: Mutex<Ledger>,
     started: Instant,
     shutdown: Shutdown,
 }
@@ -151,10 +160,8 @@ pub struct IngestQueue {
 
 impl EpisodeSource for IngestQueue {
     fn recv(&mut self, timeout: Duration) -> Option<Arrival> {
-        match self.rx.recv_timeout(timeout) {
-            Ok(a) => Some(a),
-            Err(RecvTimeoutError::Timeout | RecvTimeoutError::Disconnected) => None,
-        }
+        // A timeout and a closed channel alike: nothing arrived.
+        self.rx.recv_timeout(timeout).ok()
     }
 }
 
@@ -179,7 +186,7 @@ impl LearnerIngest {
             log_dir: log_dir.to_path_buf(),
             version: AtomicU64::new(0),
             writer: Mutex::new(Writer { log, queue: tx, seen }),
-            books: Mutex::new(Books { next_id: 1, ..Books::default() }),
+            books: Mutex::new(Ledger { next_id: 1, ..Ledger::default() }),
             started: Instant::now(),
             shutdown,
         };
@@ -242,7 +249,7 @@ impl LearnerIngest {
 
     /// Stats rows: per transport, the policy-lag histogram, rejections and
     /// the actors.
-    pub fn books(&self) -> (Vec<TransportStats>, Vec<LagBucket>, Vec<(RejectReason, u64)>, Vec<ActorInfo>) {
+    pub fn books(&self) -> Books {
         let now = Instant::now();
         let mut b = lock(&self.books);
         let started = self.started;
@@ -260,7 +267,13 @@ impl LearnerIngest {
         transports.sort_by_key(|t| t.kind);
         let mut lag = Vec::new();
         for (i, &count) in b.lag.iter().enumerate() {
-            let max_lag = if i + 1 == LAG_BUCKETS { u64::MAX } else if i == 0 { 0 } else { 1u64 << (i - 1) };
+            let max_lag = if i + 1 == LAG_BUCKETS {
+                u64::MAX
+            } else if i == 0 {
+                0
+            } else {
+                1u64 << (i - 1)
+            };
             lag.push(LagBucket { max_lag, count });
         }
         while lag.len() > 1 && lag.last().is_some_and(|l| l.count == 0) {
@@ -283,7 +296,7 @@ impl LearnerIngest {
             })
             .collect();
         actors.sort_by_key(|a| a.id);
-        (transports, lag, rejected, actors)
+        Books { transports, lag, rejected, actors }
     }
 }
 
@@ -331,7 +344,8 @@ impl Ingest for LearnerIngest {
             for e in &batch {
                 let known = b.actors.get(&e.origin.actor).is_some_and(|a| a.info.incarnation == e.origin.incarnation);
                 verdicts.push((!known).then(|| {
-                    let detail = format!("actor {} (incarnation {}) never joined", e.origin.actor, e.origin.incarnation);
+                    let detail =
+                        format!("actor {} (incarnation {}) never joined", e.origin.actor, e.origin.incarnation);
                     Verdict::rejected(RejectReason::UnknownActor, detail)
                 }));
             }
@@ -437,6 +451,134 @@ impl Ingest for LearnerIngest {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cpl_common::episode::{Episode, EpisodeRecorder};
+    use cpl_common::nets::AgentNetConfig;
+    use cpl_common::transport::Origin;
+    use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
+
+    fn rules() -> IngestRules {
+        let spec = RunSpec {
+            run: "ingest-test".into(),
+            size: 6,
+            density_min: 0.0,
+            density_max: 0.1,
+            max_steps: 5,
+            layout: ObsLayout { fov: 5, index_width: 2 },
+            model: AgentNetConfig::default(),
+            stage1_linger: 0,
+            seed: 1,
+            max_policy_lag: 10,
+        };
+        IngestRules { spec, agents: 2, max_len: 5, actor_timeout: Duration::from_secs(3) }
+    }
+
+    fn episode(agents: usize, size: u32, version: u64, seed: u64) -> Episode {
+        let inst = WorldSpec { width: size, height: size, density: 0.0, agents }.generate(&mut Rng::new(seed)).unwrap();
+        let mut env = Env::new(&inst, 5);
+        let mut rec = EpisodeRecorder::new(&env, version, if agents == 1 { 1 } else { 2 });
+        let stay = vec![Action::Stay; agents];
+        while !env.is_done() {
+            let step = env.step(&stay);
+            rec.record(&stay, &env, step.team_reward);
+        }
+        rec.finish(&env)
+    }
+
+    fn ingest(name: &str, queue: usize) -> (Arc<LearnerIngest>, IngestQueue, u32) {
+        let dir = std::env::temp_dir().join(format!("cpl-ingest-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let (ingest, q) = LearnerIngest::new(rules(), &dir, queue, Seen::default(), Shutdown::new()).unwrap();
+        let request = JoinRequest {
+            name: "a".into(),
+            incarnation: 9,
+            protocol: PROTOCOL_VERSION,
+            obs_encoding: ENCODING_VERSION,
+        };
+        let id = ingest.join(&request, TransportKind::Grpc).unwrap().actor;
+        (ingest, q, id)
+    }
+
+    fn envelope(actor: u32, seq: u64, episode: Episode) -> Envelope {
+        Envelope { origin: Origin { actor, incarnation: 9, seq }, episode }
+    }
+
+    fn reason(v: &Verdict) -> Option<RejectReason> {
+        match v {
+            Verdict::Rejected { reason, .. } => Some(*reason),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn each_kind_of_bad_episode_gets_its_reason_and_is_counted() {
+        let (ingest, mut q, id) = ingest("reasons", 16);
+        ingest.set_version(20);
+        let verdicts = ingest.submit(
+            TransportKind::Grpc,
+            vec![
+                envelope(id, 0, episode(2, 6, 15, 1)),
+                envelope(id, 0, episode(2, 6, 15, 1)),
+                envelope(id, 1, episode(3, 6, 15, 2)),
+                envelope(id, 2, episode(2, 5, 15, 3)),
+                envelope(id, 3, episode(2, 6, 5, 4)),
+                envelope(id + 1, 4, episode(2, 6, 15, 5)),
+                envelope(id, 5, episode(2, 6, 25, 6)),
+            ],
+        );
+        let got: Vec<_> = verdicts.iter().map(reason).collect();
+        use RejectReason::*;
+        assert_eq!(
+            got,
+            vec![None, Some(Duplicate), Some(Mismatch), Some(Mismatch), Some(Stale), Some(UnknownActor), None]
+        );
+        // A version above the learner's is a resumed learner's actor: fresh.
+        assert!(q.recv(Duration::ZERO).is_some() && q.recv(Duration::ZERO).is_some());
+        let crate::ingest::Books { lag, rejected, actors, .. } = ingest.books();
+        let count = |r| rejected.iter().find(|x| x.0 == r).unwrap().1;
+        assert_eq!((count(Duplicate), count(Mismatch), count(Stale), count(UnknownActor)), (1, 2, 1, 1));
+        assert_eq!(lag.iter().map(|b| b.count).sum::<u64>(), 4, "every judged arrival is in the histogram: {lag:?}");
+        assert_eq!(actors[0].episodes, 2);
+        // The same seq later, as after a reconnect: a duplicate.
+        let again = ingest.submit(TransportKind::Shm, vec![envelope(id, 5, episode(2, 6, 20, 6))]);
+        assert_eq!(reason(&again[0]), Some(Duplicate));
+    }
+
+    #[test]
+    fn a_full_queue_holds_the_acknowledgement_back_until_the_loop_reads() {
+        let (ingest, mut q, id) = ingest("backpressure", 1);
+        assert_eq!(
+            ingest.submit(TransportKind::Grpc, vec![envelope(id, 0, episode(2, 6, 0, 1))]),
+            vec![Verdict::Accepted]
+        );
+        let (done_tx, done_rx) = std::sync::mpsc::channel();
+        let blocked = {
+            let ingest = ingest.clone();
+            std::thread::spawn(move || {
+                let v = ingest.submit(TransportKind::Grpc, vec![envelope(id, 1, episode(2, 6, 0, 2))]);
+                done_tx.send(v).unwrap();
+            })
+        };
+        // The loop is behind: the second submit waits (and its actor with it).
+        assert!(done_rx.recv_timeout(Duration::from_millis(300)).is_err(), "the ingest must wait for the loop");
+        assert!(q.recv(Duration::from_secs(5)).is_some());
+        assert_eq!(done_rx.recv_timeout(Duration::from_secs(30)).unwrap(), vec![Verdict::Accepted]);
+        blocked.join().unwrap();
+        assert_eq!(q.recv(Duration::from_secs(5)).unwrap().envelope.origin.seq, 1);
+    }
+
+    #[test]
+    fn a_join_from_another_protocol_or_encoding_is_refused() {
+        let (ingest, _q, _) = ingest("join", 1);
+        let mut r = JoinRequest { name: "b".into(), incarnation: 1, protocol: 99, obs_encoding: ENCODING_VERSION };
+        assert!(matches!(ingest.join(&r, TransportKind::Shm), Err(JoinError::Protocol { actor: 99, .. })));
+        r.protocol = PROTOCOL_VERSION;
+        r.obs_encoding = 0;
+        assert!(matches!(ingest.join(&r, TransportKind::Shm), Err(JoinError::ObsEncoding { actor: 0, .. })));
+        // The same incarnation rejoining keeps its id.
+        r.obs_encoding = ENCODING_VERSION;
+        let a = ingest.join(&r, TransportKind::Shm).unwrap().actor;
+        assert_eq!(ingest.join(&r, TransportKind::Grpc).unwrap().actor, a);
+    }
 
     #[test]
     fn seen_seqs_tell_resends_from_new_episodes_across_gaps() {

@@ -71,10 +71,7 @@ impl StatsSource for LiveStats {
             };
             (s.now.clone(), rate)
         };
-        let (transports, policy_lag, rejected, actors) = match &self.ingest {
-            Some(i) => i.books(),
-            None => Default::default(),
-        };
+        let books = self.ingest.as_ref().map(|i| i.books()).unwrap_or_default();
         StatsSnapshot {
             run: self.run.clone(),
             stage: now.stage,
@@ -91,10 +88,10 @@ impl StatsSource for LiveStats {
             replay_episodes: now.replay_episodes,
             replay_bytes: now.replay_bytes,
             weights_version: now.weights_version,
-            transports,
-            policy_lag,
-            rejected,
-            actors,
+            transports: books.transports,
+            policy_lag: books.lag,
+            rejected: books.rejected,
+            actors: books.actors,
         }
     }
 }

@@ -242,7 +242,8 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     // checkpoint's replay, or from the log after it.
     assert!(s.episodes >= acked_before, "resumed with {} episodes, {acked_before} were acknowledged", s.episodes);
     assert!(s.updates >= 15, "training went on from the checkpoint: {} updates", s.updates);
-    let seqs: std::collections::HashSet<_> = logged(&root).iter().map(|e| (e.origin.incarnation, e.origin.seq)).collect();
+    let seqs: std::collections::HashSet<_> =
+        logged(&root).iter().map(|e| (e.origin.incarnation, e.origin.seq)).collect();
     assert_eq!(seqs.len(), logged(&root).len(), "no episode was logged twice (resends were deduplicated)");
 }
 
@@ -257,12 +258,7 @@ fn runtime() -> tokio::runtime::Runtime {
 }
 
 fn join_request(protocol: u32) -> pb::JoinRequest {
-    pb::JoinRequest {
-        name: "raw".into(),
-        incarnation: 77,
-        protocol,
-        obs_encoding: cpl_common::obs::ENCODING_VERSION,
-    }
+    pb::JoinRequest { name: "raw".into(), incarnation: 77, protocol, obs_encoding: cpl_common::obs::ENCODING_VERSION }
 }
 
 #[test]
@@ -379,4 +375,50 @@ fn tls_with_a_certificate_the_test_makes() {
     }
     // A client that does not trust the certificate gets nowhere.
     assert!(get_stats(&url, &GrpcClientOptions::default()).is_err());
+}
+
+fn raw_shm_verdict(run: &str, bytes: &[u8]) -> cpl_common::transport::Verdict {
+    cpl_common::transport::shm::send_raw_episode(run, bytes, PATIENCE).expect("a verdict for raw bytes")
+}
+
+#[test]
+fn bad_episodes_over_shared_memory_are_dropped_and_counted_and_the_learner_goes_on() {
+    use cpl_common::transport::Verdict;
+    let root = dir("bad-shm");
+    let shm = shm_name("bad-shm");
+    let (learner, url) = serve(&root, &["--shm", &shm], &[], "1");
+    let _good = actor(&root, "good", &["--shm", &shm], &[]);
+    let s = wait_for(&url, "a good actor delivering", &learner, |s| accepted(s) >= 2);
+    let id = actor_named(&s, "good").unwrap().id;
+    let mut garbage = id.to_le_bytes().to_vec();
+    garbage.extend_from_slice(&[0xff; 40]);
+    let v = raw_shm_verdict(&shm, &garbage);
+    assert!(matches!(v, Verdict::Rejected { reason: RejectReason::Malformed, .. }), "{v:?}");
+    // Well-formed but impossible: an agent that jumps two cells.
+    let inst = cpl_common::WorldSpec { width: 8, height: 8, density: 0.0, agents: 1 }
+        .generate(&mut cpl_common::Rng::new(3))
+        .unwrap();
+    let mut env = cpl_common::Env::new(&inst, 4);
+    let mut rec = cpl_common::episode::EpisodeRecorder::new(&env, 0, 1);
+    let step = env.step(&[cpl_common::Action::Stay]);
+    rec.record(&[cpl_common::Action::Stay], &env, step.team_reward);
+    let mut ep = rec.finish(&env);
+    let start = ep.positions[0];
+    ep.positions[1] = if start % 8 < 6 { start + 2 } else { start - 2 };
+    let incarnation = s.actors[0].incarnation;
+    let e = cpl_common::transport::Envelope {
+        origin: cpl_common::transport::Origin { actor: id, incarnation, seq: 1 << 40 },
+        episode: ep,
+    };
+    let mut bytes = Vec::new();
+    e.encode(&mut bytes);
+    let v = raw_shm_verdict(&shm, &bytes);
+    assert!(
+        matches!(&v, Verdict::Rejected { reason: RejectReason::Malformed, detail } if detail.contains("agent 0")),
+        "{v:?}"
+    );
+    let before = stats(&url);
+    let malformed = before.rejected.iter().find(|r| r.0 == RejectReason::Malformed).unwrap().1;
+    assert_eq!(malformed, 2, "{:?}", before.rejected);
+    wait_for(&url, "the learner to go on", &learner, |s| accepted(s) > accepted(&before));
 }

@@ -232,3 +232,45 @@ pub(crate) fn scan_nodes() -> NodeScan {
     }
     scan
 }
+
+/// Sends `bytes` as one request on run `run`'s episodes service, as an
+/// actor would, and waits up to `timeout` for the learner's verdict. For
+/// tests and diagnostics (what does the learner say to these bytes?): it
+/// skips joining, so the bytes are judged exactly as they are.
+pub fn send_raw_episode(run: &str, bytes: &[u8], timeout: Duration) -> Result<super::Verdict, ShmError> {
+    let names = Names::new(run)?;
+    let node = NodeBuilder::new()
+        .config(&iox_config())
+        .create::<ipc::Service>()
+        .map_err(|e| names.err("create a node")(&e))?;
+    let service = node
+        .service_builder(&names.episodes)
+        .request_response::<[u8], [u8]>()
+        .open()
+        .map_err(|e| names.err("open the episodes service")(&e))?;
+    let client = service
+        .client_builder()
+        .initial_max_slice_len(bytes.len().max(1))
+        .create()
+        .map_err(|e| names.err("create a client")(&e))?;
+    let request = client.loan_slice_uninit(bytes.len()).map_err(|e| names.err("loan a request")(&e))?;
+    let pending = request.write_from_slice(bytes).send().map_err(|e| names.err("send a request")(&e))?;
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        if let Some(r) = pending.receive().map_err(|e| names.err("receive a verdict")(&e))? {
+            return wire::decode_verdict(r.payload()).map_err(|detail| ShmError::Iceoryx {
+                what: "decode the verdict",
+                run: run.to_string(),
+                detail,
+            });
+        }
+        if std::time::Instant::now() >= deadline {
+            return Err(ShmError::Iceoryx {
+                what: "get a verdict in time",
+                run: run.to_string(),
+                detail: format!("{timeout:?}"),
+            });
+        }
+        std::thread::sleep(POLL);
+    }
+}
