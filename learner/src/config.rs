@@ -268,8 +268,13 @@ pub struct TransportConfig {
     /// Accepted episodes waiting for the training loop; when it is full
     /// (the loop owes updates, per `train.updates_per_step`), the ingest
     /// holds its acknowledgements back and actors wait: no queue grows.
+    /// Every episode waiting here or in a spool is played with older
+    /// weights: with 8 and 8, the default 8-agent run's episodes arrived
+    /// up to 256 versions old (about a minute of updates); 2 and 2 keep
+    /// it near the old in-process channel's, which held 2 per actor.
     pub queue: usize,
-    /// Episodes an actor keeps unanswered before it waits (its spool).
+    /// Episodes an actor `train` starts keeps unanswered before it waits
+    /// (its spool). `cpl-actor run` takes `--spool`.
     pub spool: usize,
     /// The largest encoded episode accepted, in bytes; a 64-agent,
     /// 256-step, 20x20 episode is about 170 kB.
@@ -285,8 +290,8 @@ impl Default for TransportConfig {
             name: String::new(),
             grpc_addr: "127.0.0.1:50051".into(),
             max_policy_lag: 1000,
-            queue: 8,
-            spool: 8,
+            queue: 2,
+            spool: 2,
             max_episode_bytes: 16 << 20,
             actor_timeout_secs: 3.0,
         }
