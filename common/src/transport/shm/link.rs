@@ -17,7 +17,7 @@ use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFact
 
 use super::actor::{Shared, ShmActorConfig};
 use super::wire::{self, Heartbeat, Joined};
-use super::{Names, POLL, actor_node_name, create_node, scan_nodes};
+use super::{Idle, Names, POLL, actor_node_name, create_node, scan_nodes};
 use crate::transport::{Envelope, JoinRequest, LinkError, Shutdown, Verdict};
 
 const BACKOFF_MIN: Duration = Duration::from_millis(100);
@@ -266,6 +266,7 @@ impl Link {
         let incarnation = self.request.incarnation;
         let mut heartbeat: Option<(Instant, Pending)> = None;
         let mut last_beat = Instant::now() - self.cfg.heartbeat;
+        let mut idle = Idle::new();
         loop {
             if self.stopped() {
                 return Ended::Stopped;
@@ -342,7 +343,9 @@ impl Link {
                 }
             }
             busy |= self.receive_weights(&ports.weights);
-            if !busy && self.pause(POLL) {
+            if busy {
+                idle.busy();
+            } else if self.pause(idle.sleep()) {
                 return Ended::Stopped;
             }
         }

@@ -48,9 +48,11 @@
 //! # Waiting
 //!
 //! Each side runs one thread that owns its iceoryx2 node and ports (they
-//! are not `Send`) and polls them, sleeping [`POLL`] on the [`Shutdown`]
-//! when nothing arrived; the learner's [`Ingest::submit`] runs on a second
-//! thread so a slow fsync never delays joins and heartbeats.
+//! are not `Send`) and polls them, sleeping on the [`Shutdown`] when
+//! nothing arrived: 20 µs after a busy pass, doubling up to [`POLL`] while
+//! idle ([`Idle`]); the learner's [`Ingest::submit`] runs on a second
+//! thread so a slow fsync never delays joins and heartbeats. (iceoryx2's
+//! WaitSet would wake on arrival instead; not done yet.)
 //!
 //! [`Envelope::encode`]: super::Envelope::encode
 //! [`JoinReply`]: super::JoinReply
@@ -75,8 +77,38 @@ pub mod wire;
 pub use actor::{ShmActor, ShmActorConfig};
 pub use server::{ShmPublisher, ShmServer};
 
-/// How long a transport thread sleeps when none of its ports had anything.
+/// The longest a transport thread sleeps when none of its ports had
+/// anything (see [`Idle`]).
 pub const POLL: Duration = Duration::from_millis(5);
+
+/// How long a polling thread sleeps next: 20 µs after a pass that found
+/// work, doubling with every idle pass up to [`POLL`]. A steady 5 ms sleep
+/// bounded each actor to about 500 episodes/s whatever their size (one
+/// round trip costs two sleeps; docs/transport-figures.md), while an idle
+/// thread still wakes only 200 times a second.
+pub(crate) struct Idle {
+    next: Duration,
+}
+
+impl Idle {
+    const MIN: Duration = Duration::from_micros(20);
+
+    pub(crate) fn new() -> Idle {
+        Idle { next: Self::MIN }
+    }
+
+    /// The pass found work: poll again soon.
+    pub(crate) fn busy(&mut self) {
+        self.next = Self::MIN;
+    }
+
+    /// The pass found nothing: the sleep to take now.
+    pub(crate) fn sleep(&mut self) -> Duration {
+        let d = self.next;
+        self.next = (self.next * 2).min(POLL);
+        d
+    }
+}
 
 /// The learner's end of the transport.
 #[derive(Clone, Debug)]

@@ -17,7 +17,7 @@ use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use super::wire::{self, Heartbeat, Joined};
-use super::{LEARNER_NODE, Names, POLL, ShmConfig, ShmError, create_node, scan_nodes};
+use super::{Idle, LEARNER_NODE, Names, ShmConfig, ShmError, create_node, scan_nodes};
 use crate::transport::in_process::WeightsSlot;
 use crate::transport::{
     Envelope, Ingest, JoinRequest, LinkError, RejectReason, Shutdown, TransportKind, Verdict, Weights, WeightsPublisher,
@@ -233,6 +233,7 @@ impl Serving {
     }
 
     fn run(&mut self, shutdown: &Shutdown, stop: &Shutdown) {
+        let mut idle = Idle::new();
         while !shutdown.is_triggered() && !stop.is_triggered() {
             let mut busy = self.serve_joins();
             busy |= self.serve_heartbeats();
@@ -244,8 +245,10 @@ impl Serving {
                 self.last_scan = Instant::now();
                 self.watch_actors();
             }
-            if !busy {
-                stop.wait_timeout(POLL);
+            if busy {
+                idle.busy();
+            } else {
+                stop.wait_timeout(idle.sleep());
             }
         }
     }
