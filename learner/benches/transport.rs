@@ -412,13 +412,16 @@ fn measure_ingest(kind: Kind, agents: usize, actors: usize, log_root: &Path, win
     ((e1 - e0) as f64 / secs, (b1 - b0) as f64 / secs / 1e6)
 }
 
+/// Log medium (index into the log roots), transport, agents, actors.
+type IngestCase = (usize, Kind, usize, usize);
+
 fn ingest_section(rounds: usize, window: Duration) {
     let disk = std::env::current_dir().expect("cwd").join("target").join("bench-transport-logs");
     let disk = std::env::var_os("CARGO_TARGET_DIR").map(|d| PathBuf::from(d).join("bench-transport-logs")).unwrap_or(disk);
     let tmpfs = PathBuf::from("/dev/shm/cpl-bench-transport-logs");
     let logs: [(&str, &Path); 2] = [("disk", &disk), ("/dev/shm", &tmpfs)];
     let kinds = [Kind::Shm, Kind::Grpc, Kind::InProcess];
-    let mut results: HashMap<(usize, Kind, usize, usize), Vec<(f64, f64)>> = HashMap::new();
+    let mut results: HashMap<IngestCase, Vec<(f64, f64)>> = HashMap::new();
     let ep8 = long_episode(8, 7);
     let ep64 = long_episode(64, 7);
     println!(
