@@ -340,7 +340,7 @@ impl Learner {
 
     fn wait_joined(&self, actors: usize) {
         let deadline = Instant::now() + Duration::from_secs(30);
-        while self.ingest.books().3.len() < actors {
+        while self.ingest.books().actors.len() < actors {
             assert!(Instant::now() < deadline, "actors did not join within 30 s");
             std::thread::sleep(Duration::from_millis(10));
         }
@@ -351,7 +351,7 @@ impl Learner {
     }
 
     fn actor_ids(&self) -> Vec<u32> {
-        self.ingest.books().3.iter().map(|a| a.id).collect()
+        self.ingest.books().actors.iter().map(|a| a.id).collect()
     }
 
     /// Closes the actors' stdin (they stop and disconnect), waits a little,
