@@ -11,9 +11,8 @@ use std::time::Duration;
 use anyhow::{Context, Result, bail};
 use cpl_common::Rng;
 use cpl_common::episode::Episode;
-use cpl_common::obs::ENCODING_VERSION;
 use cpl_common::transport::{
-    ActorLink, EpisodeSink, JoinReply, JoinRequest, LinkError, PROTOCOL_VERSION, Shutdown, Weights, WeightsSource,
+    ActorLink, EpisodeSink, JoinReply, JoinRequest, LinkError, Shutdown, Weights, WeightsSource, new_incarnation,
 };
 
 use cpl_common::transport::grpc::{GrpcActor, GrpcClientOptions};
@@ -115,12 +114,6 @@ impl WeightsSource for Shared {
     }
 }
 
-/// A random 64-bit identity for this process's life.
-fn incarnation() -> u64 {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    Rng::new(t.as_nanos() as u64 ^ ((std::process::id() as u64) << 40)).next_u64()
-}
-
 fn connect(opts: &ActorOptions, request: JoinRequest, shutdown: &Shutdown) -> Result<(Box<dyn ActorLink>, JoinReply)> {
     match &opts.learner {
         LearnerAddr::Grpc { url, token, tls_ca } => {
@@ -152,12 +145,7 @@ pub fn run(opts: &ActorOptions, shutdown: Shutdown) -> Result<ActorStats> {
     if opts.envs == 0 {
         bail!("--envs 0: an actor plays at least one environment");
     }
-    let request = JoinRequest {
-        name: opts.name.clone(),
-        incarnation: incarnation(),
-        protocol: PROTOCOL_VERSION,
-        obs_encoding: ENCODING_VERSION,
-    };
+    let request = JoinRequest::new(opts.name.clone(), new_incarnation());
     let (link, reply) = connect(opts, request.clone(), &shutdown)?;
     tracing::info!(actor = reply.actor, run = %reply.spec.run, envs = opts.envs, "joined");
     let link = Arc::new(Mutex::new(link));

@@ -228,12 +228,7 @@ fn url(server: &GrpcServer) -> String {
 }
 
 fn request(incarnation: u64) -> JoinRequest {
-    JoinRequest {
-        name: format!("test-{incarnation}"),
-        incarnation,
-        protocol: PROTOCOL_VERSION,
-        obs_encoding: cpl_common::obs::ENCODING_VERSION,
-    }
+    JoinRequest::new(format!("test-{incarnation}"), incarnation)
 }
 
 fn options() -> GrpcClientOptions {

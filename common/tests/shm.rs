@@ -53,12 +53,7 @@ fn spec(run: &str) -> RunSpec {
 }
 
 fn request(name: &str, incarnation: u64) -> JoinRequest {
-    JoinRequest {
-        name: name.into(),
-        incarnation,
-        protocol: PROTOCOL_VERSION,
-        obs_encoding: cpl_common::obs::ENCODING_VERSION,
-    }
+    JoinRequest::new(name, incarnation)
 }
 
 fn wait_until(timeout: Duration, mut done: impl FnMut() -> bool) -> bool {

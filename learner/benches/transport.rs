@@ -40,12 +40,11 @@ use std::time::{Duration, Instant};
 
 use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::nets::{AgentNetConfig, MixerConfig};
-use cpl_common::obs::ENCODING_VERSION;
 use cpl_common::transport::grpc::{GrpcActor, GrpcClientOptions, GrpcServer, GrpcServerConfig, serve};
 use cpl_common::transport::in_process::{InProcessActor, InProcessPublisher, WeightsSlot};
 use cpl_common::transport::shm::{ShmActor, ShmActorConfig, ShmConfig, ShmServer};
 use cpl_common::transport::{
-    ActorLink, EpisodeSource, Ingest, JoinRequest, PROTOCOL_VERSION, Shutdown, Weights, WeightsPublisher,
+    ActorLink, EpisodeSource, Ingest, JoinRequest, Shutdown, Weights, WeightsPublisher,
 };
 use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
 use cpl_learner::config::{LearnConfig, TrainConfig};
@@ -128,7 +127,7 @@ fn tiny_episode(seed: u64) -> Episode {
 }
 
 fn join_request(name: &str, incarnation: u64) -> JoinRequest {
-    JoinRequest { name: name.into(), incarnation, protocol: PROTOCOL_VERSION, obs_encoding: ENCODING_VERSION }
+    JoinRequest::new(name, incarnation)
 }
 
 /// What an actor does, over any link, until `stop`.

@@ -488,12 +488,7 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("cpl-ingest-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let (ingest, q) = LearnerIngest::new(rules(), &dir, queue, Seen::default(), Shutdown::new()).unwrap();
-        let request = JoinRequest {
-            name: "a".into(),
-            incarnation: 9,
-            protocol: PROTOCOL_VERSION,
-            obs_encoding: ENCODING_VERSION,
-        };
+        let request = JoinRequest::new("a", 9);
         let id = ingest.join(&request, TransportKind::Grpc).unwrap().actor;
         (ingest, q, id)
     }

@@ -17,11 +17,10 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result, bail};
 use cpl_actor::acting::{ActingConfig, ActingError, Actor, ActorStats};
 use cpl_common::episode::Episode;
-use cpl_common::obs::ENCODING_VERSION;
 use cpl_common::transport::in_process::{InProcessActor, InProcessPublisher, WeightsSlot};
 use cpl_common::transport::{
-    Arrival, Envelope, EpisodeSource, Ingest, JoinRequest, LogMark, Origin, PROTOCOL_VERSION, RunSpec, Shutdown,
-    TransportKind, Weights, WeightsPublisher,
+    Arrival, Envelope, EpisodeSource, Ingest, JoinRequest, LogMark, Origin, RunSpec, Shutdown,
+    TransportKind, Weights, WeightsPublisher, new_incarnation,
 };
 use cpl_common::Rng;
 
@@ -215,10 +214,6 @@ fn acting_config(run: &Run, spec: &RunSpec, id: usize) -> ActingConfig {
     ActingConfig::from_spec(spec, seed)
 }
 
-fn join_request(name: String, incarnation: u64) -> JoinRequest {
-    JoinRequest { name, incarnation, protocol: PROTOCOL_VERSION, obs_encoding: ENCODING_VERSION }
-}
-
 impl Acting {
     pub(crate) fn start(run: &Run, mode: &Mode, run_shutdown: Shutdown) -> Result<Acting> {
         let spec = run_spec(&run.cfg);
@@ -259,7 +254,7 @@ impl Acting {
                     let slot = WeightsSlot::new();
                     publishers.push(Box::new(InProcessPublisher::new(slot.clone())));
                     for id in 0..run.cfg.run.actors {
-                        let request = join_request(format!("thread-{id}"), Rng::new(id as u64).next_u64() ^ rand_seed());
+                        let request = JoinRequest::new(format!("thread-{id}"), new_incarnation());
                         let mut link =
                             InProcessActor::join(dyn_ingest.clone(), slot.clone(), &request, shutdown.clone())?;
                         let acting = acting_config(run, &spec, id);
@@ -415,10 +410,4 @@ impl Acting {
         f.endpoints.stop();
         result
     }
-}
-
-/// A per-process random number, so two runs' actor incarnations differ.
-fn rand_seed() -> u64 {
-    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
-    (t.as_nanos() as u64) ^ ((std::process::id() as u64) << 32)
 }

@@ -199,6 +199,25 @@ pub struct JoinRequest {
     pub obs_encoding: u32,
 }
 
+impl JoinRequest {
+    /// A join from this build: its protocol and observation encoding.
+    pub fn new(name: impl Into<String>, incarnation: u64) -> JoinRequest {
+        JoinRequest {
+            name: name.into(),
+            incarnation,
+            protocol: PROTOCOL_VERSION,
+            obs_encoding: crate::obs::ENCODING_VERSION,
+        }
+    }
+}
+
+/// A fresh incarnation: random, seeded from the clock and the process id,
+/// so two actor processes (or two lives of one) never share one.
+pub fn new_incarnation() -> u64 {
+    let t = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    crate::Rng::new(t.as_nanos() as u64 ^ ((std::process::id() as u64) << 40)).next_u64()
+}
+
 /// The learner's answer to a join.
 #[derive(Clone, Debug, PartialEq)]
 pub struct JoinReply {
