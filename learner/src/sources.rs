@@ -254,7 +254,7 @@ impl Acting {
                     let slot = WeightsSlot::new();
                     publishers.push(Box::new(InProcessPublisher::new(slot.clone())));
                     for id in 0..run.cfg.run.actors {
-                        let request = JoinRequest::new(format!("thread-{id}"), new_incarnation());
+                        let request = JoinRequest::new(format!("thread-{id}"), new_incarnation() ^ id as u64);
                         let mut link =
                             InProcessActor::join(dyn_ingest.clone(), slot.clone(), &request, shutdown.clone())?;
                         let acting = acting_config(run, &spec, id);

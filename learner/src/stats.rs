@@ -10,24 +10,6 @@ use cpl_common::transport::stats::{StatsSnapshot, StatsSource};
 
 use crate::ingest::LearnerIngest;
 
-/// What the training loop knows.
-#[derive(Clone, Debug, Default, PartialEq)]
-pub struct LoopStats {
-    pub stage: u8,
-    pub finished: bool,
-    pub episodes: u64,
-    pub env_steps: u64,
-    pub updates: u64,
-    pub run_seconds: f64,
-    pub success_rate: f64,
-    pub success_window: u64,
-    pub loss: f64,
-    pub q_mean: f64,
-    pub replay_episodes: u64,
-    pub replay_bytes: u64,
-    pub weights_version: u64,
-}
-
 /// The learner's [`StatsSource`].
 pub struct LiveStats {
     run: String,
@@ -37,7 +19,8 @@ pub struct LiveStats {
 
 #[derive(Default)]
 struct State {
-    now: LoopStats,
+    /// The loop's part of the snapshot.
+    now: StatsSnapshot,
     /// (when, updates) over the last ten seconds, for updates/s.
     history: VecDeque<(Instant, u64)>,
 }
@@ -47,8 +30,9 @@ impl LiveStats {
         Arc::new(LiveStats { run, ingest, state: Mutex::new(State::default()) })
     }
 
-    /// The loop's latest counters.
-    pub fn set(&self, stats: LoopStats) {
+    /// The loop's latest counters: the fields of `stats` the loop knows
+    /// (everything but the run name, updates/s and the ingest's books).
+    pub fn set(&self, stats: StatsSnapshot) {
         let now = Instant::now();
         let mut s = self.state.lock().unwrap_or_else(|e| e.into_inner());
         if s.history.back().is_none_or(|(t, _)| now.duration_since(*t).as_millis() >= 200) {
@@ -63,35 +47,21 @@ impl LiveStats {
 
 impl StatsSource for LiveStats {
     fn snapshot(&self) -> StatsSnapshot {
-        let (now, updates_per_sec) = {
+        let mut snapshot = {
             let s = self.state.lock().unwrap_or_else(|e| e.into_inner());
             let rate = match (s.history.front(), s.history.back()) {
                 (Some((t0, u0)), Some((t1, u1))) if t1 > t0 => (u1 - u0) as f64 / t1.duration_since(*t0).as_secs_f64(),
                 _ => 0.0,
             };
-            (s.now.clone(), rate)
+            StatsSnapshot { updates_per_sec: rate, ..s.now.clone() }
         };
-        let books = self.ingest.as_ref().map(|i| i.books()).unwrap_or_default();
-        StatsSnapshot {
-            run: self.run.clone(),
-            stage: now.stage,
-            finished: now.finished,
-            episodes: now.episodes,
-            env_steps: now.env_steps,
-            updates: now.updates,
-            updates_per_sec,
-            run_seconds: now.run_seconds,
-            success_rate: now.success_rate,
-            success_window: now.success_window,
-            loss: now.loss,
-            q_mean: now.q_mean,
-            replay_episodes: now.replay_episodes,
-            replay_bytes: now.replay_bytes,
-            weights_version: now.weights_version,
-            transports: books.transports,
-            policy_lag: books.lag,
-            rejected: books.rejected,
-            actors: books.actors,
+        snapshot.run = self.run.clone();
+        if let Some(books) = self.ingest.as_ref().map(|i| i.books()) {
+            snapshot.transports = books.transports;
+            snapshot.policy_lag = books.lag;
+            snapshot.rejected = books.rejected;
+            snapshot.actors = books.actors;
         }
+        snapshot
     }
 }

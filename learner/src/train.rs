@@ -23,7 +23,6 @@ use crate::replay_file;
 use crate::replay_log;
 use crate::run_dir::{LearnerState, Progress, RunDir};
 use crate::sources::{Acting, Mode};
-use crate::stats::LoopStats;
 use crate::trainer::{Trainer, UpdateStats};
 
 /// What a finished (or stopped) run reports.
@@ -262,8 +261,9 @@ impl Run {
         Ok(())
     }
 
-    pub(crate) fn loop_stats(&self) -> LoopStats {
-        LoopStats {
+    /// The loop's part of the stats (the rest is the ingest's).
+    pub(crate) fn loop_stats(&self) -> cpl_common::transport::stats::StatsSnapshot {
+        cpl_common::transport::stats::StatsSnapshot {
             stage: self.curriculum.stage(),
             finished: self.curriculum.finished(),
             episodes: self.progress.episodes,
@@ -277,6 +277,7 @@ impl Run {
             replay_episodes: self.replay.len() as u64,
             replay_bytes: self.replay.bytes() as u64,
             weights_version: self.progress.weights_version,
+            ..Default::default()
         }
     }
 
