@@ -5,26 +5,18 @@
 use std::sync::Arc;
 
 use cpl_common::episode::{Episode, EpisodeRecorder};
-use cpl_common::nets::AgentNetConfig;
 use cpl_common::transport::{ActorLink, LinkError, RunSpec, Shutdown, Weights};
-use cpl_common::{Action, AgentIndex, Env, ObsLayout, Rng, WorldSpec};
+use cpl_common::{Action, AgentIndex, Env, Rng, WorldSpec};
 
 use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal};
 
-/// What an actor needs to know besides the weights it is sent.
+/// What an actor needs to know besides the weights it is sent: the run's
+/// spec (world sizes and densities, step cap, observation layout, net,
+/// stage 1's linger, which keeps an arrived agent playing so the network
+/// learns what the arrived flag means), and this actor's own seed.
 #[derive(Clone, Debug)]
 pub struct ActingConfig {
-    pub size: u32,
-    pub density_min: f64,
-    pub density_max: f64,
-    pub max_steps: u32,
-    /// Observation shapes; `index_width` is the stage-2/3 team size.
-    pub layout: ObsLayout,
-    pub model: AgentNetConfig,
-    /// Stage 1: steps an episode runs on after the agent's arrival (see
-    /// `Env::linger`), so the network learns there what the arrived flag
-    /// means and that the goal is the place to stay.
-    pub stage1_linger: u32,
+    pub spec: RunSpec,
     /// Seed of this actor's worlds and exploration.
     pub seed: u64,
 }
@@ -32,16 +24,7 @@ pub struct ActingConfig {
 impl ActingConfig {
     /// What the learner's run spec says, with this actor's own seed.
     pub fn from_spec(spec: &RunSpec, seed: u64) -> ActingConfig {
-        ActingConfig {
-            size: spec.size,
-            density_min: spec.density_min,
-            density_max: spec.density_max,
-            max_steps: spec.max_steps,
-            layout: spec.layout,
-            model: spec.model.clone(),
-            stage1_linger: spec.stage1_linger,
-            seed,
-        }
+        ActingConfig { spec: spec.clone(), seed }
     }
 }
 
@@ -117,7 +100,7 @@ impl Actor {
     /// with each new broadcast; a caller that drives [`Actor::episode`]
     /// itself hands weights over here).
     pub fn set_weights(&mut self, w: Arc<Weights>) -> Result<(), ActingError> {
-        let driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.model, self.cfg.layout)
+        let driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.spec.model, self.cfg.spec.layout)
             .map_err(|source| ActingError::Network { version: w.version, source })?;
         self.driver = Some(driver);
         self.weights = Some(w);
@@ -129,10 +112,10 @@ impl Actor {
         let (Some(w), Some(driver)) = (self.weights.clone(), self.driver.as_mut()) else {
             return Err(ActingError::NoWeights);
         };
-        let density = self.cfg.density_min + (self.cfg.density_max - self.cfg.density_min) * self.rng.unit_f64();
-        let spec = WorldSpec { width: self.cfg.size, height: self.cfg.size, density, agents: w.agents };
+        let density = self.cfg.spec.density_min + (self.cfg.spec.density_max - self.cfg.spec.density_min) * self.rng.unit_f64();
+        let spec = WorldSpec { width: self.cfg.spec.size, height: self.cfg.spec.size, density, agents: w.agents };
         let instance = spec.generate(&mut self.rng)?;
-        let mut env = Env::new(&instance, self.cfg.max_steps);
+        let mut env = Env::new(&instance, self.cfg.spec.max_steps);
         let net_err = |source| ActingError::Network { version: w.version, source };
         driver.reset(&env).map_err(net_err)?;
         let index = if w.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
@@ -141,7 +124,7 @@ impl Actor {
         let mut lingered = false;
         loop {
             if env.is_done() && w.stage == 1 && env.solved() && !lingered {
-                env.linger(self.cfg.stage1_linger);
+                env.linger(self.cfg.spec.stage1_linger);
                 lingered = true;
             }
             if env.is_done() {
