@@ -344,7 +344,7 @@ impl Acting {
 
     /// The next episode: one played now (lock-step), or one that arrives
     /// within 50 ms; `None` if none did.
-    pub(crate) fn next_episode(&mut self, _run: &mut Run) -> Result<Option<Arrival>> {
+    pub(crate) fn next_episode(&mut self) -> Result<Option<Arrival>> {
         match self {
             Acting::Fleet(f) => Ok(f.queue.as_mut().and_then(|q| q.recv(Duration::from_millis(50)))),
             Acting::LockStep { actors, next, incarnation, seq } => {

@@ -423,7 +423,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
                 }
                 continue;
             }
-            if let Some(arrival) = acting.next_episode(&mut run)?
+            if let Some(arrival) = acting.next_episode()?
                 && run.arrive(arrival)?
             {
                 acting.publish(run.weights()?)?;

@@ -223,7 +223,9 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     let _b = actor(&root, "b", &["--shm", &shm], &[]);
     let before = wait_for(&url, "checkpoints and episodes", &learner, |s| s.updates >= 15 && accepted(s) >= 20);
     learner.kill();
-    let acked_before = accepted(&stats_or_last(&url, before));
+    // The stats as of the kill may be a little behind; what was
+    // acknowledged is at least what they counted.
+    let acked_before = accepted(&before);
     // The same port, so the actors find it again by themselves.
     let cfg = config(&root);
     let addr = format!("127.0.0.1:{port}");
@@ -245,12 +247,6 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     let seqs: std::collections::HashSet<_> =
         logged(&root).iter().map(|e| (e.origin.incarnation, e.origin.seq)).collect();
     assert_eq!(seqs.len(), logged(&root).len(), "no episode was logged twice (resends were deduplicated)");
-}
-
-/// The stats as of the kill may be a little behind; what was
-/// acknowledged is at least what they counted.
-fn stats_or_last(_url: &str, last: StatsSnapshot) -> StatsSnapshot {
-    last
 }
 
 fn runtime() -> tokio::runtime::Runtime {
