@@ -53,7 +53,7 @@ pub struct RunArgs {
     /// Environments played at once, each on a thread.
     #[arg(long, default_value_t = 1)]
     pub envs: usize,
-    /// Shown in the learner's stats (default: actor-<pid>).
+    /// Shown in the learner's stats (default: <hostname>-<pid>).
     #[arg(long)]
     pub name: Option<String>,
     /// Episodes kept unanswered before the actor waits.
@@ -75,7 +75,7 @@ impl RunArgs {
             (None, Some(run)) => LearnerAddr::Shm { run },
             _ => bail!("give the learner as --learner URL or --shm NAME"),
         };
-        let name = self.name.unwrap_or_else(|| format!("actor-{}", std::process::id()));
+        let name = self.name.unwrap_or_else(default_name);
         Ok(ActorOptions { learner, name, envs: self.envs, spool: self.spool })
     }
 }
@@ -193,4 +193,14 @@ pub fn run(opts: &ActorOptions, shutdown: Shutdown) -> Result<ActorStats> {
         return Err(e).context("acting");
     }
     Ok(total)
+}
+
+/// `<hostname>-<pid>`: unique on a host, and in a container (where every
+/// actor may be pid 7) the hostname tells the containers apart.
+fn default_name() -> String {
+    let host = std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap_or_default();
+    match host.trim() {
+        "" => format!("actor-{}", std::process::id()),
+        host => format!("{host}-{}", std::process::id()),
+    }
 }

@@ -190,6 +190,7 @@ fn full_snapshot() -> StatsSnapshot {
         replay_episodes: 14,
         replay_bytes: 15,
         weights_version: 16,
+        acknowledged: 19,
         transports: vec![TransportStats {
             kind: Some(TransportKind::Grpc),
             episodes: 17,

@@ -239,7 +239,7 @@ impl Learner {
         let log_dir = log_root.join(&run);
         let shutdown = Shutdown::new();
         let (ingest, mut queue) =
-            LearnerIngest::new(rules, &log_dir, 64, Default::default(), shutdown.clone()).expect("ingest");
+            LearnerIngest::new(rules, &log_dir, 64, Default::default(), 0, shutdown.clone()).expect("ingest");
         let drained = Arc::new(Drained::default());
         let stop = Arc::new(AtomicBool::new(false));
         let drain = {

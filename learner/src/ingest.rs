@@ -147,6 +147,8 @@ pub struct LearnerIngest {
     rules: IngestRules,
     log_dir: std::path::PathBuf,
     version: AtomicU64,
+    /// Episodes acknowledged, this session and the ones before.
+    acknowledged: AtomicU64,
     writer: Mutex<Writer>,
     books: Mutex<Ledger>,
     started: Instant,
@@ -171,12 +173,13 @@ fn lock<T>(m: &Mutex<T>) -> MutexGuard<'_, T> {
 
 impl LearnerIngest {
     /// An ingest appending to a new segment of the log in `log_dir`, holding at most `queue` episodes for
-    /// the loop, knowing `seen` as already accepted.
+    /// the loop, knowing `seen` as already accepted and `acknowledged` episodes as acknowledged before.
     pub fn new(
         rules: IngestRules,
         log_dir: &std::path::Path,
         queue: usize,
         seen: Seen,
+        acknowledged: u64,
         shutdown: Shutdown,
     ) -> Result<(Arc<LearnerIngest>, IngestQueue), ReplayLogError> {
         let log = ReplayLog::open(log_dir)?;
@@ -185,6 +188,7 @@ impl LearnerIngest {
             rules,
             log_dir: log_dir.to_path_buf(),
             version: AtomicU64::new(0),
+            acknowledged: AtomicU64::new(acknowledged),
             writer: Mutex::new(Writer { log, queue: tx, seen }),
             books: Mutex::new(Ledger { next_id: 1, ..Ledger::default() }),
             started: Instant::now(),
@@ -196,6 +200,12 @@ impl LearnerIngest {
     /// The newest weights version broadcast: the reference for policy lag.
     pub fn set_version(&self, version: u64) {
         self.version.store(version, Ordering::SeqCst);
+    }
+
+    /// Episodes acknowledged over the run: the count it started from plus
+    /// every `Accepted` verdict since.
+    pub fn acknowledged(&self) -> u64 {
+        self.acknowledged.load(Ordering::SeqCst)
     }
 
     /// Deletes log segments the checkpoint at `mark` made redundant. Never
@@ -400,6 +410,7 @@ impl Ingest for LearnerIngest {
         for (v, e) in verdicts.iter().zip(&batch) {
             match v {
                 Verdict::Accepted => {
+                    self.acknowledged.fetch_add(1, Ordering::SeqCst);
                     let bytes = e.encoded_len() as f64;
                     let t = b.through.entry(via).or_default();
                     t.episodes += 1;
@@ -487,7 +498,7 @@ mod tests {
     fn ingest(name: &str, queue: usize) -> (Arc<LearnerIngest>, IngestQueue, u32) {
         let dir = std::env::temp_dir().join(format!("cpl-ingest-{}-{name}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
-        let (ingest, q) = LearnerIngest::new(rules(), &dir, queue, Seen::default(), Shutdown::new()).unwrap();
+        let (ingest, q) = LearnerIngest::new(rules(), &dir, queue, Seen::default(), 0, Shutdown::new()).unwrap();
         let request = JoinRequest::new("a", 9);
         let id = ingest.join(&request, TransportKind::Grpc).unwrap().actor;
         (ingest, q, id)

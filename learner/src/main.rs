@@ -74,6 +74,33 @@ enum Command {
         #[arg(long)]
         tls_ca: Option<PathBuf>,
     },
+    /// Ask a learner's gRPC health service whether it is serving; exits 0
+    /// if so and 1 if not (a container's healthcheck or probe).
+    Health {
+        /// The learner's gRPC address.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        addr: String,
+        /// The service to ask about: "" (the whole server), cpl.v1.Learner
+        /// or cpl.v1.Stats.
+        #[arg(long, default_value = "")]
+        service: String,
+        /// PEM certificate to trust for an https:// learner.
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
+        /// Seconds to wait for an answer.
+        #[arg(long, default_value_t = 3)]
+        timeout: u64,
+    },
+    /// Say what a run folder's replay log holds: records on disk, retired
+    /// ones, duplicates and torn tails, beside the checkpoint's counts.
+    Log {
+        /// The run folder (run.out_dir).
+        #[arg(long)]
+        run: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
     /// Print the default config as TOML.
     DefaultConfig,
     /// One actor process, as `cpl-actor run` (what `train` starts).
@@ -152,6 +179,20 @@ fn run(cli: Cli) -> Result<()> {
             let opts = cpl_common::transport::grpc::GrpcClientOptions { tls_ca_pem: tls_ca, ..Default::default() };
             cpl_learner::stats_cli::print(&addr, watch, &opts)?
         }
+        Command::Health { addr, service, tls_ca, timeout } => {
+            let opts = cpl_common::transport::grpc::GrpcClientOptions {
+                tls_ca_pem: tls_ca,
+                request_timeout: std::time::Duration::from_secs(timeout.max(1)),
+                ..Default::default()
+            };
+            let serving = cpl_common::transport::grpc::check_health(&addr, &service, &opts)?;
+            let what = if service.is_empty() { "the server".to_string() } else { service };
+            if !serving {
+                anyhow::bail!("{addr}: {what} is not serving");
+            }
+            println!("{addr}: {what} is serving");
+        }
+        Command::Log { run, json } => cpl_learner::run_dir::print_log_summary(&run, json)?,
         Command::RunActor(args) => cpl_actor::serve::run_command(args)?,
         Command::DefaultConfig => print!("{}", toml::to_string(&TrainConfig::default())?),
     }

@@ -124,60 +124,168 @@ impl ReplayLog {
     }
 }
 
+/// Where a log's retired segments are tallied: `{"NNNNNNNN": {"records": r, "bytes": b}, ...}`.
+const RETIRED: &str = "retired.json";
+
+/// What one segment holds.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct SegmentCount {
+    pub records: u64,
+    pub bytes: u64,
+}
+
+fn read_retired(dir: &Path) -> Result<std::collections::BTreeMap<String, SegmentCount>, ReplayLogError> {
+    let path = dir.join(RETIRED);
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| ReplayLogError::Corrupt {
+            path,
+            offset: e.column() as u64,
+            what: format!("not a retired-segments tally: {e}"),
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(Default::default()),
+        Err(source) => Err(ReplayLogError::Io { path, source }),
+    }
+}
+
 /// Deletes the segments in `dir` before `mark`'s: everything in them is in
-/// a checkpoint's replay snapshot. (A free function, so a checkpoint need
-/// not wait for an append blocked on a full queue.)
+/// a checkpoint's replay snapshot. What each held is added to the tally in
+/// `retired.json` first (keyed by segment, so a crash between the tally and
+/// the deletion counts nothing twice), so the log can still say how many
+/// records it ever took. (A free function, so a checkpoint need not wait
+/// for an append blocked on a full queue.)
 pub fn retire_before(dir: &Path, mark: LogMark) -> Result<(), ReplayLogError> {
-    for s in segments(dir)? {
-        if s < mark.segment {
-            let path = segment_path(dir, s);
-            std::fs::remove_file(&path).map_err(|source| ReplayLogError::Io { path, source })?;
-        }
+    let old: Vec<u64> = segments(dir)?.into_iter().filter(|&s| s < mark.segment).collect();
+    if old.is_empty() {
+        return Ok(());
+    }
+    let mut tally = read_retired(dir)?;
+    for &s in &old {
+        let mut count = SegmentCount::default();
+        scan_segment(dir, s, |_, body| {
+            count.records += 1;
+            count.bytes += body.len() as u64;
+            Ok(())
+        })?;
+        tally.insert(format!("{s:08}"), count);
+    }
+    let path = dir.join(RETIRED);
+    let json = serde_json::to_vec_pretty(&tally).expect("a tally serializes");
+    cpl_common::checkpoint::write_atomic(&path, &json)
+        .map_err(|e| ReplayLogError::Io { path: path.clone(), source: std::io::Error::other(e.to_string()) })?;
+    for s in old {
+        let path = segment_path(dir, s);
+        std::fs::remove_file(&path).map_err(|source| ReplayLogError::Io { path, source })?;
     }
     Ok(())
 }
 
-/// Every record after `from`, in order, with the end of each. A torn
-/// record at the very end of a segment (a crash mid-append, so never
-/// acknowledged) ends that segment; damage anywhere else is an error.
+/// Calls `each(end, body)` for every whole record of `segment`, in order. A
+/// torn record at the very end (a crash mid-append, so never acknowledged)
+/// ends the segment; damage anywhere else is an error. Returns the bytes of
+/// a torn tail.
+fn scan_segment(
+    dir: &Path,
+    segment: u64,
+    mut each: impl FnMut(LogMark, &[u8]) -> Result<(), ReplayLogError>,
+) -> Result<u64, ReplayLogError> {
+    let path = segment_path(dir, segment);
+    let bytes = std::fs::read(&path).map_err(|source| ReplayLogError::Io { path: path.clone(), source })?;
+    let torn = |at: usize| {
+        tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
+        Ok((bytes.len() - at) as u64)
+    };
+    let mut at = 0usize;
+    while at < bytes.len() {
+        let corrupt = |what: String| ReplayLogError::Corrupt { path: path.clone(), offset: at as u64, what };
+        if bytes.len() - at < 8 {
+            return torn(at);
+        }
+        let len = u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
+        let crc = u32::from_le_bytes(bytes[at + 4..at + 8].try_into().expect("4 bytes"));
+        if len > MAX_RECORD {
+            return Err(corrupt(format!("record length {len}")));
+        }
+        let end = at + 8 + len as usize;
+        if end > bytes.len() {
+            return torn(at);
+        }
+        let body = &bytes[at + 8..end];
+        if crc32fast::hash(body) != crc {
+            if end == bytes.len() {
+                return torn(at);
+            }
+            return Err(corrupt("checksum mismatch".into()));
+        }
+        each(LogMark { segment, offset: end as u64 }, body)?;
+        at = end;
+    }
+    Ok(0)
+}
+
+/// Every record after `from`, in order, with the end of each.
 pub fn read_after(dir: &Path, from: LogMark) -> Result<Vec<(Envelope, LogMark)>, ReplayLogError> {
     let mut out = Vec::new();
     for segment in segments(dir)?.into_iter().filter(|&s| s >= from.segment) {
-        let path = segment_path(dir, segment);
-        let bytes = std::fs::read(&path).map_err(|source| ReplayLogError::Io { path: path.clone(), source })?;
-        let mut at = 0usize;
-        while at < bytes.len() {
-            let corrupt = |what: String| ReplayLogError::Corrupt { path: path.clone(), offset: at as u64, what };
-            if bytes.len() - at < 8 {
-                tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
-                break;
-            }
-            let len = u32::from_le_bytes(bytes[at..at + 4].try_into().expect("4 bytes"));
-            let crc = u32::from_le_bytes(bytes[at + 4..at + 8].try_into().expect("4 bytes"));
-            if len > MAX_RECORD {
-                return Err(corrupt(format!("record length {len}")));
-            }
-            let end = at + 8 + len as usize;
-            if end > bytes.len() {
-                tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
-                break;
-            }
-            let body = &bytes[at + 8..end];
-            if crc32fast::hash(body) != crc {
-                if end == bytes.len() {
-                    tracing::warn!(path = %path.display(), offset = at, "a torn record ends the replay log segment");
-                    break;
-                }
-                return Err(corrupt("checksum mismatch".into()));
-            }
-            let mark = LogMark { segment, offset: end as u64 };
+        scan_segment(dir, segment, |mark, body| {
             if mark > from {
-                out.push((Envelope::decode(body).map_err(corrupt)?, mark));
+                let envelope = Envelope::decode(body).map_err(|what| ReplayLogError::Corrupt {
+                    path: segment_path(dir, segment),
+                    offset: mark.offset - body.len() as u64 - 8,
+                    what,
+                })?;
+                out.push((envelope, mark));
             }
-            at = end;
-        }
+            Ok(())
+        })?;
     }
     Ok(out)
+}
+
+/// What a log holds over the whole run: the segments on disk, read whole,
+/// and the tally of those retired.
+#[derive(Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct LogSummary {
+    pub segments: usize,
+    /// Whole records in the segments on disk.
+    pub records: u64,
+    pub bytes: u64,
+    /// Bytes of torn records at segment ends (never acknowledged).
+    pub torn_bytes: u64,
+    /// Records of the same (incarnation, seq) seen more than once on disk.
+    pub duplicates: u64,
+    pub retired_segments: usize,
+    pub retired_records: u64,
+    /// Every record the log ever took: on disk plus retired.
+    pub total_records: u64,
+}
+
+/// Reads every segment in `dir` and the retired tally.
+pub fn summarize(dir: &Path) -> Result<LogSummary, ReplayLogError> {
+    let mut s = LogSummary::default();
+    let mut origins = std::collections::HashSet::new();
+    for segment in segments(dir)? {
+        s.segments += 1;
+        s.torn_bytes += scan_segment(dir, segment, |mark, body| {
+            let origin = Envelope::decode(body)
+                .map_err(|what| ReplayLogError::Corrupt {
+                    path: segment_path(dir, segment),
+                    offset: mark.offset - body.len() as u64 - 8,
+                    what,
+                })?
+                .origin;
+            if !origins.insert((origin.incarnation, origin.seq)) {
+                s.duplicates += 1;
+            }
+            s.records += 1;
+            s.bytes += body.len() as u64;
+            Ok(())
+        })?;
+    }
+    let retired = read_retired(dir)?;
+    s.retired_segments = retired.len();
+    s.retired_records = retired.values().map(|c| c.records).sum();
+    s.total_records = s.records + s.retired_records;
+    Ok(s)
 }
 
 #[cfg(test)]
@@ -241,5 +349,26 @@ mod tests {
         assert!(!segment_path(&d, m1[0].segment).exists());
         assert!(segment_path(&d, m2[0].segment).exists());
         assert!(segment_path(&d, log.segment()).exists());
+        // The retired record is still counted, once, however often the
+        // retirement runs.
+        retire_before(&d, m2[0]).unwrap();
+        let s = summarize(&d).unwrap();
+        assert_eq!((s.records, s.retired_records, s.total_records, s.retired_segments), (1, 1, 2, 1), "{s:?}");
+    }
+
+    #[test]
+    fn a_summary_counts_every_record_and_finds_duplicates_and_torn_tails() {
+        let d = dir("summary");
+        let (a, b) = (envelope(0), envelope(1));
+        ReplayLog::open(&d).unwrap().append(&[&a, &b]).unwrap();
+        let m = ReplayLog::open(&d).unwrap().append(&[&a]).unwrap();
+        let mut f = OpenOptions::new().append(true).open(segment_path(&d, m[0].segment)).unwrap();
+        f.write_all(&[9, 9, 9]).unwrap();
+        let s = summarize(&d).unwrap();
+        assert_eq!((s.segments, s.records, s.duplicates, s.torn_bytes, s.total_records), (2, 3, 1, 3, 3), "{s:?}");
+        // A tally that is not one is an error naming the file.
+        std::fs::write(d.join(RETIRED), b"{ not json").unwrap();
+        let err = summarize(&d).unwrap_err().to_string();
+        assert!(err.contains("retired.json"), "{err}");
     }
 }

@@ -79,6 +79,12 @@ pub struct Progress {
     /// `updates` when the current stage began.
     #[serde(default)]
     pub stage_start_update: u64,
+    /// Episodes the ingest acknowledged to actors, over all sessions. A
+    /// learner that crashes loses this count since its last checkpoint
+    /// (never the episodes, which are in the replay log), so the log holds
+    /// at least this many records.
+    #[serde(default)]
+    pub acknowledged: u64,
 }
 
 /// The learner part of a checkpoint sidecar.
@@ -96,4 +102,63 @@ pub struct LearnerState {
     /// `log_consumed`.
     #[serde(default)]
     pub seen: Seen,
+}
+
+/// A run folder's replay log beside what its checkpoint counted.
+#[derive(Debug, Serialize)]
+pub struct LogReport {
+    pub log: crate::replay_log::LogSummary,
+    /// The checkpoint's counters, if the folder has a checkpoint.
+    pub checkpoint: Option<Progress>,
+}
+
+impl LogReport {
+    pub fn read(root: &Path) -> anyhow::Result<LogReport> {
+        use anyhow::Context;
+        let dir = RunDir::new(root);
+        if !root.is_dir() {
+            anyhow::bail!("{}: no such run folder", root.display());
+        }
+        let log = crate::replay_log::summarize(&dir.replay_log())?;
+        let ckpt = dir.checkpoint();
+        let checkpoint = if ckpt.exists() {
+            let sidecar = cpl_common::checkpoint::read_sidecar(&ckpt)?;
+            let state: LearnerState = serde_json::from_value(sidecar.learner)
+                .with_context(|| format!("{}: learner state", ckpt.display()))?;
+            Some(state.progress)
+        } else {
+            None
+        };
+        Ok(LogReport { log, checkpoint })
+    }
+}
+
+/// `cpl-learner log`: the [`LogReport`] of `root`, as text or JSON.
+pub fn print_log_summary(root: &Path, json: bool) -> anyhow::Result<()> {
+    let r = LogReport::read(root)?;
+    if json {
+        println!("{}", serde_json::to_string_pretty(&r)?);
+        return Ok(());
+    }
+    let l = &r.log;
+    println!(
+        "replay log: {} records in {} segments ({:.1} MB), {} retired in {} segments: {} in all",
+        l.records,
+        l.segments,
+        l.bytes as f64 / 1e6,
+        l.retired_records,
+        l.retired_segments,
+        l.total_records
+    );
+    println!("duplicates on disk: {}   torn bytes at segment ends: {}", l.duplicates, l.torn_bytes);
+    match &r.checkpoint {
+        Some(p) => println!(
+            "checkpoint: {} episodes trained on, {} acknowledged to actors{}",
+            p.episodes,
+            p.acknowledged,
+            if l.total_records >= p.acknowledged { "" } else { "  (MORE THAN THE LOG HOLDS)" }
+        ),
+        None => println!("checkpoint: none"),
+    }
+    Ok(())
 }

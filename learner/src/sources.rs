@@ -228,7 +228,14 @@ impl Acting {
             max_len: (run.cfg.env.max_steps + run.cfg.curriculum.stage1_linger_steps) as usize,
             actor_timeout: Duration::from_secs_f64(t.actor_timeout_secs),
         };
-        let (ingest, queue) = LearnerIngest::new(rules, &run.dir.replay_log(), t.queue, run.seen.clone(), run_shutdown)?;
+        let (ingest, queue) = LearnerIngest::new(
+            rules,
+            &run.dir.replay_log(),
+            t.queue,
+            run.seen.clone(),
+            run.progress.acknowledged,
+            run_shutdown,
+        )?;
         let stats = LiveStats::new(spec.run.clone(), Some(ingest.clone()));
         stats.set(run.loop_stats());
         let shutdown = Shutdown::new();
@@ -355,6 +362,14 @@ impl Acting {
                 let origin = Origin { actor: i as u32, incarnation: *incarnation, seq: *seq };
                 Ok(Some(Arrival { envelope: Envelope { origin, episode }, via: TransportKind::InProcess, logged: None }))
             }
+        }
+    }
+
+    /// Episodes the ingest has acknowledged over the run, if there is one.
+    pub(crate) fn acknowledged(&self) -> Option<u64> {
+        match self {
+            Acting::Fleet(f) => Some(f.ingest.acknowledged()),
+            Acting::LockStep { .. } => None,
         }
     }
 

@@ -56,6 +56,9 @@ impl StatsSource for LiveStats {
             StatsSnapshot { updates_per_sec: rate, ..s.now.clone() }
         };
         snapshot.run = self.run.clone();
+        if let Some(ingest) = &self.ingest {
+            snapshot.acknowledged = ingest.acknowledged();
+        }
         if let Some(books) = self.ingest.as_ref().map(|i| i.books()) {
             snapshot.transports = books.transports;
             snapshot.policy_lag = books.lag;

@@ -28,7 +28,13 @@ pub fn format_stats(s: &StatsSnapshot) -> String {
         s.loss,
         s.q_mean
     );
-    let _ = writeln!(out, "replay {} episodes, {:.1} MB", s.replay_episodes, s.replay_bytes as f64 / 1e6);
+    let _ = writeln!(
+        out,
+        "replay {} episodes, {:.1} MB   acknowledged to actors {}",
+        s.replay_episodes,
+        s.replay_bytes as f64 / 1e6,
+        s.acknowledged
+    );
     if !s.transports.is_empty() {
         let _ = writeln!(out, "\n{:<12} {:>10} {:>10} {:>10} {:>8}", "transport", "episodes", "MB", "ep/s", "MB/s");
         for t in &s.transports {

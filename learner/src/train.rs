@@ -277,6 +277,7 @@ impl Run {
             replay_episodes: self.replay.len() as u64,
             replay_bytes: self.replay.bytes() as u64,
             weights_version: self.progress.weights_version,
+            acknowledged: self.progress.acknowledged,
             ..Default::default()
         }
     }
@@ -446,6 +447,9 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
 }
 
 fn checkpoint(run: &mut Run, acting: &Acting) -> Result<PathBuf> {
+    if let Some(n) = acting.acknowledged() {
+        run.progress.acknowledged = n;
+    }
     let path = run.checkpoint()?;
     acting.checkpointed(run.log_consumed)?;
     Ok(path)

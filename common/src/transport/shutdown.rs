@@ -69,9 +69,11 @@ impl Shutdown {
 
     /// Triggers on the first SIGINT or SIGTERM (the process then stops as
     /// it would at its end: checkpointing, flushing); a second one exits
-    /// at once.
+    /// at once. SIGQUIT keeps its default, an abrupt end (what the cluster
+    /// test sends for a crash that leaves the restart policy on).
     pub fn on_signals(&self) -> std::io::Result<()> {
-        let mut signals = signal_hook::iterator::Signals::new(signal_hook::consts::TERM_SIGNALS)?;
+        use signal_hook::consts::{SIGINT, SIGTERM};
+        let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])?;
         let shutdown = self.clone();
         std::thread::Builder::new().name("signals".into()).spawn(move || {
             let mut seen = 0;

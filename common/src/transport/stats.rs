@@ -28,6 +28,10 @@ pub struct StatsSnapshot {
     pub replay_bytes: u64,
     /// The newest weights version broadcast.
     pub weights_version: u64,
+    /// Episodes acknowledged to actors over the run, all learner sessions
+    /// (a crashed session's count since its last checkpoint is lost; its
+    /// episodes are not).
+    pub acknowledged: u64,
     /// One row per transport that carried anything.
     pub transports: Vec<TransportStats>,
     /// Policy lag (weights version now minus the episode's) of the episodes

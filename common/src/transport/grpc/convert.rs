@@ -304,7 +304,7 @@ macro_rules! mirror {
 impl From<&StatsSnapshot> for pb::StatsReply {
     fn from(s: &StatsSnapshot) -> Self {
         mirror!(pb::StatsReply { s.[finished, episodes, env_steps, updates, updates_per_sec, run_seconds, success_rate,
-            success_window, loss, q_mean, replay_episodes, replay_bytes, weights_version];
+            success_window, loss, q_mean, replay_episodes, replay_bytes, weights_version, acknowledged];
             run: s.run.clone(),
             stage: s.stage.into(),
             transports: s.transports.iter().map(|t| mirror!(pb::TransportStats {
@@ -325,7 +325,7 @@ impl TryFrom<pb::StatsReply> for StatsSnapshot {
     /// Reasons this side does not know (a newer learner) are left out.
     fn try_from(s: pb::StatsReply) -> Result<Self, ConvertError> {
         Ok(mirror!(StatsSnapshot { s.[run, finished, episodes, env_steps, updates, updates_per_sec, run_seconds,
-            success_rate, success_window, loss, q_mean, replay_episodes, replay_bytes, weights_version];
+            success_rate, success_window, loss, q_mean, replay_episodes, replay_bytes, weights_version, acknowledged];
             stage: narrow("stage", s.stage.into())?,
             transports: s.transports.into_iter().map(|t| mirror!(TransportStats {
                 t.[episodes, bytes, episodes_per_sec, mb_per_sec]; kind: transport_from_pb(t.kind) })).collect(),
