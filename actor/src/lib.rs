@@ -7,6 +7,7 @@
 //!   (random legal moves, independent greedy, PIBT) and the learned one.
 //! - [`acting`]: the acting loop that feeds a learner with episodes.
 //! - [`serve`]: `cpl-actor run`, one actor process playing for a learner.
+//! - [`cli`]: the `cpl-actor` command line.
 //! - [`rollout`]: one episode of a policy on an instance, with its trajectory.
 //! - [`instances`]: finding `{agents}_{density}_{id}` instance pairs on disk.
 //! - [`generate`]: writing seeded random instances as MovingAI files.
@@ -15,6 +16,7 @@
 //! - [`summary`]: Table II-style summaries, with a reference solver beside.
 
 pub mod acting;
+pub mod cli;
 pub mod eval;
 pub mod generate;
 pub mod instances;

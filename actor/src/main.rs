@@ -1,84 +1,16 @@
 //! `cpl-actor`: generate instances and evaluate policies on them.
 
-use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result, bail};
-use clap::{Parser, Subcommand};
+use clap::Parser;
+use cpl_actor::cli::{Cli, Command};
 use cpl_actor::eval::{EvalOptions, evaluate};
 use cpl_actor::generate::generate;
 use cpl_actor::instances::{Filter, discover};
 use cpl_actor::policy::PolicySpec;
-use cpl_actor::serve::RunArgs;
 use cpl_actor::summary::{Reference, summarize, write_summaries};
-use cpl_common::{DEFAULT_MAX_STEPS, WorldSpec};
-
-#[derive(Parser)]
-#[command(name = "cpl-actor", version, about = "cpl actor: MAPF instances, policies and the evaluation harness")]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-}
-
-#[derive(Subcommand)]
-enum Command {
-    /// Play for a learner: join it, act with its newest weights, send it
-    /// every episode, reconnect when it goes away.
-    Run(RunArgs),
-    /// Write seeded random worlds as MovingAI .map/.scen pairs named {agents}_{density}_{id}.
-    Generate {
-        /// Grid side (square worlds).
-        #[arg(long, default_value_t = 20)]
-        size: u32,
-        /// Obstacle probability per cell, in [0, 1).
-        #[arg(long, default_value_t = 0.0)]
-        density: f64,
-        #[arg(long, default_value_t = 8)]
-        agents: usize,
-        #[arg(long, default_value_t = 100)]
-        count: u64,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long)]
-        out: PathBuf,
-    },
-    /// Run a policy on every selected instance and write result files and summaries.
-    Eval {
-        /// random, greedy, pibt or checkpoint:PATH (a learned policy).
-        #[arg(long)]
-        policy: String,
-        /// Exploration rate of a learned policy (0: greedy).
-        #[arg(long, default_value_t = 0.0)]
-        epsilon: f64,
-        /// Directory of {agents}_{density}_{id}.map/.scen pairs.
-        #[arg(long)]
-        instances: PathBuf,
-        /// Keep only these agent counts (repeatable).
-        #[arg(long = "agents")]
-        agents: Vec<usize>,
-        /// Keep only these densities (repeatable).
-        #[arg(long = "density")]
-        densities: Vec<f64>,
-        /// Where result files and summary.csv / summary.md go.
-        #[arg(long)]
-        out: PathBuf,
-        /// A CSV of reference results (instance,...,solved,makespan,...) to compare with.
-        #[arg(long)]
-        reference: Option<PathBuf>,
-        /// Step cap per episode.
-        #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
-        max_steps: u32,
-        /// Base seed of the policy's randomness (tie-breaking).
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Worker threads (default: one per core).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// No progress bar.
-        #[arg(long)]
-        quiet: bool,
-    },
-}
+use cpl_common::WorldSpec;
 
 fn main() -> ExitCode {
     cpl_common::nets::single_threaded_candle_pool();

@@ -2,6 +2,7 @@
 //!
 //! # Layout
 //!
+//! - [`cli`]: the `cpl-learner` command line.
 //! - [`config`]: the training config (TOML), validated.
 //! - [`replay`]: compact episodes, sampled as sequences and re-rendered.
 //! - [`replay_file`]: the replay on disk beside a checkpoint.
@@ -19,6 +20,7 @@
 //! - [`final_eval`]: the short greedy evaluation `train` ends with.
 //! - [`train`]: the loop: limiter, broadcasts, stage switches, checkpoints.
 
+pub mod cli;
 pub mod config;
 pub mod curriculum;
 pub mod endpoints;

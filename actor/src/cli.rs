@@ -1,0 +1,77 @@
+//! The `cpl-actor` command line, here rather than in the binary so tests
+//! can parse what deploy/ runs with the real parser.
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+use cpl_common::DEFAULT_MAX_STEPS;
+
+use crate::serve::RunArgs;
+
+#[derive(Parser)]
+#[command(name = "cpl-actor", version, about = "cpl actor: MAPF instances, policies and the evaluation harness")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Play for a learner: join it, act with its newest weights, send it
+    /// every episode, reconnect when it goes away.
+    Run(RunArgs),
+    /// Write seeded random worlds as MovingAI .map/.scen pairs named {agents}_{density}_{id}.
+    Generate {
+        /// Grid side (square worlds).
+        #[arg(long, default_value_t = 20)]
+        size: u32,
+        /// Obstacle probability per cell, in [0, 1).
+        #[arg(long, default_value_t = 0.0)]
+        density: f64,
+        #[arg(long, default_value_t = 8)]
+        agents: usize,
+        #[arg(long, default_value_t = 100)]
+        count: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Run a policy on every selected instance and write result files and summaries.
+    Eval {
+        /// random, greedy, pibt or checkpoint:PATH (a learned policy).
+        #[arg(long)]
+        policy: String,
+        /// Exploration rate of a learned policy (0: greedy).
+        #[arg(long, default_value_t = 0.0)]
+        epsilon: f64,
+        /// Directory of {agents}_{density}_{id}.map/.scen pairs.
+        #[arg(long)]
+        instances: PathBuf,
+        /// Keep only these agent counts (repeatable).
+        #[arg(long = "agents")]
+        agents: Vec<usize>,
+        /// Keep only these densities (repeatable).
+        #[arg(long = "density")]
+        densities: Vec<f64>,
+        /// Where result files and summary.csv / summary.md go.
+        #[arg(long)]
+        out: PathBuf,
+        /// A CSV of reference results (instance,...,solved,makespan,...) to compare with.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        /// Step cap per episode.
+        #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
+        max_steps: u32,
+        /// Base seed of the policy's randomness (tie-breaking).
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Worker threads (default: one per core).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// No progress bar.
+        #[arg(long)]
+        quiet: bool,
+    },
+}

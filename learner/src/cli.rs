@@ -1,0 +1,103 @@
+//! The `cpl-learner` command line, here rather than in the binary so tests
+//! can parse what deploy/ runs with the real parser.
+
+use std::path::PathBuf;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(name = "cpl-learner", version, about = "cpl learner: DQN/QMIX updates and the CPL curriculum")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(clap::Args)]
+pub struct RunArgs {
+    /// TOML config (see configs/); defaults apply to anything left out.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override run.out_dir.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from the checkpoint in the output directory, if any.
+    #[arg(long)]
+    pub resume: bool,
+    /// Override run.time_limit_secs.
+    #[arg(long)]
+    pub time_limit: Option<u64>,
+}
+
+#[derive(Subcommand)]
+pub enum Command {
+    /// Train with local actors (the embedded default): `run.actors` actor
+    /// processes over `transport.kind` (iceoryx2 unless set otherwise).
+    Train {
+        #[command(flatten)]
+        run: RunArgs,
+    },
+    /// Run the learner alone and train on what actors that join send.
+    Serve {
+        #[command(flatten)]
+        run: RunArgs,
+        /// Listen for gRPC actors (and stats) here, e.g. 0.0.0.0:50051.
+        #[arg(long)]
+        grpc: Option<String>,
+        /// Serve iceoryx2 actors on this host under this run name.
+        #[arg(long)]
+        shm: Option<String>,
+        /// A file holding the token actors must present (or set CPL_TOKEN).
+        #[arg(long)]
+        token_file: Option<PathBuf>,
+        /// PEM certificate for gRPC over TLS (with --tls-key).
+        #[arg(long, requires = "tls_key")]
+        tls_cert: Option<PathBuf>,
+        /// PEM private key for gRPC over TLS.
+        #[arg(long, requires = "tls_cert")]
+        tls_key: Option<PathBuf>,
+    },
+    /// Print a learner's training stats.
+    Stats {
+        /// The learner's gRPC address.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        addr: String,
+        /// Keep printing as the stats change.
+        #[arg(long)]
+        watch: bool,
+        /// PEM certificate to trust for an https:// learner.
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
+    },
+    /// Ask a learner's gRPC health service whether it is serving; exits 0
+    /// if so and 1 if not (a container's healthcheck or probe).
+    Health {
+        /// The learner's gRPC address.
+        #[arg(long, default_value = "http://127.0.0.1:50051")]
+        addr: String,
+        /// The service to ask about: "" (the whole server), cpl.v1.Learner
+        /// or cpl.v1.Stats.
+        #[arg(long, default_value = "")]
+        service: String,
+        /// PEM certificate to trust for an https:// learner.
+        #[arg(long)]
+        tls_ca: Option<PathBuf>,
+        /// Seconds to wait for an answer.
+        #[arg(long, default_value_t = 3)]
+        timeout: u64,
+    },
+    /// Say what a run folder's replay log holds: records on disk, retired
+    /// ones, duplicates and torn tails, beside the checkpoint's counts.
+    Log {
+        /// The run folder (run.out_dir).
+        #[arg(long)]
+        run: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Print the default config as TOML.
+    DefaultConfig,
+    /// One actor process, as `cpl-actor run` (what `train` starts).
+    #[command(hide = true)]
+    RunActor(cpl_actor::serve::RunArgs),
+}
