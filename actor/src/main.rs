@@ -25,7 +25,7 @@ fn main() -> ExitCode {
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", cpl_common::report::chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }

@@ -32,6 +32,7 @@ pub mod metrics;
 pub mod movingai;
 pub mod nets;
 pub mod obs;
+pub mod report;
 pub mod rng;
 pub mod transport;
 pub mod world;

@@ -20,12 +20,19 @@ pub struct RunArgs {
     /// Override run.out_dir.
     #[arg(long)]
     pub out: Option<PathBuf>,
-    /// Continue from the checkpoint in the output directory, if any.
-    #[arg(long)]
+    /// Continue the run in the output folder (a new one if it holds none).
+    #[arg(long, conflicts_with = "fresh")]
     pub resume: bool,
-    /// Override run.time_limit_secs.
+    /// Delete the run in the output folder, then start a new one.
     #[arg(long)]
+    pub fresh: bool,
+    /// Stop this invocation after this many seconds (run.time_limit_secs
+    /// stays the run's total over all its sessions).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
     pub time_limit: Option<u64>,
+    /// Override train.seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
 }
 
 #[derive(Subcommand)]

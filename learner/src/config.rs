@@ -178,6 +178,17 @@ pub struct CurriculumConfig {
     pub stage1_linger_steps: u32,
 }
 
+impl CurriculumConfig {
+    /// The episode budget of `stage`.
+    pub fn budget(&self, stage: u8) -> u64 {
+        match stage {
+            1 => self.stage1_episodes,
+            2 => self.stage2_episodes,
+            _ => self.stage3_episodes,
+        }
+    }
+}
+
 impl Default for CurriculumConfig {
     fn default() -> Self {
         CurriculumConfig {
@@ -328,6 +339,11 @@ impl TrainConfig {
     }
 }
 
+/// The largest world side `validate` accepts.
+pub const MAX_SIZE: u32 = 128;
+/// The most local actor processes `validate` accepts.
+pub const MAX_ACTORS: usize = 64;
+
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
     #[error("cannot read {path}: {source}")]
@@ -351,8 +367,12 @@ impl TrainConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |m: String| Err(ConfigError::Invalid(m));
         let e = &self.env;
-        if !(2..=1024).contains(&e.size) {
-            return bad(format!("env.size = {}: expected 2 to 1024", e.size));
+        if !(2..=MAX_SIZE).contains(&e.size) {
+            return bad(format!(
+                "env.size = {}: expected 2 to {MAX_SIZE}, since the mixer's hypernetworks convolve the whole grid \
+                 for every sampled step (memory grows with size squared: at 1000 a batch takes gigabytes)",
+                e.size
+            ));
         }
         if !(0.0 <= e.density_min && e.density_min <= e.density_max && e.density_max < 1.0) {
             return bad(format!(
@@ -363,6 +383,17 @@ impl TrainConfig {
         if !(1..=256).contains(&e.agents) {
             return bad(format!("env.agents = {}: expected 1 to 256", e.agents));
         }
+        // The densest world the curriculum draws must hold the agents:
+        // drawing one is the exact test (stage 2 would otherwise fail later).
+        let densest = cpl_common::WorldSpec {
+            width: e.size,
+            height: e.size,
+            density: e.density_max,
+            agents: e.agents,
+        };
+        if let Err(err) = densest.generate(&mut cpl_common::Rng::new(self.train.seed)) {
+            return bad(format!("env.agents = {} on {}x{} at density_max {}: {err}", e.agents, e.size, e.size, e.density_max));
+        }
         if e.max_steps == 0 {
             return bad("env.max_steps = 0: expected at least 1".into());
         }
@@ -370,8 +401,22 @@ impl TrainConfig {
             return bad(format!("env.fov = {}: expected an odd number up to 63", e.fov));
         }
         let r = &self.replay;
-        if r.capacity == 0 || r.batch == 0 || r.team_batch == 0 || r.seq_len == 0 {
-            return bad("replay.capacity, replay.batch, replay.team_batch and replay.seq_len must be at least 1".into());
+        for (name, v) in [
+            ("replay.capacity", r.capacity),
+            ("replay.batch", r.batch),
+            ("replay.team_batch", r.team_batch),
+            ("replay.seq_len", r.seq_len),
+        ] {
+            if v == 0 {
+                return bad(format!("{name} = 0: expected at least 1"));
+            }
+        }
+        if r.burn_in >= r.seq_len {
+            return bad(format!(
+                "replay.burn_in = {} with replay.seq_len = {}: expected burn_in < seq_len, since the burn-in steps \
+                 only warm the LSTM and the rest of the sequence is what the loss is taken on",
+                r.burn_in, r.seq_len
+            ));
         }
         let t = &self.train;
         if !(0.0..1.0).contains(&t.gamma) {
@@ -385,11 +430,15 @@ impl TrainConfig {
                 return bad(format!("{name} = {v}: expected [0, 1]"));
             }
         }
-        if t.grad_clip <= 0.0 || t.updates_per_step <= 0.0 {
-            return bad("train.grad_clip and train.updates_per_step must be positive".into());
+        for (name, v) in [("train.grad_clip", t.grad_clip), ("train.updates_per_step", t.updates_per_step)] {
+            if !(v > 0.0 && v.is_finite()) {
+                return bad(format!("{name} = {v}: expected a positive number"));
+            }
         }
-        if t.target_update_every == 0 || t.publish_every == 0 {
-            return bad("train.target_update_every and train.publish_every must be at least 1".into());
+        for (name, v) in [("train.target_update_every", t.target_update_every), ("train.publish_every", t.publish_every)] {
+            if v == 0 {
+                return bad(format!("{name} = 0: expected at least 1"));
+            }
         }
         let c = &self.curriculum;
         if !matches!(c.start_stage, 1 | 3) {
@@ -404,15 +453,27 @@ impl TrainConfig {
                 c.last_stage, c.start_stage
             ));
         }
-        if !(0.0..=1.0).contains(&c.success_threshold) || c.success_window == 0 {
-            return bad("curriculum.success_threshold must be in [0, 1] and success_window at least 1".into());
+        if !(0.0..=1.0).contains(&c.success_threshold) {
+            return bad(format!("curriculum.success_threshold = {}: expected [0, 1]", c.success_threshold));
         }
-        if self.run.actors == 0 {
-            return bad("run.actors = 0: expected at least 1".into());
+        if c.success_window == 0 {
+            return bad("curriculum.success_window = 0: expected at least 1".into());
+        }
+        if !(1..=MAX_ACTORS).contains(&self.run.actors) {
+            return bad(format!(
+                "run.actors = {}: expected 1 to {MAX_ACTORS}; each is a process with its own threads on this host, \
+                 and more only contend for its cores (run actors on more hosts over gRPC instead)",
+                self.run.actors
+            ));
+        }
+        if self.run.checkpoint_every == 0 {
+            return bad("run.checkpoint_every = 0: expected at least 1 (updates between checkpoints)".into());
         }
         let tr = &self.transport;
-        if tr.queue == 0 || tr.spool == 0 {
-            return bad("transport.queue and transport.spool must be at least 1".into());
+        for (name, v) in [("transport.queue", tr.queue), ("transport.spool", tr.spool)] {
+            if v == 0 {
+                return bad(format!("{name} = 0: expected at least 1"));
+            }
         }
         if tr.actor_timeout_secs.is_nan() || tr.actor_timeout_secs <= 0.0 {
             return bad(format!(
@@ -431,6 +492,83 @@ impl TrainConfig {
     }
 }
 
+/// The config's sources, read for their doc comments so `default-config`
+/// prints each setting with its documentation without a second copy of it.
+const SOURCES: [&str; 3] = [
+    include_str!("config.rs"),
+    include_str!("../../common/src/nets/agent.rs"),
+    include_str!("../../common/src/nets/mixer.rs"),
+];
+
+/// `(struct, field) -> its doc comment's first sentence`, for every
+/// documented `pub` field of a `pub struct` in [`SOURCES`].
+fn field_docs() -> std::collections::HashMap<(String, String), String> {
+    let mut docs = std::collections::HashMap::new();
+    for src in SOURCES {
+        let (mut current, mut doc) = (None::<String>, Vec::<String>::new());
+        for line in src.lines() {
+            let t = line.trim();
+            if let Some(name) = line.strip_prefix("pub struct ").and_then(|r| r.strip_suffix(" {")) {
+                current = Some(name.to_string());
+            } else if line == "}" {
+                current = None;
+            } else if let Some(d) = t.strip_prefix("///") {
+                doc.push(d.trim().to_string());
+                continue;
+            } else if let (Some(s), Some(field)) = (&current, t.strip_prefix("pub ").and_then(|r| r.split_once(':')))
+                && !doc.is_empty()
+            {
+                let text = doc.join(" ");
+                // The first sentence: up to ". " (not inside "e.g. ").
+                let first = text.match_indices(". ").map(|(i, _)| i).find(|&i| !text[..i].ends_with("e.g"));
+                let first = first.map_or(text.as_str(), |i| &text[..=i]);
+                docs.insert((s.clone(), field.0.trim().to_string()), first.trim_end_matches('.').to_string() + ".");
+            }
+            if !t.starts_with("#[") {
+                doc.clear();
+            }
+        }
+    }
+    docs
+}
+
+impl TrainConfig {
+    /// The config as TOML with each setting's doc comment above it (what
+    /// `cpl-learner default-config` prints).
+    pub fn to_documented_toml(&self) -> Result<String, toml::ser::Error> {
+        let docs = field_docs();
+        // Section name -> its struct, from TrainConfig's own fields.
+        let section_type: std::collections::HashMap<String, String> = SOURCES[0]
+            .split("pub struct TrainConfig {")
+            .nth(1)
+            .and_then(|rest| rest.split("\n}").next())
+            .into_iter()
+            .flat_map(|body| body.lines())
+            .filter_map(|l| l.trim().strip_prefix("pub ")?.split_once(':'))
+            .map(|(f, t)| (f.trim().to_string(), t.trim().trim_end_matches(',').to_string()))
+            .collect();
+        let mut out = String::new();
+        let mut section: Option<&String> = None;
+        let text = toml::to_string(self)?;
+        for line in text.lines() {
+            let t = line.trim();
+            if let Some(name) = t.strip_prefix('[').and_then(|r| r.strip_suffix(']')) {
+                // `[[model.layers]]` entries are not documented field by field.
+                section = section_type.get(name).filter(|_| !name.starts_with('['));
+            } else if let (Some(ty), Some((key, _))) = (section, t.split_once(" = "))
+                && let Some(doc) = docs.get(&(ty.clone(), key.to_string()))
+            {
+                out.push_str("# ");
+                out.push_str(doc);
+                out.push('\n');
+            }
+            out.push_str(line);
+            out.push('\n');
+        }
+        Ok(out)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -445,6 +583,24 @@ mod tests {
     }
 
     #[test]
+    fn the_documented_default_config_has_a_comment_on_every_setting_and_parses_back() {
+        let text = TrainConfig::default().to_documented_toml().unwrap();
+        let mut in_table = false;
+        let mut previous = "";
+        for line in text.lines() {
+            if line.starts_with('[') {
+                in_table = !line.starts_with("[[");
+            } else if in_table && !line.starts_with('#') && line.contains(" = ") {
+                assert!(previous.starts_with("# "), "no doc comment above `{line}`:\n{text}");
+            }
+            previous = line;
+        }
+        assert!(text.contains("# Side of the square training worlds (paper: 20).\nsize = 20"), "{text}");
+        let back: TrainConfig = toml::from_str(&text).unwrap();
+        assert_eq!(back, TrainConfig::default());
+    }
+
+    #[test]
     fn refusals_name_the_field() {
         let err = |f: fn(&mut TrainConfig)| {
             let mut c = TrainConfig::default();
@@ -455,6 +611,19 @@ mod tests {
         assert!(err(|c| c.train.gamma = 1.0).contains("train.gamma = 1"));
         assert!(err(|c| c.curriculum.start_stage = 2).contains("expected 1 (CPL) or 3"));
         assert!(err(|c| c.env.density_max = 1.0).contains("env.density_max = 1"));
+        // Bounds by what the machine and the world hold, each naming its field.
+        assert!(err(|c| c.run.actors = 100_000).contains("run.actors = 100000"));
+        assert!(err(|c| c.env.size = 1000).contains("env.size = 1000"));
+        let crowded = err(|c| {
+            c.env.size = 10;
+            c.env.agents = 256;
+        });
+        assert!(crowded.contains("env.agents = 256 on 10x10"), "{crowded}");
+        assert!(err(|c| c.replay.burn_in = c.replay.seq_len).contains("replay.burn_in"));
+        assert!(err(|c| c.run.checkpoint_every = 0).contains("run.checkpoint_every = 0"));
+        let clip = err(|c| c.train.grad_clip = 0.0);
+        assert!(clip.contains("train.grad_clip = 0") && !clip.contains("updates_per_step"), "{clip}");
+        assert!(err(|c| c.train.updates_per_step = -1.0).contains("train.updates_per_step = -1"));
         let unknown = toml::from_str::<TrainConfig>("[train]\nlearning_rate = 0.1\n").unwrap_err().to_string();
         assert!(unknown.contains("unknown field `learning_rate`"), "{unknown}");
     }

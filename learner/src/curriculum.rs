@@ -52,10 +52,19 @@ impl Curriculum {
     }
 
     fn budget(&self) -> u64 {
-        match self.stage {
-            1 => self.cfg.stage1_episodes,
-            2 => self.cfg.stage2_episodes,
-            _ => self.cfg.stage3_episodes,
+        self.cfg.budget(self.stage)
+    }
+
+    /// Takes the stage budgets and the last stage from `cfg` (a resumed run
+    /// whose budget was changed); a finished curriculum with budget left
+    /// goes on.
+    pub fn rebudget(&mut self, cfg: &CurriculumConfig) {
+        self.cfg.stage1_episodes = cfg.stage1_episodes;
+        self.cfg.stage2_episodes = cfg.stage2_episodes;
+        self.cfg.stage3_episodes = cfg.stage3_episodes;
+        self.cfg.last_stage = cfg.last_stage.max(self.stage);
+        if self.finished && (self.stage_episodes < self.budget() || self.stage < self.cfg.last_stage) {
+            self.finished = false;
         }
     }
 

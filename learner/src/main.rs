@@ -9,20 +9,20 @@ use cpl_common::transport::Shutdown;
 use cpl_learner::config::TrainConfig;
 use cpl_learner::endpoints::Access;
 use cpl_learner::sources::Mode;
-use cpl_learner::train::{TrainOptions, train};
+use cpl_learner::train::{Start, TrainOptions, train};
 
 fn main() -> ExitCode {
     cpl_common::nets::single_threaded_candle_pool();
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .with_writer(std::io::stderr)
+        .with_writer(cpl_learner::progress::Stderr)
         // Colour codes only for a person at a terminal, not into log files.
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
     match run(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", cpl_common::report::chain(e.as_ref()));
             ExitCode::FAILURE
         }
     }
@@ -36,11 +36,21 @@ fn load(args: &RunArgs) -> Result<TrainConfig> {
     if let Some(o) = &args.out {
         cfg.run.out_dir = o.clone();
     }
-    if let Some(t) = args.time_limit {
-        cfg.run.time_limit_secs = t;
+    if let Some(seed) = args.seed {
+        cfg.train.seed = seed;
     }
     cfg.validate()?;
     Ok(cfg)
+}
+
+/// What `args` say to do with the run folder and how long to run.
+fn options(args: &RunArgs, mode: Mode) -> TrainOptions {
+    let start = match (args.resume, args.fresh) {
+        (true, _) => Start::Resume,
+        (_, true) => Start::Over,
+        _ => Start::New,
+    };
+    TrainOptions { start, mode, session_limit: args.time_limit.map(std::time::Duration::from_secs) }
 }
 
 
@@ -67,7 +77,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Train { run } => {
             let cfg = load(&run)?;
-            train_with(cfg, TrainOptions { resume: run.resume, mode: Mode::Embedded })?;
+            train_with(cfg, options(&run, Mode::Embedded))?;
         }
         Command::Serve { run, grpc, shm, token_file, tls_cert, tls_key } => {
             let cfg = load(&run)?;
@@ -76,7 +86,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             let token = cpl_common::transport::read_token(token_file.as_deref())?;
             let access = Access { token, tls: tls_cert.zip(tls_key) };
-            train_with(cfg, TrainOptions { resume: run.resume, mode: Mode::Serve { grpc, shm, access } })?;
+            train_with(cfg, options(&run, Mode::Serve { grpc, shm, access }))?;
         }
         Command::Stats { addr, watch, tls_ca } => {
             let opts = cpl_common::transport::grpc::GrpcClientOptions { tls_ca_pem: tls_ca, ..Default::default() };
@@ -97,7 +107,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Log { run, json } => cpl_learner::run_dir::print_log_summary(&run, json)?,
         Command::RunActor(args) => cpl_actor::serve::run_command(args)?,
-        Command::DefaultConfig => print!("{}", toml::to_string(&TrainConfig::default())?),
+        Command::DefaultConfig => print!("{}", TrainConfig::default().to_documented_toml()?),
     }
     Ok(())
 }

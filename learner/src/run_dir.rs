@@ -16,6 +16,9 @@ use std::path::{Path, PathBuf};
 use cpl_common::transport::LogMark;
 use serde::{Deserialize, Serialize};
 
+use cpl_common::checkpoint::sidecar_path;
+
+use crate::config::TrainConfig;
 use crate::ingest::Seen;
 
 pub const CURVE_HEADER: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
@@ -51,6 +54,19 @@ impl RunDir {
 
     pub fn curve(&self) -> PathBuf {
         self.root.join("curve.csv")
+    }
+
+    /// The files of a run that are in the folder now: what `train` refuses
+    /// to overwrite and `--fresh` deletes. Other files are left alone.
+    pub fn run_files(&self) -> Vec<PathBuf> {
+        let mut paths = vec![self.checkpoint(), sidecar_path(&self.checkpoint()), self.replay(), self.replay_log()];
+        for stage in 1..=3 {
+            paths.push(self.stage_snapshot(stage));
+            paths.push(sidecar_path(&self.stage_snapshot(stage)));
+        }
+        paths.push(self.curve());
+        paths.push(self.root.join("learner.url"));
+        paths.into_iter().filter(|p| p.exists()).collect()
     }
 
     /// Appends `rows` to the learning curve, writing the header first.
@@ -161,4 +177,81 @@ pub fn print_log_summary(root: &Path, json: bool) -> anyhow::Result<()> {
         None => println!("checkpoint: none"),
     }
     Ok(())
+}
+
+/// Keys a resumed run takes from the new config, saying so: how long it
+/// runs, not what it learns.
+const BUDGET_KEYS: [&str; 5] = [
+    "curriculum.stage1_episodes",
+    "curriculum.stage2_episodes",
+    "curriculum.stage3_episodes",
+    "curriculum.last_stage",
+    "run.time_limit_secs",
+];
+
+/// Keys about where and how the run is hosted, which a resumed run takes as
+/// they are now.
+fn is_hosting_key(key: &str) -> bool {
+    key.starts_with("transport.")
+        || ["run.out_dir", "run.actors", "run.checkpoint_every", "run.final_eval_worlds", "run.lockstep"].contains(&key)
+}
+
+fn leaves(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, v) in t {
+                let key = if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") };
+                leaves(&key, v, out);
+            }
+        }
+        other => {
+            out.insert(prefix.to_string(), other.to_string());
+        }
+    }
+}
+
+/// The config a resumed run goes on with: `now`, if it differs from the
+/// one the run was made with (`saved`, TOML) only in budget and hosting
+/// keys, which are applied and logged. A difference anywhere else is
+/// refused, listing every differing key.
+pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path) -> anyhow::Result<TrainConfig> {
+    let saved: TrainConfig = match toml::from_str(saved) {
+        Ok(c) => c,
+        Err(e) => {
+            tracing::warn!(checkpoint = %checkpoint.display(), error = %e, "the run's own config does not parse: not compared");
+            return Ok(now);
+        }
+    };
+    let table = |c: &TrainConfig| toml::Value::try_from(c).expect("a config is a TOML table");
+    let (mut a, mut b) = (Default::default(), Default::default());
+    leaves("", &table(&saved), &mut a);
+    leaves("", &table(&now), &mut b);
+    let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
+    let (mut refused, mut applied) = (Vec::new(), Vec::new());
+    for key in keys {
+        let (was, is) = (a.get(key).map_or("(none)", |s| s.as_str()), b.get(key).map_or("(none)", |s| s.as_str()));
+        if was == is {
+            continue;
+        }
+        let change = format!("{key} {was} -> {is}");
+        if BUDGET_KEYS.contains(&key.as_str()) {
+            applied.push(change);
+        } else if !is_hosting_key(key) {
+            refused.push(change);
+        }
+    }
+    if !refused.is_empty() {
+        anyhow::bail!(
+            "{}: the config differs from the one this run was made with in {}. These shape what the run learns, so \
+             a resumed run cannot change them: resume with the run's own config (`learner.config` in {}), or \
+             start a new run in another folder (or here, with --fresh)",
+            checkpoint.display(),
+            refused.join(", "),
+            sidecar_path(checkpoint).display()
+        );
+    }
+    for change in &applied {
+        tracing::info!(%change, "resuming with a changed budget");
+    }
+    Ok(now)
 }

@@ -21,6 +21,7 @@ use crate::ingest::Seen;
 use crate::replay::{Batch, Replay, SampleSpec};
 use crate::replay_file;
 use crate::replay_log;
+use crate::progress;
 use crate::run_dir::{LearnerState, Progress, RunDir};
 use crate::sources::{Acting, Mode};
 use crate::trainer::{Trainer, UpdateStats};
@@ -34,13 +35,29 @@ pub struct TrainSummary {
     pub checkpoint: PathBuf,
 }
 
+/// What `train` does with a run folder that already holds a run.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Start {
+    /// A new run; refused if the folder already holds one.
+    #[default]
+    New,
+    /// Continue the run in the folder (from its checkpoint, or from its
+    /// replay log alone if it crashed before its first checkpoint); a new
+    /// run if the folder holds none.
+    Resume,
+    /// Delete the run in the folder, then start a new one.
+    Over,
+}
+
 /// How `train` runs, besides its config.
 #[derive(Clone, Debug, Default)]
 pub struct TrainOptions {
-    /// Continue from the checkpoint in the run folder, if there is one.
-    pub resume: bool,
+    pub start: Start,
     /// Where the actors come from.
     pub mode: Mode,
+    /// Wall-clock limit of this invocation (the config's
+    /// `run.time_limit_secs` is the run's total over all sessions).
+    pub session_limit: Option<Duration>,
 }
 
 /// Where a run keeps its checkpoint.
@@ -142,6 +159,7 @@ impl Run {
         if self.progress.episodes.is_multiple_of(50) {
             self.log_curve();
         }
+        let was_finished = self.curriculum.finished();
         match self.curriculum.on_episode(ep_stage, success) {
             Some(next) => {
                 // Keep each stage's final network for evaluation beside the
@@ -158,8 +176,21 @@ impl Run {
                 self.recent.clear();
                 Ok(true)
             }
+            None if !was_finished && self.curriculum.finished() => {
+                // The last stage's network, like every other stage's.
+                let snapshot = self.dir.stage_snapshot(stage);
+                self.save(&snapshot, stage)?;
+                tracing::info!(stage, episodes = self.progress.episodes, snapshot = %snapshot.display(), "curriculum finished");
+                Ok(false)
+            }
             None => Ok(false),
         }
+    }
+
+    /// The current stage, its episodes so far and its budget.
+    fn stage_progress(&self) -> (u8, u64, u64) {
+        let stage = self.curriculum.stage();
+        (stage, self.curriculum.stage_episodes(), self.cfg.curriculum.budget(stage))
     }
 
     pub(crate) fn success_rate(&self) -> f64 {
@@ -285,9 +316,28 @@ impl Run {
     /// A fresh run, or the one checkpointed in `cfg.run.out_dir` when
     /// `resume` is set and a checkpoint is there. A resumed run also takes
     /// in every logged episode the checkpoint had not yet consumed.
-    pub(crate) fn open(cfg: TrainConfig, resume: bool) -> Result<Run> {
+    pub(crate) fn open(mut cfg: TrainConfig, start: Start) -> Result<Run> {
         cfg.validate()?;
         let dir = RunDir::new(&cfg.run.out_dir);
+        let existing = dir.run_files();
+        let resume = start == Start::Resume;
+        if !existing.is_empty() && start == Start::New {
+            let names: Vec<_> = existing.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy()).collect();
+            bail!(
+                "{} already holds a run ({}): continue it with --resume, or delete it and start over with --fresh",
+                dir.root.display(),
+                names.join(", ")
+            );
+        }
+        if start == Start::Over {
+            for path in &existing {
+                let removed = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
+                removed.with_context(|| format!("starting over: removing {}", path.display()))?;
+            }
+            if !existing.is_empty() {
+                tracing::info!(folder = %dir.root.display(), files = existing.len(), "starting over: removed the old run");
+            }
+        }
         let lay = layout(&cfg);
         let hw = (cfg.env.size as usize, cfg.env.size as usize);
         let mut trainer = Trainer::new(&cfg.model, &cfg.mixer, lay, hw, cfg.train.clone())?;
@@ -301,10 +351,12 @@ impl Run {
             let sidecar = read_sidecar(&ckpt)?;
             let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
                 .with_context(|| format!("{}: learner state", ckpt.display()))?;
+            cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt)?;
             let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
             let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
             curriculum = state.curriculum;
+            curriculum.rebudget(&cfg.curriculum);
             progress = state.progress;
             log_consumed = state.log_consumed;
             seen = state.seen;
@@ -329,12 +381,10 @@ impl Run {
             }
         } else {
             trainer.begin_stage(curriculum.stage())?;
-            // A fresh run must not later replay an old run's log.
-            let log = dir.replay_log();
-            if log.exists() {
-                std::fs::remove_dir_all(&log).with_context(|| format!("clearing {}", log.display()))?;
-            }
         }
+        // A run that crashed before its first checkpoint left only its log:
+        // resuming takes all of it in.
+        let replay_all = resume && !resuming && dir.replay_log().exists();
         std::fs::create_dir_all(&dir.root).with_context(|| format!("creating {}", dir.root.display()))?;
         let mut run = Run {
             rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
@@ -353,7 +403,7 @@ impl Run {
             log_consumed,
             seen,
         };
-        if resuming {
+        if resuming || replay_all {
             let tail = replay_log::read_after(&run.dir.replay_log(), run.log_consumed)?;
             let n = tail.len();
             for (envelope, mark) in tail {
@@ -376,40 +426,42 @@ impl Run {
 /// Trains per `cfg` until the curriculum ends, the time limit passes or
 /// `shutdown` is triggered. Always leaves a checkpoint behind.
 pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Result<TrainSummary> {
-    let mut run = Run::open(cfg, opts.resume)?;
+    let mut run = Run::open(cfg, opts.start)?;
     if run.curriculum.finished() {
         tracing::info!("the run has finished its curriculum: nothing to do");
         let checkpoint = run.checkpoint()?;
         return Ok(TrainSummary { progress: run.progress.clone(), stage: run.curriculum.stage(), finished: true, checkpoint });
     }
     let mut acting = Acting::start(&run, &opts.mode, shutdown.clone())?;
-    let limit = match run.cfg.run.time_limit_secs {
-        0 => None,
-        s => Some(Duration::from_secs(s)),
-    };
+    let limits = Limits::new(&run, opts.session_limit);
+    tracing::info!("{}", banner(&run, opts, &limits));
     let mut last_log = Instant::now();
     let mut last_checkpoint = run.progress.updates;
     let result = (|| -> Result<()> {
         acting.publish(run.weights()?)?;
         while !run.curriculum.finished() && !shutdown.is_triggered() {
-            // The limit is on the run's total wall clock, over all its
-            // sessions: a resumed run gets what the budget has left.
-            if limit.is_some_and(|l| run.seconds() >= l.as_secs_f64()) {
-                tracing::info!("time limit reached");
+            if let Some(which) = limits.reached(&run) {
+                tracing::info!("time limit reached: {which}");
                 break;
             }
             acting.tick(&run)?;
+            let (stage, done, budget) = run.stage_progress();
+            let left = limits.left(&run).map_or(String::new(), |s| format!("  {} left", clock(s)));
+            progress::show(stage, done, budget, format!("success {:.2}  updates {}{left}", run.success_rate(), run.progress.updates));
             // Progress every 10 s, whether the loop is updating or collecting.
             if last_log.elapsed() >= Duration::from_secs(10) {
                 last_log = Instant::now();
                 tracing::info!(
-                    stage = run.curriculum.stage(),
+                    stage,
+                    stage_episodes = format!("{done}/{budget}"),
                     episodes = run.progress.episodes,
                     success = format!("{:.2}", run.success_rate()),
                     updates = run.progress.updates,
                     loss = format!("{:.4}", run.last.loss),
                     q = format!("{:.2}", run.last.q_mean),
                     updates_per_s = format!("{:.1}", run.progress.updates as f64 / run.seconds().max(1e-9)),
+                    run_time = clock(run.seconds()),
+                    time_left = limits.left(&run).map_or("no limit".to_string(), clock),
                     "training"
                 );
             }
@@ -432,6 +484,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
         }
         Ok(())
     })();
+    progress::finish();
     acting.tick(&run)?;
     let stopped = acting.stop(&mut run);
     // Checkpoint even after an error: whatever was learned is kept.
@@ -444,6 +497,94 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
         finished: run.curriculum.finished(),
         checkpoint: path,
     })
+}
+
+/// The run's two clocks: its total over all sessions (`run.time_limit_secs`)
+/// and this invocation's (`--time-limit`).
+struct Limits {
+    total: Option<f64>,
+    session: Option<(Instant, f64)>,
+}
+
+impl Limits {
+    fn new(run: &Run, session: Option<Duration>) -> Limits {
+        let total = (run.cfg.run.time_limit_secs > 0).then_some(run.cfg.run.time_limit_secs as f64);
+        Limits { total, session: session.map(|d| (Instant::now(), d.as_secs_f64())) }
+    }
+
+    /// Seconds until the first limit, if any.
+    fn left(&self, run: &Run) -> Option<f64> {
+        let total = self.total.map(|t| t - run.seconds());
+        let session = self.session.map(|(t0, d)| d - t0.elapsed().as_secs_f64());
+        total.into_iter().chain(session).reduce(f64::min).map(|s| s.max(0.0))
+    }
+
+    /// Which limit has passed, if one has.
+    fn reached(&self, run: &Run) -> Option<String> {
+        if let Some((t0, d)) = self.session
+            && t0.elapsed().as_secs_f64() >= d
+        {
+            return Some(format!("this invocation's {d:.0} s (--time-limit)"));
+        }
+        match self.total {
+            Some(t) if run.seconds() >= t => Some(format!("the run's total of {t:.0} s (run.time_limit_secs)")),
+            _ => None,
+        }
+    }
+}
+
+/// `h:mm:ss`.
+fn clock(secs: f64) -> String {
+    let s = secs.max(0.0).round() as u64;
+    format!("{}:{:02}:{:02}", s / 3600, s / 60 % 60, s % 60)
+}
+
+/// What `train` says when it starts: the folder, fresh or resumed, the
+/// stages' budgets and the time limits.
+fn banner(run: &Run, opts: &TrainOptions, limits: &Limits) -> String {
+    let c = &run.cfg.curriculum;
+    let how = if run.progress.episodes > 0 || run.progress.updates > 0 {
+        format!(
+            "resuming the run in {} at stage {}, {} episodes, {} updates, {} of training",
+            run.dir.root.display(),
+            run.curriculum.stage(),
+            run.progress.episodes,
+            run.progress.updates,
+            clock(run.seconds())
+        )
+    } else {
+        format!("a new run in {}", run.dir.root.display())
+    };
+    let stages: Vec<String> = (c.start_stage..=c.last_stage)
+        .map(|s| {
+            let budget = c.budget(s);
+            let early = if s < 3 && c.success_threshold > 0.0 {
+                format!(" (or success {:.2} over {})", c.success_threshold, c.success_window)
+            } else {
+                String::new()
+            };
+            format!("stage {s}: {budget} episodes{early}")
+        })
+        .collect();
+    let total = match limits.total {
+        Some(t) => format!("the run's total {} ({} used)", clock(t), clock(run.seconds())),
+        None => "no total limit".into(),
+    };
+    let session = opts.session_limit.map_or("no limit on this invocation".into(), |d| {
+        format!("this invocation {}", clock(d.as_secs_f64()))
+    });
+    format!(
+        "{how}\n  env: {}x{} worlds, density {}-{}, {} agents; model fc {} lstm {}; seed {}\n  {}\n  time: {session}; {total}",
+        run.cfg.env.size,
+        run.cfg.env.size,
+        run.cfg.env.density_min,
+        run.cfg.env.density_max,
+        run.cfg.env.agents,
+        run.cfg.model.fc,
+        run.cfg.model.lstm,
+        run.cfg.train.seed,
+        stages.join(", "),
+    )
 }
 
 fn checkpoint(run: &mut Run, acting: &Acting) -> Result<PathBuf> {
@@ -459,6 +600,7 @@ fn checkpoint(run: &mut Run, acting: &Acting) -> Result<PathBuf> {
 mod tests {
     use super::*;
     use cpl_common::episode::{Episode, EpisodeRecorder};
+    use cpl_common::transport::{Envelope, Origin};
     use cpl_common::{Action, Env, WorldSpec};
 
     fn config(dir: &str) -> TrainConfig {
@@ -503,7 +645,7 @@ mod tests {
 
     #[test]
     fn stage_hand_overs_keep_weights_and_stage_two_replay() {
-        let mut run = Run::open(config("handover"), false).unwrap();
+        let mut run = Run::open(config("handover"), Start::New).unwrap();
         assert_eq!(run.curriculum.stage(), 1);
         assert!(!run.accept(episode(1, 1, 1)).unwrap());
         run.update().unwrap();
@@ -567,7 +709,7 @@ mod tests {
             let from = run.dir.stage_snapshot(2).with_extension(ext);
             std::fs::copy(from, checkpoint_path(&cfg.run.out_dir).with_extension(ext)).unwrap();
         }
-        let mut resumed = Run::open(cfg, true).unwrap();
+        let mut resumed = Run::open(cfg, Start::Resume).unwrap();
         assert_eq!(resumed.curriculum.stage(), 3);
         let now: HashMap<_, _> = resumed.trainer.checkpoint_tensors().unwrap().into_iter().collect();
         assert_eq!(agent_bytes(&tensors), agent_bytes(&now), "resumed from the stage-2 network");
@@ -582,7 +724,7 @@ mod tests {
         let mut cfg = config("warmup");
         cfg.curriculum.start_stage = 3;
         cfg.train.mixer_warmup_updates = 2;
-        let mut run = Run::open(cfg, false).unwrap();
+        let mut run = Run::open(cfg, Start::New).unwrap();
         for seed in 0..3 {
             run.accept(episode(3, 3, seed)).unwrap();
         }
@@ -625,9 +767,25 @@ mod tests {
     }
 
     #[test]
+    fn a_run_that_crashed_before_its_first_checkpoint_resumes_from_its_log_alone() {
+        let mut cfg = config("log-only");
+        cfg.curriculum.stage1_episodes = 10;
+        let mut log = replay_log::ReplayLog::open(&RunDir::new(&cfg.run.out_dir).replay_log()).unwrap();
+        let envelopes: Vec<Envelope> = (0..3)
+            .map(|seq| Envelope { origin: Origin { actor: 1, incarnation: 9, seq }, episode: episode(1, 1, seq) })
+            .collect();
+        log.append(&envelopes.iter().collect::<Vec<_>>()).unwrap();
+        drop(log);
+        let refused = Run::open(cfg.clone(), Start::New).err().expect("a folder with a log holds a run").to_string();
+        assert!(refused.contains("replay-log"), "{refused}");
+        let run = Run::open(cfg, Start::Resume).unwrap();
+        assert_eq!(run.progress.episodes, 3, "every acknowledged episode is taken in");
+    }
+
+    #[test]
     fn a_checkpoint_resumes_exactly() {
         let cfg = config("resume");
-        let mut run = Run::open(cfg.clone(), false).unwrap();
+        let mut run = Run::open(cfg.clone(), Start::New).unwrap();
         for seed in 0..2 {
             run.accept(episode(1, 1, seed)).unwrap();
         }
@@ -639,7 +797,7 @@ mod tests {
         }
         run.checkpoint().unwrap();
         let saved = run.trainer.checkpoint_tensors().unwrap();
-        let back = Run::open(cfg.clone(), true).unwrap();
+        let back = Run::open(cfg.clone(), Start::Resume).unwrap();
         assert_eq!(back.progress.updates, 3);
         assert!(run.replay.len() == 2 && back.replay.iter().eq(run.replay.iter()), "the replay comes back, in order");
         assert_eq!(back.progress.episodes, run.progress.episodes);
@@ -654,7 +812,12 @@ mod tests {
                 "{na}"
             );
         }
-        // Without --resume the same directory starts over.
-        assert_eq!(Run::open(cfg, false).unwrap().progress.updates, 0);
+        // Without --resume the folder is refused, saying how to go on; with
+        // --fresh it starts over.
+        let refused = Run::open(cfg.clone(), Start::New).err().expect("a used folder is refused").to_string();
+        assert!(refused.contains("already holds a run") && refused.contains("--resume") && refused.contains("--fresh"), "{refused}");
+        let over = Run::open(cfg.clone(), Start::Over).unwrap();
+        assert_eq!(over.progress.updates, 0);
+        assert!(!over.dir.checkpoint().exists() && !over.dir.curve().exists(), "the old run's files are gone");
     }
 }

@@ -21,6 +21,25 @@ fn stderr_of(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// A config of tiny worlds written to `d/name`, with these lines in its
+/// `[curriculum]` and `[run]` tables; and its run folder, `d/run`.
+fn tiny_config(d: &std::path::Path, name: &str, curriculum: &str, run: &str) -> (PathBuf, PathBuf) {
+    let (cfg, out) = (d.join(name), d.join("run"));
+    let text = format!(
+        "[env]\nsize = 8\nagents = 2\nmax_steps = 16\n[replay]\nbatch = 4\nseq_len = 4\nburn_in = 2\nwarmup_steps = 20\n\
+         [curriculum]\n{curriculum}\n[run]\nout_dir = {out:?}\n{run}\n"
+    );
+    std::fs::write(&cfg, text).unwrap();
+    (cfg, out)
+}
+
+/// A field of the learner state in `out`'s checkpoint sidecar.
+fn progress(out: &std::path::Path, field: &str) -> serde_json::Value {
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
+    s["learner"]["progress"][field].clone()
+}
+
 #[test]
 fn bad_configs_are_refused_with_the_field_named() {
     let d = tmp("bad");
@@ -49,24 +68,14 @@ fn default_config_prints_valid_toml() {
     std::fs::write(&p, &text).unwrap();
     assert!(text.contains("[curriculum]") && text.contains("gamma = 0.95"), "{text}");
     // It parses back (the run itself is not started: only validation).
-    let e = stderr_of(&["train", "--config", p.to_str().unwrap(), "--time-limit", "0", "--out", "/proc/cpl-no"]);
+    let e = stderr_of(&["train", "--config", p.to_str().unwrap(), "--time-limit", "1", "--out", "/proc/cpl-no"]);
     assert!(e.contains("creating /proc/cpl-no"), "{e}");
 }
 
 #[test]
 fn a_tiny_run_checkpoints_and_resumes() {
     let d = tmp("tiny");
-    let cfg = d.join("tiny.toml");
-    let out = d.join("run");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[env]\nsize = 8\nagents = 2\nmax_steps = 16\n[replay]\nbatch = 4\nseq_len = 4\nburn_in = 2\nwarmup_steps = 20\n\
-             [curriculum]\nstage1_episodes = 6\nstage2_episodes = 4\nstage3_episodes = 4\n[run]\nout_dir = {:?}\n",
-            out
-        ),
-    )
-    .unwrap();
+    let (cfg, out) = tiny_config(&d, "tiny.toml", "stage1_episodes = 6\nstage2_episodes = 4\nstage3_episodes = 4", "");
     let o = learner(&["train", "--config", cfg.to_str().unwrap()]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let sidecar: serde_json::Value =
@@ -75,28 +84,79 @@ fn a_tiny_run_checkpoints_and_resumes() {
     let episodes = sidecar["learner"]["progress"]["episodes"].as_u64().unwrap();
     assert!(episodes >= 14, "{sidecar}");
     assert!(std::fs::read_to_string(out.join("curve.csv")).unwrap().starts_with("episodes,stage,updates"));
+    for stage in 1..=3 {
+        assert!(out.join(format!("stage{stage}.safetensors")).exists(), "every stage's network is kept, the last too");
+    }
     // Resuming a finished run does nothing more and keeps the counters.
     let o = learner(&["train", "--config", cfg.to_str().unwrap(), "--resume"]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let again: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
-    assert_eq!(again["learner"]["progress"]["episodes"].as_u64().unwrap(), episodes);
+    let episodes_of = || progress(&out, "episodes").as_u64().unwrap();
+    assert_eq!(episodes_of(), episodes);
+    // The same folder again without --resume is refused, saying what to do.
+    let e = stderr_of(&["train", "--config", cfg.to_str().unwrap()]);
+    assert!(e.contains("already holds a run") && e.contains("--resume") && e.contains("--fresh"), "{e}");
+    // A config that changes what the run learns is refused on resume, with
+    // every differing key; a longer budget is applied, and said.
+    let text = std::fs::read_to_string(&cfg).unwrap();
+    let changed = d.join("changed.toml");
+    std::fs::write(&changed, text.replace("agents = 2", "agents = 3").replace("burn_in = 2", "burn_in = 1")).unwrap();
+    let e = stderr_of(&["train", "--config", changed.to_str().unwrap(), "--resume"]);
+    assert!(e.contains("env.agents 2 -> 3") && e.contains("replay.burn_in 2 -> 1"), "{e}");
+    let longer = d.join("longer.toml");
+    std::fs::write(&longer, text.replace("stage3_episodes = 4", "stage3_episodes = 8")).unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
+        .args(["train", "--config", longer.to_str().unwrap(), "--resume"])
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{log}");
+    assert!(log.contains("changed budget") && log.contains("curriculum.stage3_episodes 4 -> 8"), "{log}");
+    assert!(episodes_of() >= episodes + 4, "the finished run went on into its longer stage 3");
+    // --fresh starts over: the old curve is gone, not appended to.
+    let o = learner(&["train", "--config", cfg.to_str().unwrap(), "--fresh"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let curve = std::fs::read_to_string(out.join("curve.csv")).unwrap();
+    let rows: Vec<u64> = curve.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
+    assert!(curve.matches("episodes,stage").count() == 1 && rows.windows(2).all(|w| w[0] < w[1]), "a fresh curve: {curve}");
+    assert!(episodes_of() < episodes + 4, "counted from zero again, not from the longer run's {}", episodes + 4);
+}
+
+#[test]
+fn the_time_limit_counts_this_invocation_and_the_config_the_run() {
+    let d = tmp("limit");
+    let (cfg, out) = tiny_config(&d, "long.toml", "stage1_episodes = 1000000", "time_limit_secs = 0\nfinal_eval_worlds = 0");
+    let seconds = || progress(&out, "seconds").as_f64().unwrap();
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
+            .args(["train", "--config", cfg.to_str().unwrap()])
+            .args(args)
+            .env("RUST_LOG", "info")
+            .output()
+            .unwrap();
+        let log = String::from_utf8_lossy(&o.stderr).into_owned();
+        assert!(o.status.success(), "{log}");
+        log
+    };
+    let log = run(&["--time-limit", "2"]);
+    assert!(log.contains("this invocation's 2 s"), "{log}");
+    let first = seconds();
+    assert!(first >= 2.0, "{first}");
+    // Resumed, the run already has more than 2 s behind it, and still gets
+    // 2 s more: the flag is this invocation's.
+    let log = run(&["--resume", "--time-limit", "2"]);
+    assert!(log.contains("this invocation 0:00:02"), "the banner says both limits: {log}");
+    assert!(seconds() >= first + 1.5, "{} after {first}", seconds());
+    // The config's limit is the run's total over its sessions.
+    std::fs::write(&cfg, std::fs::read_to_string(&cfg).unwrap().replace("time_limit_secs = 0", "time_limit_secs = 1")).unwrap();
+    let log = run(&["--resume"]);
+    assert!(log.contains("the run's total of 1 s"), "{log}");
 }
 
 #[test]
 fn sigterm_stops_the_run_with_a_checkpoint() {
     let d = tmp("sigterm");
-    let cfg = d.join("long.toml");
-    let out = d.join("run");
-    std::fs::write(
-        &cfg,
-        format!(
-            "[env]\nsize = 8\nagents = 2\nmax_steps = 16\n[replay]\nbatch = 4\nseq_len = 4\nburn_in = 2\nwarmup_steps = 20\n\
-             [curriculum]\nstage1_episodes = 1000000\n[run]\nout_dir = {:?}\ncheckpoint_every = 1000000\n",
-            out
-        ),
-    )
-    .unwrap();
+    let (cfg, out) = tiny_config(&d, "long.toml", "stage1_episodes = 1000000", "checkpoint_every = 1000000");
     let mut child = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
         .args(["train", "--config", cfg.to_str().unwrap()])
         .env("RUST_LOG", "warn")
