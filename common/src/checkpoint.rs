@@ -30,6 +30,11 @@ pub struct Sidecar {
     pub model: AgentNetConfig,
     /// The learner's own state (counters, curriculum, the config as TOML).
     pub learner: serde_json::Value,
+    /// CRC-32 of the safetensors file, set by [`write_checkpoint`] and
+    /// checked by [`read_checkpoint`] (absent in checkpoints written before
+    /// it was recorded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub weights_crc32: Option<u32>,
 }
 
 impl Sidecar {
@@ -46,6 +51,18 @@ pub enum CheckpointError {
     Write { path: PathBuf, source: std::io::Error },
     #[error("{path}: not a cpl checkpoint sidecar: {message}")]
     Sidecar { path: PathBuf, message: String },
+    #[error(
+        "{path}: the weights do not match the checksum recorded beside them (crc32 {actual:08x}, {sidecar} says \
+         {recorded:08x}): the file is damaged, or is not the one that sidecar was written with"
+    )]
+    Checksum { path: PathBuf, sidecar: PathBuf, actual: u32, recorded: u32 },
+    #[error("{path}: not a safetensors file: {message}")]
+    Safetensors { path: PathBuf, message: String },
+    #[error(
+        "{path}: tensor '{tensor}' holds {bad} non-finite values (NaN or infinite) of {total}: the run that wrote \
+         it diverged, or the file is damaged"
+    )]
+    NonFinite { path: PathBuf, tensor: String, bad: usize, total: usize },
 }
 
 /// `x.safetensors` -> `x.json`.
@@ -71,6 +88,54 @@ pub fn read_weights(weights: &Path) -> Result<Vec<u8>, CheckpointError> {
     std::fs::read(weights).map_err(|source| CheckpointError::Read { path: weights.to_path_buf(), source })
 }
 
+/// A checkpoint's sidecar and weights, checked: the weights file first (so
+/// a missing one is named, not its sidecar), the checksum the sidecar
+/// recorded, a well-formed safetensors file, and every float finite.
+pub fn read_checkpoint(weights: &Path) -> Result<(Sidecar, Vec<u8>), CheckpointError> {
+    let bytes = read_weights(weights)?;
+    let sidecar = read_sidecar(weights)?;
+    if let Some(recorded) = sidecar.weights_crc32 {
+        let actual = crc32fast::hash(&bytes);
+        if actual != recorded {
+            return Err(CheckpointError::Checksum {
+                path: weights.to_path_buf(),
+                sidecar: sidecar_path(weights),
+                actual,
+                recorded,
+            });
+        }
+    }
+    check_finite(weights, &bytes)?;
+    Ok((sidecar, bytes))
+}
+
+/// Every `f32`/`f64` tensor in `bytes` (safetensors) is finite.
+pub fn check_finite(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
+    let file = safetensors::SafeTensors::deserialize(bytes)
+        .map_err(|e| CheckpointError::Safetensors { path: path.to_path_buf(), message: e.to_string() })?;
+    let mut names = file.names();
+    names.sort();
+    for name in names {
+        let view = file.tensor(name).expect("a listed tensor");
+        let data = view.data();
+        let (bad, total) = match view.dtype() {
+            safetensors::Dtype::F32 => {
+                let values = data.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().expect("4 bytes")));
+                (values.filter(|v| !v.is_finite()).count(), data.len() / 4)
+            }
+            safetensors::Dtype::F64 => {
+                let values = data.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")));
+                (values.filter(|v| !v.is_finite()).count(), data.len() / 8)
+            }
+            _ => (0, 0),
+        };
+        if bad > 0 {
+            return Err(CheckpointError::NonFinite { path: path.to_path_buf(), tensor: name.to_string(), bad, total });
+        }
+    }
+    Ok(())
+}
+
 /// Writes `bytes` to `path` through a temporary file and a rename, so a
 /// reader never sees half a file and a crash leaves the old one intact.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
@@ -89,6 +154,66 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
 /// Writes a checkpoint: the weights first, then the sidecar.
 pub fn write_checkpoint(weights: &Path, safetensors: &[u8], sidecar: &Sidecar) -> Result<(), CheckpointError> {
     write_atomic(weights, safetensors)?;
-    let json = serde_json::to_vec_pretty(sidecar).expect("sidecar serializes");
+    let sidecar = Sidecar { weights_crc32: Some(crc32fast::hash(safetensors)), ..sidecar.clone() };
+    let json = serde_json::to_vec_pretty(&sidecar).expect("sidecar serializes");
     write_atomic(&sidecar_path(weights), &json)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A checkpoint of one f32 tensor holding `values`, in a folder of its own.
+    fn checkpoint(name: &str, values: &[f32]) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("cpl-checkpoint-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let bytes: Vec<u8> = values.iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view = safetensors::tensor::TensorView::new(safetensors::Dtype::F32, vec![values.len()], &bytes).unwrap();
+        let file = safetensors::serialize([("agent.w", view)], None).unwrap();
+        let sidecar = Sidecar {
+            format: FORMAT,
+            stage: 1,
+            agents: 1,
+            fov: 3,
+            model: AgentNetConfig::cpu(),
+            learner: serde_json::Value::Null,
+            weights_crc32: None,
+        };
+        let path = dir.join("run.safetensors");
+        write_checkpoint(&path, &file, &sidecar).unwrap();
+        path
+    }
+
+    #[test]
+    fn a_sound_checkpoint_reads_back_with_its_checksum() {
+        let path = checkpoint("sound", &[1.0, -2.0]);
+        let (sidecar, bytes) = read_checkpoint(&path).unwrap();
+        assert_eq!(sidecar.weights_crc32, Some(crc32fast::hash(&bytes)));
+    }
+
+    #[test]
+    fn damaged_weights_fail_the_checksum() {
+        let path = checkpoint("damaged", &[1.0, -2.0, 3.0]);
+        let mut bytes = std::fs::read(&path).unwrap();
+        let last = bytes.len() - 1;
+        bytes[last] ^= 0x5a;
+        std::fs::write(&path, bytes).unwrap();
+        let err = read_checkpoint(&path).unwrap_err().to_string();
+        assert!(err.contains("run.safetensors") && err.contains("checksum"), "{err}");
+    }
+
+    #[test]
+    fn non_finite_weights_are_refused_by_tensor() {
+        let path = checkpoint("nan", &[1.0, f32::NAN, f32::INFINITY]);
+        let err = read_checkpoint(&path).unwrap_err().to_string();
+        assert!(err.contains("'agent.w' holds 2 non-finite values") && err.contains("of 3"), "{err}");
+    }
+
+    #[test]
+    fn a_missing_weights_file_is_named_not_its_sidecar() {
+        let path = checkpoint("missing", &[1.0]);
+        std::fs::remove_file(&path).unwrap();
+        let err = read_checkpoint(&path).unwrap_err().to_string();
+        assert!(err.contains("run.safetensors") && !err.contains("run.json"), "{err}");
+    }
 }

@@ -11,7 +11,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
-use cpl_common::checkpoint::{FORMAT, Sidecar, read_sidecar, write_atomic, write_checkpoint};
+use cpl_common::checkpoint::{FORMAT, Sidecar, write_atomic, write_checkpoint};
 use cpl_common::transport::{Arrival, LogMark, Shutdown, Weights};
 use cpl_common::{AgentIndex, ObsLayout, Rng};
 
@@ -287,6 +287,7 @@ impl Run {
             fov: self.cfg.env.fov,
             model: self.cfg.model.clone(),
             learner: serde_json::to_value(&state).context("learner state to JSON")?,
+            weights_crc32: None,
         };
         write_checkpoint(path, &bytes, &sidecar)?;
         Ok(())
@@ -348,11 +349,10 @@ impl Run {
         let ckpt = dir.checkpoint();
         let resuming = resume && ckpt.exists();
         if resuming {
-            let sidecar = read_sidecar(&ckpt)?;
+            let (sidecar, bytes) = cpl_common::checkpoint::read_checkpoint(&ckpt)?;
             let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
                 .with_context(|| format!("{}: learner state", ckpt.display()))?;
             cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt)?;
-            let bytes = std::fs::read(&ckpt).with_context(|| format!("reading {}", ckpt.display()))?;
             let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
             curriculum = state.curriculum;
@@ -600,6 +600,7 @@ fn checkpoint(run: &mut Run, acting: &Acting) -> Result<PathBuf> {
 mod tests {
     use super::*;
     use cpl_common::episode::{Episode, EpisodeRecorder};
+    use cpl_common::checkpoint::read_sidecar;
     use cpl_common::transport::{Envelope, Origin};
     use cpl_common::{Action, Env, WorldSpec};
 
@@ -804,14 +805,19 @@ mod tests {
         assert_eq!(back.curriculum, run.curriculum);
         let restored = back.trainer.checkpoint_tensors().unwrap();
         assert_eq!(saved.len(), restored.len());
+        let mut compared = std::collections::BTreeSet::new();
         for ((na, a), (nb, b)) in saved.iter().zip(&restored) {
             assert_eq!(na, nb);
-            assert_eq!(
-                a.flatten_all().unwrap().to_vec1::<f32>().ok(),
-                b.flatten_all().unwrap().to_vec1::<f32>().ok(),
-                "{na}"
-            );
+            assert_eq!(a.dtype(), b.dtype(), "{na}");
+            // Every dtype as f64 (Adam's step counter is an integer), so no
+            // tensor compares as "unreadable == unreadable".
+            let values = |t: &candle_core::Tensor| {
+                t.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1::<f64>().unwrap()
+            };
+            assert_eq!(values(a), values(b), "{na}");
+            compared.insert(format!("{:?}", a.dtype()));
         }
+        assert!(compared.len() >= 2, "floats and the integer step were both compared: {compared:?}");
         // Without --resume the folder is refused, saying how to go on; with
         // --fresh it starts over.
         let refused = Run::open(cfg.clone(), Start::New).err().expect("a used folder is refused").to_string();

@@ -311,6 +311,16 @@ impl Trainer {
             let t = tensors
                 .get(&key)
                 .ok_or_else(|| candle_core::Error::Msg(format!("checkpoint has no tensor '{key}'")))?;
+            if t.dims() != var.dims() {
+                return Err(candle_core::Error::Msg(format!(
+                    "checkpoint tensor '{key}' is {:?}, this run's is {:?}: the checkpoint was most likely made for \
+                     another agent count (the one-hot index widens the first layers), window size, world size or \
+                     model than this config's",
+                    t.dims(),
+                    var.dims()
+                ))
+                .into());
+            }
             var.set(t)?;
         }
         self.begin_stage(stage)?;
@@ -327,6 +337,18 @@ impl Trainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn restoring_a_checkpoint_of_another_shape_names_the_tensor_and_the_likely_cause() {
+        let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
+        let trainer = |agents| {
+            let layout = ObsLayout { fov: 5, index_width: agents };
+            Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), LearnConfig::default()).unwrap()
+        };
+        let saved: HashMap<String, Tensor> = trainer(8).checkpoint_tensors().unwrap().into_iter().collect();
+        let err = trainer(3).restore(&saved, 2, 0).unwrap_err().to_string();
+        assert!(err.contains("checkpoint tensor '") && err.contains("another agent count"), "{err}");
+    }
 
     #[test]
     fn a_fresh_network_ignores_the_inputs_stage_one_never_sets_unless_told_not_to() {

@@ -8,7 +8,7 @@ use cpl_common::{Action, AgentIndex, Env, Rng};
 
 use super::Policy;
 use super::network::{NetworkDriver, greedy_legal};
-use cpl_common::checkpoint::{CheckpointError, read_sidecar, read_weights};
+use cpl_common::checkpoint::{CheckpointError, read_checkpoint};
 
 pub struct Learned {
     driver: NetworkDriver,
@@ -27,8 +27,7 @@ pub enum LearnedError {
 
 impl Learned {
     pub fn load(path: &Path, epsilon: f64) -> Result<Learned, LearnedError> {
-        let sidecar = read_sidecar(path)?;
-        let bytes = read_weights(path)?;
+        let (sidecar, bytes) = read_checkpoint(path)?;
         let driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
             .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
         let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
