@@ -70,6 +70,9 @@ impl Actor {
         while !shutdown.is_triggered() {
             match self.refresh(link) {
                 Ok(()) => {}
+                // A link that ends because this actor is stopping is the
+                // end, not a failure.
+                Err(ActingError::Link(_)) if shutdown.is_triggered() => break,
                 Err(ActingError::Link(LinkError::Shutdown)) => break,
                 Err(e) => return Err(e),
             }
@@ -81,6 +84,7 @@ impl Actor {
             match link.send(episode) {
                 Ok(()) => {}
                 Err(LinkError::Shutdown) => break,
+                Err(_) if shutdown.is_triggered() => break,
                 Err(e) => return Err(e.into()),
             }
         }

@@ -71,9 +71,20 @@ pub(crate) struct Fleet {
     endpoints: Endpoints,
     threads: Vec<JoinHandle<Result<ActorStats, ActingError>>>,
     children: Vec<ChildActor>,
-    /// Stops this fleet's threads and servers (the run's own shutdown
-    /// stops the loop, which then stops the fleet).
+    /// Stops this fleet's threads (the run's own shutdown stops the loop,
+    /// which then stops the fleet).
     shutdown: Shutdown,
+    /// Stops the servers: after the actors, so that they can flush what
+    /// they hold and hear their last answers rather than lose the learner.
+    servers: Shutdown,
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        // Dropped without `stop` (an error on the way): nothing outlives it.
+        self.shutdown.trigger();
+        self.servers.trigger();
+    }
 }
 
 /// A `cpl-actor run` process this learner started, restarted if it dies.
@@ -251,7 +262,8 @@ impl Acting {
                 (Some(grpc), shm, Access::default())
             }
         };
-        let endpoints = Endpoints::start(&run.cfg, grpc, shm, &access, dyn_ingest.clone(), stats.clone(), &shutdown)?;
+        let servers = Shutdown::new();
+        let endpoints = Endpoints::start(&run.cfg, grpc, shm, &access, dyn_ingest.clone(), stats.clone(), &servers)?;
         let mut publishers = endpoints.publishers();
         let mut threads = Vec::new();
         let mut children = Vec::new();
@@ -311,6 +323,7 @@ impl Acting {
             threads,
             children,
             shutdown,
+            servers,
         })))
     }
 
@@ -422,6 +435,7 @@ impl Acting {
                 Err(_) => tracing::warn!("actor thread panicked"),
             }
         }
+        f.servers.trigger();
         f.endpoints.stop();
         result
     }
