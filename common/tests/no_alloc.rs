@@ -1,6 +1,9 @@
 //! The step loop allocates nothing once warmed up: `Env::step`, the legal
 //! masks and `Observer::encode` / `encode_state` reuse their buffers.
-//! Counted with a global allocator, so this file is its own test binary.
+//! Counted with a global allocator, so this file is its own test binary;
+//! only this test's own thread is counted (the harness may allocate on its
+//! threads meanwhile: a CI run once saw 4 allocations while this thread
+//! made none in the same code, run in place).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -12,9 +15,20 @@ struct Counting;
 
 static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
 
+thread_local! {
+    /// Set on the thread whose allocations count.
+    static COUNTED: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+fn count() {
+    if COUNTED.with(|c| c.get()) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.alloc(layout) }
     }
 
@@ -23,7 +37,7 @@ unsafe impl GlobalAlloc for Counting {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        count();
         unsafe { System.realloc(ptr, layout, new_size) }
     }
 }
@@ -33,6 +47,11 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn step_and_encode_do_not_allocate() {
+    COUNTED.with(|c| c.set(true));
+    // The counter counts: one allocation on this thread shows.
+    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    drop(std::hint::black_box(vec![1u8; 16]));
+    assert_eq!(ALLOCATIONS.load(Ordering::Relaxed) - before, 1);
     for (agents, density) in [(8, 0.1), (64, 0.3), (200, 0.1)] {
         let spec = WorldSpec { width: 20, height: 20, density, agents };
         let worlds: Vec<_> = (0..4).map(|i| spec.generate(&mut Rng::derive(5, i)).unwrap()).collect();
