@@ -7,6 +7,7 @@ use clap::{Parser, Subcommand};
 
 use cpl_common::DEFAULT_MAX_STEPS;
 
+use crate::render::RenderArgs;
 use crate::serve::RunArgs;
 
 #[derive(Parser)]
@@ -74,4 +75,6 @@ pub enum Command {
         #[arg(long)]
         quiet: bool,
     },
+    /// Draw one episode (a map and a result file) as an animated SVG, and optionally PNG stills.
+    Render(RenderArgs),
 }

@@ -14,6 +14,7 @@
 //! - [`eval`]: evaluating a policy over instances in parallel.
 //! - [`result`]: per-instance result files in LaCAM's format.
 //! - [`summary`]: Table II-style summaries, with a reference solver beside.
+//! - [`render`]: `cpl-actor render`, one episode as an animated SVG and PNG stills.
 
 pub mod acting;
 pub mod cli;
@@ -21,6 +22,7 @@ pub mod eval;
 pub mod generate;
 pub mod instances;
 pub mod policy;
+pub mod render;
 pub mod result;
 pub mod rollout;
 pub mod serve;

@@ -35,6 +35,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Run(args) => cpl_actor::serve::run_command(args)?,
+        Command::Render(args) => cpl_actor::render::run_command(args)?,
         Command::Generate { size, density, agents, count, seed, out } => {
             let spec = WorldSpec { width: size, height: size, density, agents };
             let maps = generate(&spec, count, seed, &out).context("generating instances")?;

@@ -25,7 +25,9 @@
 //! milliseconds; `ca`, `co`, `tm` are ours.
 
 use std::fmt::Write as _;
+use std::path::Path;
 
+use cpl_common::movingai::FormatError;
 use cpl_common::{Cell, Grid};
 
 use crate::rollout::Rollout;
@@ -75,4 +77,138 @@ fn push_cells(s: &mut String, grid: &Grid, cells: &[Cell]) {
         let _ = write!(s, "({x},{y}),");
     }
     s.push('\n');
+}
+
+/// A result file read back, as `cpl-actor render` needs it. Positions are
+/// `(x, y)` as written; nothing here knows the map yet.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ResultFile {
+    pub agents: usize,
+    /// Every `key=value` header line before `solution=`, in file order.
+    pub header: Vec<(String, String)>,
+    pub starts: Vec<(u32, u32)>,
+    pub starts_line: usize,
+    pub goals: Vec<(u32, u32)>,
+    pub goals_line: usize,
+    /// `agents` positions per timestep, from t = 0.
+    pub solution: Vec<(u32, u32)>,
+    /// The 1-based line of each timestep, for errors found later.
+    pub solution_lines: Vec<usize>,
+}
+
+impl ResultFile {
+    /// Timesteps in the solution, t = 0 included.
+    pub fn timesteps(&self) -> usize {
+        self.solution_lines.len()
+    }
+
+    /// A header value by key.
+    pub fn get(&self, key: &str) -> Option<&str> {
+        self.header.iter().find(|(k, _)| k == key).map(|(_, v)| v.as_str())
+    }
+}
+
+fn result_err(path: &Path, line: usize, message: impl Into<String>) -> FormatError {
+    FormatError::Parse { path: path.to_path_buf(), line, message: message.into() }
+}
+
+/// Reads a result file.
+pub fn read_result(path: &Path) -> Result<ResultFile, FormatError> {
+    let text = std::fs::read_to_string(path).map_err(|source| FormatError::Io { path: path.to_path_buf(), source })?;
+    parse_result(&text, path)
+}
+
+/// Parses result-file text; `path` is only used in errors. Header keys other
+/// than `agents`, `starts`, `goals` and `solution` are kept but not required,
+/// so LaCAM's own files (with keys we do not write) read too.
+pub fn parse_result(text: &str, path: &Path) -> Result<ResultFile, FormatError> {
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim_end_matches('\r')));
+    let mut header = Vec::new();
+    let mut agents = None;
+    let mut starts = None;
+    let mut goals = None;
+    let mut solution_line = 0;
+    for (n, line) in lines.by_ref() {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let Some((key, value)) = line.split_once('=') else {
+            return Err(result_err(path, n, format!("expected a 'key=value' header line, got '{line}'")));
+        };
+        match key {
+            "solution" => {
+                solution_line = n;
+                break;
+            }
+            "agents" => {
+                let k = value.trim().parse().ok().filter(|&k: &usize| k > 0);
+                agents = Some(k.ok_or_else(|| {
+                    result_err(path, n, format!("agents must be a whole number of at least 1, got '{value}'"))
+                })?);
+            }
+            "starts" => starts = Some((n, parse_cells(value, path, n)?)),
+            "goals" => goals = Some((n, parse_cells(value, path, n)?)),
+            _ => {}
+        }
+        header.push((key.to_string(), value.to_string()));
+    }
+    let missing = |what: &str| FormatError::File { path: path.to_path_buf(), message: format!("no '{what}=' line") };
+    if solution_line == 0 {
+        return Err(missing("solution"));
+    }
+    let agents = agents.ok_or_else(|| missing("agents"))?;
+    let (starts_line, starts) = starts.ok_or_else(|| missing("starts"))?;
+    let (goals_line, goals) = goals.ok_or_else(|| missing("goals"))?;
+    for (line, what, cells) in [(starts_line, "starts", &starts), (goals_line, "goals", &goals)] {
+        if cells.len() != agents {
+            return Err(result_err(path, line, format!("{what} lists {} cells, agents={agents}", cells.len())));
+        }
+    }
+    let mut solution = Vec::new();
+    let mut solution_lines = Vec::new();
+    for (n, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let expected = solution_lines.len();
+        let Some((t, cells)) = line.split_once(':') else {
+            return Err(result_err(path, n, format!("expected timestep line '{expected}:(x,y),...', got '{line}'")));
+        };
+        if t.trim().parse::<usize>().ok() != Some(expected) {
+            return Err(result_err(path, n, format!("expected timestep {expected}, got '{t}'")));
+        }
+        let cells = parse_cells(cells, path, n)?;
+        if cells.len() != agents {
+            let message = format!("timestep {expected} lists {} cells, agents={agents}", cells.len());
+            return Err(result_err(path, n, message));
+        }
+        solution.extend(cells);
+        solution_lines.push(n);
+    }
+    if solution_lines.is_empty() {
+        let message = "the solution has no timesteps (expected at least '0:' with the starts)";
+        return Err(result_err(path, solution_line, message));
+    }
+    Ok(ResultFile { agents, header, starts, starts_line, goals, goals_line, solution, solution_lines })
+}
+
+/// `(x,y),(x,y),...` with an optional trailing comma.
+fn parse_cells(text: &str, path: &Path, line: usize) -> Result<Vec<(u32, u32)>, FormatError> {
+    let mut cells = Vec::new();
+    let mut rest = text.trim();
+    while !rest.is_empty() {
+        let bad = || result_err(path, line, format!("expected cells as '(x,y),(x,y),...', got '{}'", text.trim()));
+        let inner = rest.strip_prefix('(').ok_or_else(bad)?;
+        let (pair, after) = inner.split_once(')').ok_or_else(bad)?;
+        let (x, y) = pair.split_once(',').ok_or_else(bad)?;
+        let coord = |v: &str| {
+            v.trim().parse::<u32>().map_err(|_| {
+                result_err(path, line, format!("cell {}: '{}' is not a whole number", cells.len() + 1, v.trim()))
+            })
+        };
+        cells.push((coord(x)?, coord(y)?));
+        rest = after.trim_start();
+        rest = rest.strip_prefix(',').unwrap_or(rest).trim_start();
+    }
+    Ok(cells)
 }
