@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
-use cpl_actor::render::{CollisionKind, Episode, agent_colour};
+use cpl_actor::render::{CollisionKind, Episode, Style, agent_colour};
 
 fn actor(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_cpl-actor")).args(args).env("RUST_LOG", "warn").output().expect("run cpl-actor")
@@ -108,7 +108,7 @@ impl Image {
     /// frame starting `left` pixels in) within 12 of `colour` per channel.
     fn share(&self, left: usize, (x, y): (usize, usize), colour: [u8; 3]) -> f64 {
         let c = CELL as usize;
-        let band = (CELL + CELL / 8).max(18) as usize;
+        let band = Style::new(CELL, STEP_MS).unwrap().band() as usize;
         let (x0, y0) = (left + x * c + c / 4, band + y * c + c / 4);
         let mut hits = 0;
         for py in y0..y0 + c / 2 {

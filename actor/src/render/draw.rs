@@ -401,7 +401,7 @@ pub fn animated_svg(ep: &Episode, style: &Style) -> String {
     }
     // The band: "step", a clipped window onto a column of step numbers that
     // slides one number per step, then the total and the caption.
-    let font = band * 0.55;
+    let font = band * 0.5;
     let char_w = font * 0.6;
     let left = c * 0.3;
     let digits = last.to_string().len() as f64;
