@@ -59,8 +59,8 @@ pub struct RenderArgs {
     /// Timesteps for the PNG strip, comma-separated (0 is the starts).
     #[arg(long, value_delimiter = ',', requires = "png")]
     pub at: Vec<usize>,
-    /// Run the file's solver again (solver= and seed= in the file) to find
-    /// which agents were stopped and why; see `cpl_actor::render`'s docs.
+    /// Rerun the file's solver (its solver= and seed=, epsilon 0) to mark which agents it stopped and
+    /// why: executed positions alone never show the collisions the metrics count.
     #[arg(long)]
     pub replay: bool,
 }
@@ -214,6 +214,10 @@ impl Episode {
         let seed_text = self.get("seed").ok_or_else(|| fail("the result file has no seed= to replay with".into()))?;
         let seed: u64 = seed_text.trim().parse().map_err(|_| fail(format!("seed={seed_text}: not a whole number")))?;
         let mut policy = spec.build(0.0).map_err(|e| fail(format!("solver={solver}: {e}")))?;
+        if let Some(max) = policy.max_agents().filter(|&max| max < self.agents()) {
+            let agents = self.agents();
+            return Err(fail(format!("{solver} drives teams of at most {max} agents; the episode has {agents}")));
+        }
         let steps = self.timesteps() - 1;
         let mut env = Env::new(&self.instance, steps as u32);
         policy.reset(&env, seed);

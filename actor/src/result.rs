@@ -133,7 +133,8 @@ pub fn parse_result(text: &str, path: &Path) -> Result<ResultFile, FormatError> 
             continue;
         }
         let Some((key, value)) = line.split_once('=') else {
-            return Err(result_err(path, n, format!("expected a 'key=value' header line, got '{line}'")));
+            let message = format!("expected a 'key=value' header line ('solution=' before the timesteps), got '{line}'");
+            return Err(result_err(path, n, message));
         };
         match key {
             "solution" => {
@@ -211,4 +212,54 @@ fn parse_cells(text: &str, path: &Path, line: usize) -> Result<Vec<(u32, u32)>, 
         rest = rest.strip_prefix(',').unwrap_or(rest).trim_start();
     }
     Ok(cells)
+}
+
+#[cfg(test)]
+mod tests {
+    use cpl_common::Instance;
+
+    use super::*;
+    use crate::policy::Pibt;
+    use crate::rollout::rollout;
+
+    #[test]
+    fn a_written_result_reads_back() {
+        let grid = Grid::from_ascii(&["....", ".@..", "...."]);
+        let instance = Instance::from_xy(grid, &[(0, 0), (3, 2)], &[(3, 2), (0, 0)]);
+        let r = rollout(&instance, &mut Pibt::default(), 64, 1);
+        let header = ResultHeader { map_file: "x.map", solver: "pibt", comp_time_ms: 0.5, seed: 1 };
+        let text = result_text(&instance.grid, &header, &r);
+        let file = parse_result(&text, Path::new("x.txt")).unwrap();
+        let xy = |cells: &[Cell]| cells.iter().map(|&c| instance.grid.xy(c)).collect::<Vec<_>>();
+        assert_eq!(file.agents, 2);
+        assert_eq!(file.starts, xy(&instance.starts));
+        assert_eq!(file.goals, xy(&instance.goals));
+        assert_eq!(file.solution, xy(&r.trajectory));
+        assert_eq!(file.timesteps(), r.timesteps());
+        assert_eq!(file.get("solver"), Some("pibt"));
+        assert_eq!(file.get("makespan"), Some(r.metrics.makespan.to_string().as_str()));
+        assert_eq!((file.starts_line, file.goals_line, file.solution_lines[0]), (12, 13, 15));
+    }
+
+    #[test]
+    fn malformed_results_name_the_line() {
+        let good = "agents=1\nstarts=(0,0),\ngoals=(1,0),\nsolution=\n0:(0,0),\n1:(1,0),\n";
+        let err = |text: &str| parse_result(text, Path::new("r.txt")).unwrap_err().to_string();
+        assert_eq!(
+            err(&good.replace("agents=1", "agents=x")),
+            "r.txt:1: agents must be a whole number of at least 1, got 'x'"
+        );
+        assert_eq!(err(&good.replace("goals=(1,0),", "goals=(1,-1),")), "r.txt:3: cell 1: '-1' is not a whole number");
+        assert_eq!(err(&good.replace("1:(1,0),", "1:(1,0),(2,0),")), "r.txt:6: timestep 1 lists 2 cells, agents=1");
+        assert_eq!(
+            err(&good.replace("solution=\n", "")),
+            "r.txt:4: expected a 'key=value' header line ('solution=' before the timesteps), got '0:(0,0),'"
+        );
+        assert_eq!(err("agents=1\nstarts=(0,0),\ngoals=(1,0),\n"), "r.txt: no 'solution=' line");
+        assert_eq!(err(&good.replace("starts=(0,0),\n", "")), "r.txt: no 'starts=' line");
+        assert_eq!(
+            err("agents=1\nstarts=(0,0),\ngoals=(1,0),\nsolution=\n"),
+            "r.txt:4: the solution has no timesteps (expected at least '0:' with the starts)"
+        );
+    }
 }
