@@ -2,8 +2,13 @@
 //! refusals, and the result files checked by the independent checker
 //! (`tools/check_results.py`, which shares no code with the writer).
 
+#[path = "../../common/tests/support/benchmarks.rs"]
+mod benchmarks;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+use benchmarks::shared_benchmarks;
 
 fn actor(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_cpl-actor")).args(args).env("RUST_LOG", "warn").output().expect("run cpl-actor")
@@ -23,19 +28,6 @@ fn fails(args: &[&str]) -> String {
 
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-/// The shared benchmark set beside the checkout (`CPL_BENCHMARKS` overrides).
-fn shared_benchmarks() -> PathBuf {
-    let dir = std::env::var_os("CPL_BENCHMARKS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join("../shared/benchmarks"));
-    assert!(
-        dir.join("pico-20x20").is_dir(),
-        "the shared benchmark set is not at {} (set CPL_BENCHMARKS to its folder)",
-        dir.display()
-    );
-    dir
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -124,7 +116,8 @@ fn eval_refusals_say_what_is_wrong() {
     // A scenario that does not fit its map.
     let inst2 = tmp("eval-refusals-inst2");
     std::fs::write(inst2.join("2_0.0_0.map"), "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n").unwrap();
-    std::fs::write(inst2.join("2_0.0_0.scen"), "version 1\n0\tm\t3\t2\t0\t0\t2\t1\t3\n0\tm\t3\t2\t1\t1\t0\t1\t1\n").unwrap();
+    let rows = "0\t2_0.0_0.map\t3\t2\t0\t0\t2\t1\t3\n0\t2_0.0_0.map\t3\t2\t1\t1\t0\t1\t1\n";
+    std::fs::write(inst2.join("2_0.0_0.scen"), format!("version 1\n{rows}")).unwrap();
     let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst2), "--out", s(&out)]);
     assert!(e.contains("2_0.0_0.scen:3: start (1,1) is on an obstacle"), "{e}");
     let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--reference", "/nonexistent.csv"]);

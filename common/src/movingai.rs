@@ -5,7 +5,8 @@
 //! passable; `@`, `O`, `T` and `W` are blocked. A `.scen` file is `version 1`
 //! and one tab-separated row per agent: `bucket map width height start_x
 //! start_y goal_x goal_y optimal_length`; the first `k` rows are the `k`
-//! agents. `(0, 0)` is the top-left cell and `x` is the column.
+//! agents (agent 0 first), and each names the map it is for. `(0, 0)` is the
+//! top-left cell and `x` is the column.
 //!
 //! Every refusal names the file, the line (1-based) and the problem.
 
@@ -50,7 +51,10 @@ pub fn parse_map(text: &str, path: &Path) -> Result<Grid, FormatError> {
         let mut words = line.split_whitespace();
         match (words.next(), words.next(), words.next()) {
             (None, _, _) => continue,
-            (Some("type"), Some(_), None) => saw_type = true,
+            (Some("type"), Some("octile"), None) => saw_type = true,
+            (Some("type"), Some(other), None) => {
+                return Err(parse_err(path, n, format!("map type must be 'octile' (MovingAI grid maps), got '{other}'")));
+            }
             (Some(key @ ("height" | "width")), Some(v), None) => {
                 let v: u32 = v
                     .parse()
@@ -140,7 +144,7 @@ pub fn read_scen(path: &Path) -> Result<Vec<ScenEntry>, FormatError> {
 pub fn parse_scen(text: &str, path: &Path) -> Result<Vec<ScenEntry>, FormatError> {
     let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l.trim_end_matches('\r')));
     match lines.by_ref().find(|(_, l)| !l.trim().is_empty()) {
-        Some((_, l)) if matches!(l.split_whitespace().collect::<Vec<_>>()[..], ["version", _]) => {}
+        Some((_, l)) if matches!(l.split_whitespace().collect::<Vec<_>>()[..], ["version", "1"]) => {}
         Some((n, l)) => return Err(parse_err(path, n, format!("expected 'version 1', got '{l}'"))),
         None => return Err(FormatError::File { path: path.to_path_buf(), message: "empty scenario file".into() }),
     }
@@ -189,7 +193,7 @@ pub fn parse_scen(text: &str, path: &Path) -> Result<Vec<ScenEntry>, FormatError
 
 /// The instance of the first `agents` rows of a scenario on `grid` (all rows
 /// if `agents` is `None`), refusing rows that do not fit the map, agents on
-/// obstacles, and shared starts or goals.
+/// obstacles, shared starts or goals, and goals no free path leads to.
 pub fn instance_from_scen(
     grid: &Grid,
     entries: &[ScenEntry],
@@ -234,13 +238,45 @@ pub fn instance_from_scen(
         starts.push(cell("start", e.start, &mut start_of)?);
         goals.push(cell("goal", e.goal, &mut goal_of)?);
     }
+    // An agent walled off from its goal can never succeed; without this the
+    // episode runs to the step cap and nothing says why.
+    let (region, _) = grid.regions();
+    for (i, e) in entries[..k].iter().enumerate() {
+        if region[starts[i] as usize] != region[goals[i] as usize] {
+            let ((sx, sy), (gx, gy)) = (e.start, e.goal);
+            return Err(parse_err(
+                scen_path,
+                e.line,
+                format!("agent {i} cannot reach its goal: no free path joins start ({sx},{sy}) to goal ({gx},{gy})"),
+            ));
+        }
+    }
     Ok(Instance { grid: grid.clone(), starts, goals })
 }
 
-/// Reads a map and the first `agents` rows of a scenario on it.
+/// Checks that the first `k` rows name `map` (by file name: MovingAI rows
+/// may carry a folder, as in `maps/arena.map`).
+fn check_map_names(entries: &[ScenEntry], k: usize, map: &Path, scen_path: &Path) -> Result<(), FormatError> {
+    let expected = map.file_name().and_then(|n| n.to_str()).unwrap_or_default();
+    for e in entries.iter().take(k) {
+        let named = e.map.rsplit(['/', '\\']).next().unwrap_or_default();
+        if named != expected {
+            return Err(parse_err(
+                scen_path,
+                e.line,
+                format!("the row names map '{}', but this scenario is paired with '{expected}'", e.map),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Reads a map and the first `agents` rows of a scenario on it (all rows if
+/// `agents` is `None`); those rows must name the map.
 pub fn read_instance(map: &Path, scen: &Path, agents: Option<usize>) -> Result<Instance, FormatError> {
     let grid = read_map(map)?;
     let entries = read_scen(scen)?;
+    check_map_names(&entries, agents.unwrap_or(entries.len()), map, scen)?;
     instance_from_scen(&grid, &entries, agents, scen)
 }
 

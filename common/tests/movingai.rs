@@ -1,5 +1,8 @@
 //! The MovingAI `.map` / `.scen` formats: round trips, a real benchmark file
-//! when present, and every refusal with its file, line and problem.
+//! from the shared set, and every refusal with its file, line and problem.
+
+#[path = "support/benchmarks.rs"]
+mod benchmarks;
 
 use std::path::{Path, PathBuf};
 
@@ -148,8 +151,12 @@ fn map_and_scen_text_exact() {
     );
 }
 
+/// How many of the 60 drawn specs generate a world: all (observed, then pinned).
+const CHECKED: usize = 60;
+
 #[test]
 fn random_worlds_round_trip() {
+    let mut checked = 0;
     for seed in 0..60u64 {
         let mut rng = Rng::derive(4242, seed);
         let width = 1 + rng.below(40);
@@ -175,7 +182,11 @@ fn random_worlds_round_trip() {
         assert_eq!(instance_from_scen(&grid, &entries, None, Path::new(SCEN)).unwrap(), inst);
         // Writing what was read gives the same text.
         assert_eq!(map_text(&grid), map_text(&inst.grid));
+        checked += 1;
     }
+    // Specs too crowded to generate are skipped; pinned so that a generator
+    // change that skips them all cannot pass unnoticed.
+    assert_eq!(checked, CHECKED, "worlds round-tripped of 60 drawn");
 }
 
 fn temp_dir(name: &str) -> PathBuf {
@@ -212,19 +223,16 @@ fn files_round_trip() {
 }
 
 #[test]
-fn real_benchmark_file_if_present() {
-    // Optional: the shared benchmark set is not part of the repository.
-    let dir = Path::new("/work/shared/benchmarks/pico-20x20");
+fn real_benchmark_file() {
+    let dir = benchmarks::shared_benchmarks().join("pico-20x20");
     let (map, sc) = (dir.join("16_0.1_0.map"), dir.join("16_0.1_0.scen"));
-    if !map.exists() || !sc.exists() {
-        eprintln!("skipped: {} not found", map.display());
-        return;
-    }
     let inst = read_instance(&map, &sc, None).unwrap();
     assert_eq!((inst.grid.width(), inst.grid.height(), inst.num_agents()), (20, 20, 16));
     let text = std::fs::read_to_string(&map).unwrap();
     assert_eq!(map_text(&inst.grid), text.replace("\r\n", "\n"), "our writer reproduces the file");
-    for e in read_scen(&sc).unwrap() {
+    let entries = read_scen(&sc).unwrap();
+    assert_eq!(entries.len(), 16);
+    for e in entries {
         assert_eq!(e.map, "16_0.1_0.map");
         let g = &inst.grid;
         let d = g.distances(g.cell(e.goal.0, e.goal.1))[g.cell(e.start.0, e.start.1) as usize];
@@ -244,6 +252,14 @@ fn malformed_header_lines() {
     assert_msg(&m, "maps/room.map:2: ", &["expected a header line", "'height 3 4'"]);
     let m = map_err("\n\ntype octile\nmap extra\n");
     assert_msg(&m, "maps/room.map:4: ", &["expected a header line", "'map extra'"]);
+}
+
+#[test]
+fn map_types_other_than_octile() {
+    let m = map_err("type foo\nheight 3\nwidth 4\nmap\n.@..\n..T.\nG..S\n");
+    assert_msg(&m, "maps/room.map:1: ", &["map type must be 'octile'", "got 'foo'"]);
+    let m = map_err("height 3\nwidth 4\ntype Octile\nmap\n.@..\n..T.\nG..S\n");
+    assert_msg(&m, "maps/room.map:3: ", &["got 'Octile'"]);
 }
 
 #[test]
@@ -316,6 +332,10 @@ fn missing_version_line() {
     assert_msg(&m, "scens/room-1.scen:1: ", &["expected 'version 1'", "room.map"]);
     let m = scen_err(&format!("\n\nversoin 1\n{}\n", row(0, 0, 3, 2)));
     assert_msg(&m, "scens/room-1.scen:3: ", &["expected 'version 1'", "'versoin 1'"]);
+    for version in ["version 7", "version 2", "version 1 1", "version"] {
+        let m = scen_err(&format!("{version}\n{}\n", row(0, 0, 3, 2)));
+        assert_msg(&m, "scens/room-1.scen:1: ", &["expected 'version 1'", &format!("got '{version}'")]);
+    }
     let m = scen_err("");
     assert_msg(&m, "scens/room-1.scen: ", &["empty scenario file"]);
     let m = scen_err("\n  \n");
@@ -393,4 +413,39 @@ fn asking_for_more_agents_than_rows() {
     assert_msg(&m, "scens/room-1.scen: ", &["asked for 0 agents"]);
     let m = instance_err("version 1\n", None);
     assert_msg(&m, "scens/room-1.scen: ", &["asked for 0 agents", "has 0 rows"]);
+}
+
+#[test]
+fn goal_walled_off_from_its_start() {
+    // (0,0) is shut in by the obstacles at (1,0) and (0,1).
+    let walled = parse_map("type octile\nheight 3\nwidth 4\nmap\n.@..\n@...\n....\n", Path::new(MAP)).unwrap();
+    let err = |rows: &[String]| {
+        let entries = parse_scen(&scen(rows), Path::new(SCEN)).unwrap();
+        instance_from_scen(&walled, &entries, None, Path::new(SCEN)).unwrap_err().to_string()
+    };
+    let m = err(&[row(3, 2, 2, 0), row(3, 0, 0, 0)]);
+    assert_msg(&m, "scens/room-1.scen:3: ", &["agent 1 cannot reach its goal", "start (3,0)", "goal (0,0)"]);
+    let m = err(&[row(0, 0, 3, 2)]);
+    assert_msg(&m, "scens/room-1.scen:2: ", &["agent 0 cannot reach its goal", "start (0,0)", "goal (3,2)"]);
+    // Shut in on its own goal is fine: there is nowhere it needs to go.
+    let entries = parse_scen(&scen(&[row(0, 0, 0, 0), row(3, 2, 2, 0)]), Path::new(SCEN)).unwrap();
+    assert!(instance_from_scen(&walled, &entries, None, Path::new(SCEN)).is_ok());
+}
+
+#[test]
+fn scenario_naming_another_map() {
+    let dir = temp_dir("map-names");
+    let map = dir.join("room.map");
+    let sc = dir.join("room.scen");
+    std::fs::write(&map, ROOM).unwrap();
+    let other = "0\tother.map\t4\t3\t2\t0\t0\t2\t4".to_string();
+    std::fs::write(&sc, scen(&[row(0, 0, 3, 2), other])).unwrap();
+    let e = read_instance(&map, &sc, None).unwrap_err().to_string();
+    assert_msg(&e, &format!("{}:3: ", sc.display()), &["names map 'other.map'", "paired with 'room.map'"]);
+    // Only the rows in use are checked, as for every other rule.
+    assert!(read_instance(&map, &sc, Some(1)).is_ok());
+    // A folder before the name, as some MovingAI scenarios have, is fine.
+    std::fs::write(&sc, scen(&[row(0, 0, 3, 2).replace("room.map", "maps/room.map")])).unwrap();
+    assert!(read_instance(&map, &sc, None).is_ok());
+    std::fs::remove_dir_all(&dir).unwrap();
 }
