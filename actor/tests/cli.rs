@@ -41,11 +41,13 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Runs the independent checker; returns its last line.
-fn check(instances: &Path, results: &Path) -> String {
+/// Runs the independent checker with `extra` options; fails on any
+/// violation, and returns its last line.
+fn check(instances: &Path, results: &Path, extra: &[&str]) -> String {
     let out = Command::new("python3")
         .arg(repo().join("tools/check_results.py"))
-        .args(["--instances", s(instances), "--results", s(results), "--require-all"])
+        .args(["--instances", s(instances), "--results", s(results)])
+        .args(extra)
         .output()
         .expect("python3 is needed for the independent result checker");
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -53,15 +55,28 @@ fn check(instances: &Path, results: &Path) -> String {
     stdout.lines().last().unwrap_or_default().to_string()
 }
 
-/// summary.csv rows keyed by (agents, density).
+/// summary.csv rows: agents, the density as written, and the other columns
+/// as numbers in header order (instances, CA, CO, SR, MS, CR, TM, then the
+/// reference's). A field that is not a number fails, so columns cannot
+/// shift; the one field allowed empty is MS_gap (no instance solved by
+/// both), read as NaN.
 fn summary(dir: &Path) -> Vec<(usize, String, Vec<f64>)> {
     let text = std::fs::read_to_string(dir.join("summary.csv")).unwrap();
     let mut lines = text.lines();
-    assert!(lines.next().unwrap().starts_with("agents,density,instances,CA,CO,SR,MS,CR,TM"));
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header[..9], ["agents", "density", "instances", "CA", "CO", "SR", "MS", "CR", "TM"]);
     lines
-        .map(|l| {
+        .enumerate()
+        .map(|(i, l)| {
+            let at = format!("summary.csv line {}", i + 2);
             let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), f[1].to_string(), f[2..].iter().filter_map(|v| v.parse().ok()).collect())
+            assert_eq!(f.len(), header.len(), "{at} has {} fields, the header {}: {l}", f.len(), header.len());
+            let number = |(&column, &v): (&&str, &&str)| match (column, v) {
+                ("MS_gap", "") => f64::NAN,
+                _ => v.parse().unwrap_or_else(|_| panic!("{at}: {column} '{v}' is not a number")),
+            };
+            let agents = f[0].parse().unwrap_or_else(|_| panic!("{at}: agents '{}' is not a number", f[0]));
+            (agents, f[1].to_string(), header[2..].iter().zip(&f[2..]).map(number).collect())
         })
         .collect()
 }
@@ -134,14 +149,8 @@ fn eval_on_generated_worlds_passes_the_checker() {
         let out = tmp(&format!("gen-eval-{policy}"));
         ok(&["eval", "--policy", policy, "--instances", s(&inst), "--out", s(&out), "--quiet", "--max-steps", "64"]);
         // The checker's cap must match the run's.
-        let o = Command::new("python3")
-            .arg(repo().join("tools/check_results.py"))
-            .args(["--instances", s(&inst), "--results", s(&out), "--max-steps", "64", "--require-all"])
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&o.stdout);
-        assert!(o.status.success(), "{policy}: checker found violations:\n{stdout}");
-        assert!(stdout.trim_end().ends_with("checked 30 files: 0 violations"), "{stdout}");
+        let checked = check(&inst, &out, &["--max-steps", "64", "--require-all"]);
+        assert_eq!(checked, "checked 30 files: 0 violations", "{policy}");
         let cells = summary(&out);
         assert_eq!(cells.len(), 2);
         assert_eq!(cells[0].2[0], 15.0);
@@ -163,13 +172,18 @@ fn eval_selects_by_agents_and_density() {
     assert_eq!(std::fs::read_dir(&out).unwrap().count(), 202, "200 result files and two summaries");
 }
 
+/// A density as summary.csv writes it, and the lowest and highest SR there.
+type SrRange = (&'static str, f64, f64);
+
 /// Kei18's pypibt on the same 1,600 worlds, 256-step cap, three
-/// tie-breaking seeds: the SR range per (agents, density) cell.
-const PYPIBT_SR: [(usize, [(f64, f64); 4]); 4] = [
-    (8, [(100.0, 100.0), (100.0, 100.0), (100.0, 100.0), (99.0, 99.0)]),
-    (16, [(100.0, 100.0), (100.0, 100.0), (99.0, 99.0), (88.0, 92.0)]),
-    (32, [(100.0, 100.0), (99.0, 99.0), (85.0, 85.0), (61.0, 69.0)]),
-    (64, [(99.0, 99.0), (91.0, 91.0), (62.0, 62.0), (14.0, 25.0)]),
+/// tie-breaking seeds: the SR range per (agents, density) cell. These are
+/// the figures docs/baselines.md reports as given in the issue; the script
+/// that produced them is not in this repository.
+const PYPIBT_SR: [(usize, [SrRange; 4]); 4] = [
+    (8, [("0.0", 100.0, 100.0), ("0.1", 100.0, 100.0), ("0.2", 100.0, 100.0), ("0.3", 99.0, 99.0)]),
+    (16, [("0.0", 100.0, 100.0), ("0.1", 100.0, 100.0), ("0.2", 99.0, 99.0), ("0.3", 88.0, 92.0)]),
+    (32, [("0.0", 100.0, 100.0), ("0.1", 99.0, 99.0), ("0.2", 85.0, 85.0), ("0.3", 61.0, 69.0)]),
+    (64, [("0.0", 99.0, 99.0), ("0.1", 91.0, 91.0), ("0.2", 62.0, 62.0), ("0.3", 14.0, 25.0)]),
 ];
 
 #[test]
@@ -180,19 +194,22 @@ fn pibt_and_greedy_on_the_shared_benchmark() {
     for policy in ["pibt", "greedy"] {
         let out = tmp(&format!("pico-{policy}"));
         ok(&["eval", "--policy", policy, "--instances", s(&instances), "--out", s(&out), "--reference", s(&reference), "--quiet"]);
-        assert_eq!(check(&instances, &out), "checked 1600 files: 0 violations");
+        assert_eq!(check(&instances, &out, &["--require-all"]), "checked 1600 files: 0 violations");
         let cells = summary(&out);
         assert_eq!(cells.len(), 16);
         let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
         assert!(md.contains("pico-20x20-lacam SR %"), "{md}");
         if policy == "pibt" {
             for (agents, densities) in PYPIBT_SR {
-                for (n, (lo, hi)) in densities.into_iter().enumerate() {
-                    let (_, _, v) = &cells.iter().filter(|c| c.0 == agents).nth(n).unwrap();
+                for (density, lo, hi) in densities {
+                    let (_, _, v) = cells
+                        .iter()
+                        .find(|c| c.0 == agents && c.1 == density)
+                        .unwrap_or_else(|| panic!("summary.csv has no cell of {agents} agents at density {density}"));
                     let sr = v[3];
                     assert!(
                         sr >= lo - 8.0 && sr <= hi + 8.0,
-                        "pibt SR {sr} at {agents} agents, density index {n} is more than 8 points from pypibt's {lo}-{hi}"
+                        "pibt SR {sr} at {agents} agents, density {density} is more than 8 points from pypibt's {lo}-{hi}"
                     );
                     assert_eq!(v[1], 0.0, "PIBT plans are collision-free, so CA must be 0");
                 }
@@ -225,13 +242,7 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     let policy = format!("checkpoint:{}", s(&model));
     ok(&["eval", "--policy", &policy, "--instances", s(&instances), "--agents", "8", "--density", "0", "--out", s(&out), "--quiet"]);
     // The independent checker, over the result files there are (not all 1,600).
-    let checked = Command::new("python3")
-        .arg(repo().join("tools/check_results.py"))
-        .args(["--instances", s(&instances), "--results", s(&out)])
-        .output()
-        .expect("python3 is needed for the independent result checker");
-    let stdout = String::from_utf8_lossy(&checked.stdout);
-    assert!(checked.status.success() && stdout.contains("checked 100 files: 0 violations"), "{stdout}");
+    assert_eq!(check(&instances, &out, &[]), "checked 100 files: 0 violations");
     let cells = summary(&out);
     assert_eq!(cells.len(), 1);
     let (sr, ms) = (cells[0].2[3], cells[0].2[4]);
