@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use clap::builder::RangedU64ValueParser;
 use clap::{Parser, Subcommand};
 
 use cpl_common::DEFAULT_MAX_STEPS;
@@ -22,6 +23,7 @@ pub enum Command {
     /// every episode, reconnect when it goes away.
     Run(RunArgs),
     /// Write seeded random worlds as MovingAI .map/.scen pairs named {agents}_{density}_{id}.
+    #[command(allow_negative_numbers = true)]
     Generate {
         /// Grid side (square worlds).
         #[arg(long, default_value_t = 20)]
@@ -39,13 +41,16 @@ pub enum Command {
         out: PathBuf,
     },
     /// Run a policy on every selected instance and write result files and summaries.
+    // Negative numbers are values, so `--agents -3` is refused as an invalid
+    // number rather than as an unknown flag.
+    #[command(allow_negative_numbers = true)]
     Eval {
         /// random, greedy, pibt or checkpoint:PATH (a learned policy).
         #[arg(long)]
         policy: String,
-        /// Exploration rate of a learned policy (0: greedy).
-        #[arg(long, default_value_t = 0.0)]
-        epsilon: f64,
+        /// Exploration rate of a checkpoint: policy, in [0, 1] (default 0: greedy).
+        #[arg(long)]
+        epsilon: Option<f64>,
         /// Directory of {agents}_{density}_{id}.map/.scen pairs.
         #[arg(long)]
         instances: PathBuf,
@@ -55,9 +60,16 @@ pub enum Command {
         /// Keep only these densities (repeatable).
         #[arg(long = "density")]
         densities: Vec<f64>,
-        /// Where result files and summary.csv / summary.md go.
+        /// Where result files and summary.csv / summary.md go; it must hold no earlier results.
         #[arg(long)]
         out: PathBuf,
+        /// Clear the result files and summaries an earlier eval left in --out (only those) first.
+        #[arg(long)]
+        overwrite: bool,
+        /// Report invalid instance files (on standard error, in summary.md and skipped.csv) and
+        /// evaluate the rest, instead of stopping before anything runs.
+        #[arg(long)]
+        skip_invalid: bool,
         /// A CSV of reference results (instance,...,solved,makespan,...) to compare with.
         #[arg(long)]
         reference: Option<PathBuf>,
@@ -67,8 +79,8 @@ pub enum Command {
         /// Base seed of the policy's randomness (tie-breaking).
         #[arg(long, default_value_t = 0)]
         seed: u64,
-        /// Worker threads (default: one per core).
-        #[arg(long)]
+        /// Worker threads, at least 1 (default: one per core).
+        #[arg(long, value_parser = RangedU64ValueParser::<usize>::new().range(1..))]
         threads: Option<usize>,
         /// No progress bar.
         #[arg(long)]

@@ -1,18 +1,19 @@
 //! `cpl-actor eval`: runs a policy on benchmark instances, in parallel over
-//! instances, and writes one result file per instance.
+//! instances, and writes one result file per instance into an output folder
+//! that holds no earlier results (or whose earlier results it clears first).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use cpl_common::EpisodeMetrics;
-use cpl_common::movingai::FormatError;
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
-use crate::instances::InstanceFile;
+use crate::instances::{InstanceError, InstanceFile, LoadedInstance, load_all, parse_name};
 use crate::policy::{LearnedError, PolicySpec};
 use crate::result::{ResultHeader, result_text};
 use crate::rollout::rollout;
+use crate::summary::SUMMARY_FILES;
 
 /// How to evaluate.
 #[derive(Clone, Debug)]
@@ -43,7 +44,16 @@ pub struct InstanceResult {
 #[derive(Debug, thiserror::Error)]
 pub enum EvalError {
     #[error(transparent)]
-    Format(#[from] FormatError),
+    Instances(#[from] InstanceError),
+    #[error(
+        "output folder {dir} already holds results of an earlier eval ({count} files, {example} among them); \
+         pass --overwrite to replace them, or choose another folder"
+    )]
+    OutputInUse { dir: PathBuf, count: usize, example: String },
+    #[error("cannot list {path}: {source}")]
+    List { path: PathBuf, source: std::io::Error },
+    #[error("cannot remove the old result {path}: {source}")]
+    Remove { path: PathBuf, source: std::io::Error },
     #[error("cannot write {path}: {source}")]
     Write { path: PathBuf, source: std::io::Error },
     #[error("policy {policy}: {message}")]
@@ -61,40 +71,103 @@ pub fn instance_seed(seed: u64, name: &str) -> u64 {
     h ^ seed.rotate_left(17)
 }
 
-/// Evaluates `files` and writes `{name}.txt` for each into `out`. Every
-/// instance is read and checked before the first one runs, so a malformed
-/// file stops the run before any work is spent.
-pub fn evaluate(files: &[InstanceFile], opts: &EvalOptions, out: &Path) -> Result<Vec<InstanceResult>, EvalError> {
-    let instances = files.par_iter().map(|f| f.load()).collect::<Result<Vec<_>, _>>()?;
-    let policy_err = |e: &LearnedError| EvalError::Policy { policy: opts.policy.to_string(), message: e.to_string() };
-    // Build one policy up front, so a bad checkpoint or a team too large for
-    // it is reported before any work is spent.
-    let probe = opts.policy.build(opts.epsilon).map_err(|e| policy_err(&e))?;
-    if let Some(max) = probe.max_agents()
-        && let Some(f) = files.iter().find(|f| f.agents > max) {
-            return Err(EvalError::TeamTooLarge {
-                policy: opts.policy.to_string(),
-                max,
-                instance: f.name.clone(),
-                agents: f.agents,
-            });
+/// Whether `path` is a file eval writes: a summary, or `{name}.txt` for an
+/// instance name.
+pub fn is_eval_output(path: &Path) -> bool {
+    let Some(file) = path.file_name().and_then(|n| n.to_str()) else { return false };
+    SUMMARY_FILES.contains(&file) || file.strip_suffix(".txt").is_some_and(|stem| parse_name(stem).is_some())
+}
+
+/// Makes `out` ready for a run: creates it, and refuses it if an earlier
+/// eval left results there, unless `overwrite`, which removes those (and
+/// only those: other files stay).
+pub fn prepare_output(out: &Path, overwrite: bool) -> Result<(), EvalError> {
+    if out.is_dir() {
+        let list_err = |source| EvalError::List { path: out.to_path_buf(), source };
+        let mut old = Vec::new();
+        for entry in std::fs::read_dir(out).map_err(list_err)? {
+            let path = entry.map_err(list_err)?.path();
+            if path.is_file() && is_eval_output(&path) {
+                old.push(path);
+            }
         }
-    drop(probe);
+        old.sort();
+        if let Some(first) = old.first()
+            && !overwrite
+        {
+            let example = first.file_name().unwrap_or_default().to_string_lossy().into_owned();
+            return Err(EvalError::OutputInUse { dir: out.to_path_buf(), count: old.len(), example });
+        }
+        for path in old {
+            std::fs::remove_file(&path).map_err(|source| EvalError::Remove { path, source })?;
+        }
+    }
+    std::fs::create_dir_all(out).map_err(|source| EvalError::Write { path: out.to_path_buf(), source })
+}
+
+/// Evaluates `files` and writes `{name}.txt` for each into `out`. Every
+/// instance is read and checked before the first one runs, so malformed
+/// files stop the run before any work is spent, and the error names them
+/// all.
+pub fn evaluate(files: &[InstanceFile], opts: &EvalOptions, out: &Path) -> Result<Vec<InstanceResult>, EvalError> {
+    let (instances, invalid) = load_all(files);
+    if !invalid.is_empty() {
+        return Err(InstanceError::Invalid(invalid).into());
+    }
+    check_policy(&instances, opts)?;
     std::fs::create_dir_all(out).map_err(|source| EvalError::Write { path: out.to_path_buf(), source })?;
-    let bar = if opts.progress { ProgressBar::new(files.len() as u64) } else { ProgressBar::hidden() };
+    run(&instances, opts, out)
+}
+
+/// What `cpl-actor eval` does: evaluates instances already read into an
+/// output folder that [`prepare_output`] readies, once the policy is known
+/// to load (so a bad checkpoint clears no old results).
+pub fn evaluate_into_fresh(
+    instances: &[LoadedInstance],
+    opts: &EvalOptions,
+    out: &Path,
+    overwrite: bool,
+) -> Result<Vec<InstanceResult>, EvalError> {
+    check_policy(instances, opts)?;
+    prepare_output(out, overwrite)?;
+    run(instances, opts, out)
+}
+
+fn policy_err(opts: &EvalOptions, e: &LearnedError) -> EvalError {
+    EvalError::Policy { policy: opts.policy.to_string(), message: e.to_string() }
+}
+
+/// Builds one policy up front, so a bad checkpoint or a team too large for
+/// it is reported before any work is spent.
+fn check_policy(instances: &[LoadedInstance], opts: &EvalOptions) -> Result<(), EvalError> {
+    let probe = opts.policy.build(opts.epsilon).map_err(|e| policy_err(opts, &e))?;
+    if let Some(max) = probe.max_agents()
+        && let Some(f) = instances.iter().map(|l| &l.file).find(|f| f.agents > max)
+    {
+        return Err(EvalError::TeamTooLarge {
+            policy: opts.policy.to_string(),
+            max,
+            instance: f.name.clone(),
+            agents: f.agents,
+        });
+    }
+    Ok(())
+}
+
+fn run(instances: &[LoadedInstance], opts: &EvalOptions, out: &Path) -> Result<Vec<InstanceResult>, EvalError> {
+    let bar = if opts.progress { ProgressBar::new(instances.len() as u64) } else { ProgressBar::hidden() };
     bar.set_style(
         ProgressStyle::with_template("{prefix} [{elapsed_precise}] {wide_bar} {pos}/{len} ({eta} left)")
             .expect("static template"),
     );
     bar.set_prefix(format!("eval {}", opts.policy));
     let solver = opts.policy.to_string();
-    let results = files
+    let results = instances
         .par_iter()
-        .zip(&instances)
         .map_init(
             || opts.policy.build(opts.epsilon),
-            |policy, (file, instance)| {
-                let policy = policy.as_mut().map_err(|e| policy_err(e))?;
+            |policy, LoadedInstance { file, instance }| {
+                let policy = policy.as_mut().map_err(|e| policy_err(opts, e))?;
                 let seed = instance_seed(opts.seed, &file.name);
                 let started = Instant::now();
                 let r = rollout(instance, policy.as_mut(), opts.max_steps, seed);

@@ -5,9 +5,9 @@ use std::process::ExitCode;
 use anyhow::{Context, Result, bail};
 use clap::Parser;
 use cpl_actor::cli::{Cli, Command};
-use cpl_actor::eval::{EvalOptions, evaluate};
+use cpl_actor::eval::{EvalOptions, evaluate_into_fresh};
 use cpl_actor::generate::generate;
-use cpl_actor::instances::{Filter, discover};
+use cpl_actor::instances::{Filter, select};
 use cpl_actor::policy::PolicySpec;
 use cpl_actor::summary::{Reference, summarize, write_summaries};
 use cpl_common::WorldSpec;
@@ -47,6 +47,8 @@ fn run(cli: Cli) -> Result<()> {
             agents,
             densities,
             out,
+            overwrite,
+            skip_invalid,
             reference,
             max_steps,
             seed,
@@ -57,25 +59,35 @@ fn run(cli: Cli) -> Result<()> {
             if max_steps == 0 {
                 bail!("--max-steps must be at least 1");
             }
+            let epsilon = match epsilon {
+                None => 0.0,
+                Some(_) if !matches!(policy, PolicySpec::Checkpoint(_)) => {
+                    bail!("--epsilon applies only to checkpoint: policies (a learned network); {policy} does not explore")
+                }
+                Some(e) if !(0.0..=1.0).contains(&e) => bail!("--epsilon {e}: expected a number in [0, 1]"),
+                Some(e) => e,
+            };
             if let Some(n) = threads {
                 rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting worker threads")?;
             }
             let reference = reference.map(|p| Reference::read(&p)).transpose().context("reading the reference")?;
-            let files = discover(&instances, &Filter { agents, densities })?;
-            tracing::info!(instances = files.len(), policy = %policy, "evaluating");
-            if !(0.0..=1.0).contains(&epsilon) {
-                bail!("--epsilon {epsilon}: expected a number in [0, 1]");
+            let selection = select(&instances, &Filter { agents, densities }, skip_invalid)?;
+            for e in &selection.invalid {
+                tracing::warn!("skipping an invalid instance: {e}");
             }
+            tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, epsilon, progress: !quiet };
             let started = std::time::Instant::now();
-            let results = evaluate(&files, &opts, &out)?;
+            let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;
             let cells = summarize(&results, reference.as_ref());
             let title = format!("{policy} on {}", instances.display());
-            write_summaries(&out, &title, &cells, reference.as_ref())?;
+            let skipped = skip_invalid.then_some(&selection.invalid[..]);
+            write_summaries(&out, &title, &cells, reference.as_ref(), skipped)?;
             let solved = results.iter().filter(|r| r.metrics.success).count();
             tracing::info!(
                 solved,
                 instances = results.len(),
+                skipped = selection.invalid.len(),
                 seconds = format!("{:.2}", started.elapsed().as_secs_f64()),
                 out = %out.display(),
                 "done"

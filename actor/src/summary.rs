@@ -1,5 +1,6 @@
 //! Summary tables: means per (agents, density) cell, laid out like Table II
-//! of the CPL paper, optionally beside a reference solver's results.
+//! of the CPL paper, optionally beside a reference solver's results, and
+//! the list of instance files a run skipped as invalid.
 
 use std::collections::{BTreeMap, HashMap};
 use std::fmt::Write as _;
@@ -8,6 +9,11 @@ use std::path::{Path, PathBuf};
 use cpl_common::{EpisodeMetrics, MetricMeans};
 
 use crate::eval::InstanceResult;
+use crate::instances::InstanceError;
+
+/// The files [`write_summaries`] may write (with the per-instance result
+/// files, everything eval puts in its output folder).
+pub const SUMMARY_FILES: [&str; 3] = ["summary.csv", "summary.md", "skipped.csv"];
 
 /// One reference result (a row of a file like `pico-20x20-lacam.csv`).
 #[derive(Clone, Debug, PartialEq)]
@@ -227,17 +233,69 @@ pub fn summary_markdown(title: &str, cells: &[CellSummary], reference: Option<&R
             s.push('\n');
         }
     }
+    s.push_str(LEGEND);
+    if with_ref {
+        let _ = write!(
+            s,
+            "- {ref_name} SR %: the reference's success rate on the instances of the cell it has results for.\n\
+             - both solved: instances solved by the policy and by {ref_name}.\n\
+             - MS gap: the policy's makespan minus {ref_name}'s, averaged over the instances both solve.\n"
+        );
+    }
     s
 }
 
-/// Writes `summary.csv` and `summary.md` into `out`.
+/// What the columns mean, as the CPL paper's Table II defines them; means
+/// are per episode (one episode per instance).
+const LEGEND: &str = "\nColumns (means over the cell's instances):\n\n\
+- CA: collisions with agents, the moves another agent stopped (one per agent and step).\n\
+- CO: collisions with obstacles, moves tried into an obstacle or off the map.\n\
+- SR %: success rate, the share of instances in which every agent stood on its goal before the step cap.\n\
+- MS: makespan, the steps until success (the step cap when unsolved).\n\
+- CR: collision rate, CA / MS of each instance.\n\
+- TM: total moves, the moves (not time) the agents made, stays excluded.\n";
+
+/// The `summary.md` section on skipped files.
+fn skipped_markdown(skipped: &[InstanceError]) -> String {
+    if skipped.is_empty() {
+        return "\nSkipped invalid files (--skip-invalid): none.\n".to_string();
+    }
+    let mut s = format!("\nSkipped invalid files (--skip-invalid), {}, also in skipped.csv:\n\n", skipped.len());
+    for e in skipped {
+        let _ = writeln!(s, "- {e}");
+    }
+    s
+}
+
+/// `skipped.csv`: `file,problem`, one row per skipped file.
+pub fn skipped_csv(skipped: &[InstanceError]) -> String {
+    let quote = |v: &str| format!("\"{}\"", v.replace('"', "\"\""));
+    let mut s = String::from("file,problem\n");
+    for e in skipped {
+        let file = e.file().map(|p| p.display().to_string()).unwrap_or_default();
+        let _ = writeln!(s, "{},{}", quote(&file), quote(&e.to_string()));
+    }
+    s
+}
+
+/// Writes `summary.csv` and `summary.md` into `out`, and with `skipped`
+/// (a run that skips invalid files) `skipped.csv`, listing those files in
+/// `summary.md` too.
 pub fn write_summaries(
     out: &Path,
     title: &str,
     cells: &[CellSummary],
     reference: Option<&Reference>,
+    skipped: Option<&[InstanceError]>,
 ) -> Result<(), SummaryError> {
-    for (name, text) in [("summary.csv", summary_csv(cells)), ("summary.md", summary_markdown(title, cells, reference))] {
+    let mut md = summary_markdown(title, cells, reference);
+    let mut files = vec![("summary.csv", summary_csv(cells))];
+    if let Some(skipped) = skipped {
+        md.push_str(&skipped_markdown(skipped));
+        files.push(("skipped.csv", skipped_csv(skipped)));
+    }
+    files.push(("summary.md", md));
+    for (name, text) in files {
         let path = out.join(name);
         std::fs::write(&path, text).map_err(|source| SummaryError::Write { path, source })?;
     }

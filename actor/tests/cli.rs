@@ -154,6 +154,13 @@ fn eval_on_generated_worlds_passes_the_checker() {
         let cells = summary(&out);
         assert_eq!(cells.len(), 2);
         assert_eq!(cells[0].2[0], 15.0);
+        let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+        for column in ["CA: collisions with agents", "CO: collisions with obstacles", "SR %: success rate"] {
+            assert!(md.contains(&format!("- {column}")), "summary.md has no legend for {column}: {md}");
+        }
+        for column in ["MS: makespan", "CR: collision rate, CA / MS", "TM: total moves, the moves (not time)"] {
+            assert!(md.contains(&format!("- {column}")), "summary.md has no legend for {column}: {md}");
+        }
         if policy == "random" {
             // Random moves hardly ever solve 12 agents in 64 steps.
             assert!(cells[1].2[3] < 50.0, "{cells:?}");
@@ -199,6 +206,7 @@ fn pibt_and_greedy_on_the_shared_benchmark() {
         assert_eq!(cells.len(), 16);
         let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
         assert!(md.contains("pico-20x20-lacam SR %"), "{md}");
+        assert!(md.contains("- MS gap: the policy's makespan minus pico-20x20-lacam's"), "{md}");
         if policy == "pibt" {
             for (agents, densities) in PYPIBT_SR {
                 for (density, lo, hi) in densities {
@@ -247,4 +255,159 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     assert_eq!(cells.len(), 1);
     let (sr, ms) = (cells[0].2[3], cells[0].2[4]);
     assert_eq!((sr, ms), (83.0, 66.26), "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}");
+}
+
+/// The files in `dir`, sorted.
+fn names_in(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    names.sort();
+    names
+}
+
+/// Four valid 3-agent 8x8 worlds `3_0.0_{0..3}` and three bad files beside
+/// them: a 4-agent scenario under a 3-agent name, a scenario naming another
+/// map, and a scenario with no map. Returns the bad files' names.
+fn folder_with_bad_files(inst: &Path) -> [&'static str; 3] {
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "4", "--out", s(inst)]);
+    let scratch = tmp(&format!("{}-scratch", inst.file_name().unwrap().to_str().unwrap()));
+    // Empty 8x8 maps are all alike, so a 4-agent scenario fits any of them.
+    ok(&["generate", "--size", "8", "--agents", "4", "--count", "1", "--out", s(&scratch)]);
+    let four = std::fs::read_to_string(scratch.join("4_0.0_0.scen")).unwrap();
+    std::fs::write(inst.join("3_0.0_1.scen"), four.replace("4_0.0_0.map", "3_0.0_1.map")).unwrap();
+    let two = std::fs::read_to_string(inst.join("3_0.0_2.scen")).unwrap();
+    std::fs::write(inst.join("3_0.0_2.scen"), two.replace("3_0.0_2.map", "3_0.0_0.map")).unwrap();
+    std::fs::copy(inst.join("3_0.0_0.scen"), inst.join("3_0.0_9.scen")).unwrap();
+    ["3_0.0_1.scen", "3_0.0_2.scen", "3_0.0_9.scen"]
+}
+
+#[test]
+fn eval_names_every_bad_file_and_runs_nothing() {
+    let inst = tmp("bad-files");
+    let bad = folder_with_bad_files(&inst);
+    let out = tmp("bad-files-out");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out)]);
+    assert!(e.contains("3 invalid instance file(s); nothing was evaluated"), "{e}");
+    assert!(e.contains("--skip-invalid"), "{e}");
+    assert!(e.contains("3_0.0_1.scen: the name says 3 agents, the scenario has 4 rows"), "{e}");
+    assert!(e.contains("3_0.0_2.scen:2: the row names map '3_0.0_0.map'") && e.contains("paired with '3_0.0_2.map'"));
+    assert!(e.contains("3_0.0_9.scen has no map beside it"), "{e}");
+    for b in bad {
+        assert!(e.contains(b), "{b} is not named: {e}");
+    }
+    assert!(names_in(&out).is_empty(), "nothing is written: {:?}", names_in(&out));
+}
+
+#[test]
+fn eval_skip_invalid_reports_bad_files_and_runs_the_rest() {
+    let inst = tmp("skip-invalid");
+    let bad = folder_with_bad_files(&inst);
+    let out = tmp("skip-invalid-out");
+    let run = ok(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--skip-invalid", "--quiet"]);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    let csv = std::fs::read_to_string(out.join("skipped.csv")).unwrap();
+    assert!(md.contains("Skipped invalid files (--skip-invalid), 3, also in skipped.csv"), "{md}");
+    assert_eq!(csv.lines().count(), 4, "a header and one row per bad file: {csv}");
+    for b in bad {
+        assert!(stderr.contains(b), "stderr does not name {b}: {stderr}");
+        assert!(md.lines().any(|l| l.starts_with("- ") && l.contains(b)), "summary.md does not list {b}");
+        assert!(csv.lines().any(|l| l.starts_with(&format!("\"{}", s(&inst.join(b))))), "{b} not in {csv}");
+    }
+    let want = ["3_0.0_0.txt", "3_0.0_3.txt", "skipped.csv", "summary.csv", "summary.md"];
+    assert_eq!(names_in(&out), want);
+    let cells = summary(&out);
+    assert_eq!((cells.len(), cells[0].2[0]), (1, 2.0), "two instances evaluated: {cells:?}");
+    // Only the two that ran have results (no --require-all).
+    assert_eq!(check(&inst, &out, &[]), "checked 2 files: 0 violations");
+    // With nothing valid left there is nothing to run, and it says why.
+    let only_bad = tmp("skip-invalid-only-bad");
+    std::fs::copy(inst.join("3_0.0_9.scen"), only_bad.join("3_0.0_9.scen")).unwrap();
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&only_bad), "--out", s(&out), "--skip-invalid"]);
+    assert!(e.contains("every selected instance in") && e.contains("3_0.0_9.scen has no map beside it"), "{e}");
+}
+
+#[test]
+fn eval_refuses_a_used_output_folder_unless_told_to_overwrite() {
+    let inst = tmp("used-out-inst");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "3", "--out", s(&inst)]);
+    let out = tmp("used-out");
+    ok(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--quiet"]);
+    std::fs::write(out.join("notes.txt"), "not eval's").unwrap();
+    let e = fails(&["eval", "--policy", "greedy", "--instances", s(&inst), "--out", s(&out), "--quiet"]);
+    assert!(e.contains(&format!("output folder {} already holds results", s(&out))), "{e}");
+    assert!(e.contains("5 files, 3_0.0_0.txt among them") && e.contains("--overwrite"), "{e}");
+    assert!(std::fs::read_to_string(out.join("3_0.0_0.txt")).unwrap().contains("solver=pibt"), "left as it was");
+    // A smaller second run: the result it no longer writes must not stay.
+    for ext in ["map", "scen"] {
+        std::fs::remove_file(inst.join(format!("3_0.0_2.{ext}"))).unwrap();
+    }
+    ok(&["eval", "--policy", "greedy", "--instances", s(&inst), "--out", s(&out), "--quiet", "--overwrite"]);
+    assert_eq!(names_in(&out), ["3_0.0_0.txt", "3_0.0_1.txt", "notes.txt", "summary.csv", "summary.md"]);
+    assert!(std::fs::read_to_string(out.join("3_0.0_0.txt")).unwrap().contains("solver=greedy"));
+    assert_eq!(std::fs::read_to_string(out.join("notes.txt")).unwrap(), "not eval's");
+    // A run that fails before evaluating clears nothing, even with --overwrite.
+    let bad = "checkpoint:/nonexistent/model.safetensors";
+    fails(&["eval", "--policy", bad, "--instances", s(&inst), "--out", s(&out), "--quiet", "--overwrite"]);
+    assert_eq!(names_in(&out).len(), 5);
+}
+
+#[test]
+fn eval_and_generate_flags_are_checked() {
+    let inst = tmp("flags-inst");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "1", "--out", s(&inst)]);
+    let out = tmp("flags-out");
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--instances", s(&inst), "--out", s(&out)];
+        args.extend_from_slice(extra);
+        fails(&args)
+    };
+    for policy in ["pibt", "greedy", "random"] {
+        for eps in ["0.1", "0"] {
+            let e = eval(&["--policy", policy, "--epsilon", eps]);
+            assert!(e.contains("--epsilon applies only to checkpoint: policies"), "{policy} {eps}: {e}");
+        }
+    }
+    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--epsilon", "1.5"]);
+    assert!(e.contains("--epsilon 1.5: expected a number in [0, 1]"), "{e}");
+    let e = eval(&["--policy", "pibt", "--threads", "0"]);
+    assert!(e.contains("invalid value '0' for '--threads <THREADS>'") && e.contains("1.."), "{e}");
+    let e = eval(&["--policy", "pibt", "--agents", "-3"]);
+    assert!(e.contains("invalid value '-3' for '--agents <AGENTS>'"), "{e}");
+    let e = fails(&["generate", "--agents", "-3", "--out", s(&out)]);
+    assert!(e.contains("invalid value '-3' for '--agents <AGENTS>'"), "{e}");
+    assert!(names_in(&out).is_empty());
+}
+
+#[test]
+fn eval_says_what_is_missing() {
+    let out = tmp("missing-out");
+    let empty = tmp("missing-empty");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&empty), "--out", s(&out)]);
+    assert!(e.contains(&format!("folder {} holds no .scen files", s(&empty))), "{e}");
+    // A scenario without its map, and a map without its scenario.
+    let half = tmp("missing-half");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "2", "--out", s(&half)]);
+    std::fs::remove_file(half.join("3_0.0_0.map")).unwrap();
+    std::fs::remove_file(half.join("3_0.0_1.scen")).unwrap();
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&half), "--out", s(&out)]);
+    let (scen, map) = (half.join("3_0.0_0.scen"), half.join("3_0.0_1.map"));
+    assert!(e.contains(&format!("{} has no map beside it (expected {})", s(&scen), s(&half.join("3_0.0_0.map")))));
+    assert!(e.contains(&format!("{} has no scenario beside it", s(&map))), "{e}");
+    assert!(!e.contains("no instances"), "{e}");
+}
+
+#[test]
+fn eval_refuses_an_unreachable_goal_before_running() {
+    // One agent shut in at (0,0) by the obstacles at (1,0) and (0,1).
+    let inst = tmp("walled");
+    let mut map = String::from("type octile\nheight 8\nwidth 8\nmap\n.@......\n@.......\n");
+    map.push_str(&"........\n".repeat(6));
+    std::fs::write(inst.join("1_0.0_0.map"), map).unwrap();
+    std::fs::write(inst.join("1_0.0_0.scen"), "version 1\n0\t1_0.0_0.map\t8\t8\t0\t0\t7\t7\t14\n").unwrap();
+    let out = tmp("walled-out");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out)]);
+    let want = "1_0.0_0.scen:2: agent 0 cannot reach its goal: no free path joins start (0,0) to goal (7,7)";
+    assert!(e.contains(want), "{e}");
+    assert!(names_in(&out).is_empty());
 }
