@@ -61,9 +61,9 @@ fn run(cli: Cli) -> Result<()> {
             }
             let epsilon = match epsilon {
                 None => 0.0,
-                Some(_) if !matches!(policy, PolicySpec::Checkpoint(_)) => {
-                    bail!("--epsilon applies only to checkpoint: policies (a learned network); {policy} does not explore")
-                }
+                Some(_) if !matches!(policy, PolicySpec::Checkpoint(_)) => bail!(
+                    "--epsilon applies only to checkpoint: policies (a learned network); {policy} does not explore"
+                ),
                 Some(e) if !(0.0..=1.0).contains(&e) => bail!("--epsilon {e}: expected a number in [0, 1]"),
                 Some(e) => e,
             };

@@ -210,14 +210,12 @@ fn pibt_and_greedy_on_the_shared_benchmark() {
         if policy == "pibt" {
             for (agents, densities) in PYPIBT_SR {
                 for (density, lo, hi) in densities {
-                    let (_, _, v) = cells
-                        .iter()
-                        .find(|c| c.0 == agents && c.1 == density)
-                        .unwrap_or_else(|| panic!("summary.csv has no cell of {agents} agents at density {density}"));
+                    let cell = cells.iter().find(|c| c.0 == agents && c.1 == density);
+                    let (_, _, v) = cell.unwrap_or_else(|| panic!("no {agents}-agent cell at {density}"));
                     let sr = v[3];
                     assert!(
                         sr >= lo - 8.0 && sr <= hi + 8.0,
-                        "pibt SR {sr} at {agents} agents, density {density} is more than 8 points from pypibt's {lo}-{hi}"
+                        "pibt SR {sr} at {agents} agents, density {density}: over 8 points from pypibt's {lo}-{hi}"
                     );
                     assert_eq!(v[1], 0.0, "PIBT plans are collision-free, so CA must be 0");
                 }
@@ -290,7 +288,8 @@ fn eval_names_every_bad_file_and_runs_nothing() {
     assert!(e.contains("3 invalid instance file(s); nothing was evaluated"), "{e}");
     assert!(e.contains("--skip-invalid"), "{e}");
     assert!(e.contains("3_0.0_1.scen: the name says 3 agents, the scenario has 4 rows"), "{e}");
-    assert!(e.contains("3_0.0_2.scen:2: the row names map '3_0.0_0.map'") && e.contains("paired with '3_0.0_2.map'"));
+    assert!(e.contains("3_0.0_2.scen:2: the row names map '3_0.0_0.map'"), "{e}");
+    assert!(e.contains("paired with '3_0.0_2.map'"), "{e}");
     assert!(e.contains("3_0.0_9.scen has no map beside it"), "{e}");
     for b in bad {
         assert!(e.contains(b), "{b} is not named: {e}");
@@ -303,7 +302,8 @@ fn eval_skip_invalid_reports_bad_files_and_runs_the_rest() {
     let inst = tmp("skip-invalid");
     let bad = folder_with_bad_files(&inst);
     let out = tmp("skip-invalid-out");
-    let run = ok(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--skip-invalid", "--quiet"]);
+    let args = ["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--skip-invalid", "--quiet"];
+    let run = ok(&args);
     let stderr = String::from_utf8_lossy(&run.stderr);
     let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
     let csv = std::fs::read_to_string(out.join("skipped.csv")).unwrap();

@@ -127,7 +127,8 @@ fn every_bad_file_in_a_folder_is_reported() {
     assert!(e.to_string().contains("2_0.0_3.scen:1: expected 'version 1', got 'version 7'"), "{e}");
     assert!(e.to_string().starts_with("4 invalid instance file(s)"), "{e}");
     let files: Vec<&Path> = all.iter().map(|e| e.file().unwrap()).collect();
-    assert_eq!(files, [dir.join("2_0.0_1.scen"), dir.join("2_0.0_2.map"), dir.join("room.map"), dir.join("2_0.0_3.scen")]);
+    let want = ["2_0.0_1.scen", "2_0.0_2.map", "room.map", "2_0.0_3.scen"].map(|f| dir.join(f));
+    assert_eq!(files, want);
     // Skipping keeps the one good instance and the four problems.
     let chosen = select(&dir, &Filter::default(), true).unwrap();
     assert_eq!(chosen.instances.len(), 1);
@@ -145,7 +146,8 @@ fn empty_and_unmatched_folders_say_so() {
     let dir = tmp("empty");
     std::fs::write(dir.join("notes.txt"), "").unwrap();
     let e = discover(&dir, &Filter::default()).unwrap_err().to_string();
-    assert_eq!(e, format!("folder {} holds no .scen files (instances are {{agents}}_{{density}}_{{id}}.map/.scen pairs)", dir.display()));
+    let pairs = "(instances are {agents}_{density}_{id}.map/.scen pairs)";
+    assert_eq!(e, format!("folder {} holds no .scen files {pairs}", dir.display()));
     write_pair(&dir, "2_0.0_0", &world(10, 0.0, 2, 6));
     let e = discover(&dir, &Filter { agents: vec![4], densities: vec![0.1] }).unwrap_err().to_string();
     assert_eq!(e, format!("no instances in {} match agents 4 and density 0.1", dir.display()));

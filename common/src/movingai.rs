@@ -53,7 +53,8 @@ pub fn parse_map(text: &str, path: &Path) -> Result<Grid, FormatError> {
             (None, _, _) => continue,
             (Some("type"), Some("octile"), None) => saw_type = true,
             (Some("type"), Some(other), None) => {
-                return Err(parse_err(path, n, format!("map type must be 'octile' (MovingAI grid maps), got '{other}'")));
+                let message = format!("map type must be 'octile' (MovingAI grid maps), got '{other}'");
+                return Err(parse_err(path, n, message));
             }
             (Some(key @ ("height" | "width")), Some(v), None) => {
                 let v: u32 = v
