@@ -2,8 +2,13 @@
 //! refusals, and the result files checked by the independent checker
 //! (`tools/check_results.py`, which shares no code with the writer).
 
+#[path = "../../common/tests/support/benchmarks.rs"]
+mod benchmarks;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
+
+use benchmarks::shared_benchmarks;
 
 fn actor(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_cpl-actor")).args(args).env("RUST_LOG", "warn").output().expect("run cpl-actor")
@@ -25,19 +30,6 @@ fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
 }
 
-/// The shared benchmark set beside the checkout (`CPL_BENCHMARKS` overrides).
-fn shared_benchmarks() -> PathBuf {
-    let dir = std::env::var_os("CPL_BENCHMARKS")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| repo().join("../shared/benchmarks"));
-    assert!(
-        dir.join("pico-20x20").is_dir(),
-        "the shared benchmark set is not at {} (set CPL_BENCHMARKS to its folder)",
-        dir.display()
-    );
-    dir
-}
-
 fn tmp(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("cpl-actor-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
@@ -49,11 +41,13 @@ fn s(p: &Path) -> &str {
     p.to_str().unwrap()
 }
 
-/// Runs the independent checker; returns its last line.
-fn check(instances: &Path, results: &Path) -> String {
+/// Runs the independent checker with `extra` options; fails on any
+/// violation, and returns its last line.
+fn check(instances: &Path, results: &Path, extra: &[&str]) -> String {
     let out = Command::new("python3")
         .arg(repo().join("tools/check_results.py"))
-        .args(["--instances", s(instances), "--results", s(results), "--require-all"])
+        .args(["--instances", s(instances), "--results", s(results)])
+        .args(extra)
         .output()
         .expect("python3 is needed for the independent result checker");
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
@@ -61,15 +55,28 @@ fn check(instances: &Path, results: &Path) -> String {
     stdout.lines().last().unwrap_or_default().to_string()
 }
 
-/// summary.csv rows keyed by (agents, density).
+/// summary.csv rows: agents, the density as written, and the other columns
+/// as numbers in header order (instances, CA, CO, SR, MS, CR, TM, then the
+/// reference's). A field that is not a number fails, so columns cannot
+/// shift; the one field allowed empty is MS_gap (no instance solved by
+/// both), read as NaN.
 fn summary(dir: &Path) -> Vec<(usize, String, Vec<f64>)> {
     let text = std::fs::read_to_string(dir.join("summary.csv")).unwrap();
     let mut lines = text.lines();
-    assert!(lines.next().unwrap().starts_with("agents,density,instances,CA,CO,SR,MS,CR,TM"));
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(header[..9], ["agents", "density", "instances", "CA", "CO", "SR", "MS", "CR", "TM"]);
     lines
-        .map(|l| {
+        .enumerate()
+        .map(|(i, l)| {
+            let at = format!("summary.csv line {}", i + 2);
             let f: Vec<&str> = l.split(',').collect();
-            (f[0].parse().unwrap(), f[1].to_string(), f[2..].iter().filter_map(|v| v.parse().ok()).collect())
+            assert_eq!(f.len(), header.len(), "{at} has {} fields, the header {}: {l}", f.len(), header.len());
+            let number = |(&column, &v): (&&str, &&str)| match (column, v) {
+                ("MS_gap", "") => f64::NAN,
+                _ => v.parse().unwrap_or_else(|_| panic!("{at}: {column} '{v}' is not a number")),
+            };
+            let agents = f[0].parse().unwrap_or_else(|_| panic!("{at}: agents '{}' is not a number", f[0]));
+            (agents, f[1].to_string(), header[2..].iter().zip(&f[2..]).map(number).collect())
         })
         .collect()
 }
@@ -124,7 +131,8 @@ fn eval_refusals_say_what_is_wrong() {
     // A scenario that does not fit its map.
     let inst2 = tmp("eval-refusals-inst2");
     std::fs::write(inst2.join("2_0.0_0.map"), "type octile\nheight 2\nwidth 3\nmap\n...\n.@.\n").unwrap();
-    std::fs::write(inst2.join("2_0.0_0.scen"), "version 1\n0\tm\t3\t2\t0\t0\t2\t1\t3\n0\tm\t3\t2\t1\t1\t0\t1\t1\n").unwrap();
+    let rows = "0\t2_0.0_0.map\t3\t2\t0\t0\t2\t1\t3\n0\t2_0.0_0.map\t3\t2\t1\t1\t0\t1\t1\n";
+    std::fs::write(inst2.join("2_0.0_0.scen"), format!("version 1\n{rows}")).unwrap();
     let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst2), "--out", s(&out)]);
     assert!(e.contains("2_0.0_0.scen:3: start (1,1) is on an obstacle"), "{e}");
     let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--reference", "/nonexistent.csv"]);
@@ -141,17 +149,18 @@ fn eval_on_generated_worlds_passes_the_checker() {
         let out = tmp(&format!("gen-eval-{policy}"));
         ok(&["eval", "--policy", policy, "--instances", s(&inst), "--out", s(&out), "--quiet", "--max-steps", "64"]);
         // The checker's cap must match the run's.
-        let o = Command::new("python3")
-            .arg(repo().join("tools/check_results.py"))
-            .args(["--instances", s(&inst), "--results", s(&out), "--max-steps", "64", "--require-all"])
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&o.stdout);
-        assert!(o.status.success(), "{policy}: checker found violations:\n{stdout}");
-        assert!(stdout.trim_end().ends_with("checked 30 files: 0 violations"), "{stdout}");
+        let checked = check(&inst, &out, &["--max-steps", "64", "--require-all"]);
+        assert_eq!(checked, "checked 30 files: 0 violations", "{policy}");
         let cells = summary(&out);
         assert_eq!(cells.len(), 2);
         assert_eq!(cells[0].2[0], 15.0);
+        let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+        for column in ["CA: collisions with agents", "CO: collisions with obstacles", "SR %: success rate"] {
+            assert!(md.contains(&format!("- {column}")), "summary.md has no legend for {column}: {md}");
+        }
+        for column in ["MS: makespan", "CR: collision rate, CA / MS", "TM: total moves, the moves (not time)"] {
+            assert!(md.contains(&format!("- {column}")), "summary.md has no legend for {column}: {md}");
+        }
         if policy == "random" {
             // Random moves hardly ever solve 12 agents in 64 steps.
             assert!(cells[1].2[3] < 50.0, "{cells:?}");
@@ -170,13 +179,18 @@ fn eval_selects_by_agents_and_density() {
     assert_eq!(std::fs::read_dir(&out).unwrap().count(), 202, "200 result files and two summaries");
 }
 
+/// A density as summary.csv writes it, and the lowest and highest SR there.
+type SrRange = (&'static str, f64, f64);
+
 /// Kei18's pypibt on the same 1,600 worlds, 256-step cap, three
-/// tie-breaking seeds: the SR range per (agents, density) cell.
-const PYPIBT_SR: [(usize, [(f64, f64); 4]); 4] = [
-    (8, [(100.0, 100.0), (100.0, 100.0), (100.0, 100.0), (99.0, 99.0)]),
-    (16, [(100.0, 100.0), (100.0, 100.0), (99.0, 99.0), (88.0, 92.0)]),
-    (32, [(100.0, 100.0), (99.0, 99.0), (85.0, 85.0), (61.0, 69.0)]),
-    (64, [(99.0, 99.0), (91.0, 91.0), (62.0, 62.0), (14.0, 25.0)]),
+/// tie-breaking seeds: the SR range per (agents, density) cell. These are
+/// the figures docs/baselines.md reports as given in the issue; the script
+/// that produced them is not in this repository.
+const PYPIBT_SR: [(usize, [SrRange; 4]); 4] = [
+    (8, [("0.0", 100.0, 100.0), ("0.1", 100.0, 100.0), ("0.2", 100.0, 100.0), ("0.3", 99.0, 99.0)]),
+    (16, [("0.0", 100.0, 100.0), ("0.1", 100.0, 100.0), ("0.2", 99.0, 99.0), ("0.3", 88.0, 92.0)]),
+    (32, [("0.0", 100.0, 100.0), ("0.1", 99.0, 99.0), ("0.2", 85.0, 85.0), ("0.3", 61.0, 69.0)]),
+    (64, [("0.0", 99.0, 99.0), ("0.1", 91.0, 91.0), ("0.2", 62.0, 62.0), ("0.3", 14.0, 25.0)]),
 ];
 
 #[test]
@@ -187,19 +201,21 @@ fn pibt_and_greedy_on_the_shared_benchmark() {
     for policy in ["pibt", "greedy"] {
         let out = tmp(&format!("pico-{policy}"));
         ok(&["eval", "--policy", policy, "--instances", s(&instances), "--out", s(&out), "--reference", s(&reference), "--quiet"]);
-        assert_eq!(check(&instances, &out), "checked 1600 files: 0 violations");
+        assert_eq!(check(&instances, &out, &["--require-all"]), "checked 1600 files: 0 violations");
         let cells = summary(&out);
         assert_eq!(cells.len(), 16);
         let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
         assert!(md.contains("pico-20x20-lacam SR %"), "{md}");
+        assert!(md.contains("- MS gap: the policy's makespan minus pico-20x20-lacam's"), "{md}");
         if policy == "pibt" {
             for (agents, densities) in PYPIBT_SR {
-                for (n, (lo, hi)) in densities.into_iter().enumerate() {
-                    let (_, _, v) = &cells.iter().filter(|c| c.0 == agents).nth(n).unwrap();
+                for (density, lo, hi) in densities {
+                    let cell = cells.iter().find(|c| c.0 == agents && c.1 == density);
+                    let (_, _, v) = cell.unwrap_or_else(|| panic!("no {agents}-agent cell at {density}"));
                     let sr = v[3];
                     assert!(
                         sr >= lo - 8.0 && sr <= hi + 8.0,
-                        "pibt SR {sr} at {agents} agents, density index {n} is more than 8 points from pypibt's {lo}-{hi}"
+                        "pibt SR {sr} at {agents} agents, density {density}: over 8 points from pypibt's {lo}-{hi}"
                     );
                     assert_eq!(v[1], 0.0, "PIBT plans are collision-free, so CA must be 0");
                 }
@@ -232,15 +248,166 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     let policy = format!("checkpoint:{}", s(&model));
     ok(&["eval", "--policy", &policy, "--instances", s(&instances), "--agents", "8", "--density", "0", "--out", s(&out), "--quiet"]);
     // The independent checker, over the result files there are (not all 1,600).
-    let checked = Command::new("python3")
-        .arg(repo().join("tools/check_results.py"))
-        .args(["--instances", s(&instances), "--results", s(&out)])
-        .output()
-        .expect("python3 is needed for the independent result checker");
-    let stdout = String::from_utf8_lossy(&checked.stdout);
-    assert!(checked.status.success() && stdout.contains("checked 100 files: 0 violations"), "{stdout}");
+    assert_eq!(check(&instances, &out, &[]), "checked 100 files: 0 violations");
     let cells = summary(&out);
     assert_eq!(cells.len(), 1);
     let (sr, ms) = (cells[0].2[3], cells[0].2[4]);
     assert_eq!((sr, ms), (83.0, 66.26), "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}");
+}
+
+/// The files in `dir`, sorted.
+fn names_in(dir: &Path) -> Vec<String> {
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+    names.sort();
+    names
+}
+
+/// Four valid 3-agent 8x8 worlds `3_0.0_{0..3}` and three bad files beside
+/// them: a 4-agent scenario under a 3-agent name, a scenario naming another
+/// map, and a scenario with no map. Returns the bad files' names.
+fn folder_with_bad_files(inst: &Path) -> [&'static str; 3] {
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "4", "--out", s(inst)]);
+    let scratch = tmp(&format!("{}-scratch", inst.file_name().unwrap().to_str().unwrap()));
+    // Empty 8x8 maps are all alike, so a 4-agent scenario fits any of them.
+    ok(&["generate", "--size", "8", "--agents", "4", "--count", "1", "--out", s(&scratch)]);
+    let four = std::fs::read_to_string(scratch.join("4_0.0_0.scen")).unwrap();
+    std::fs::write(inst.join("3_0.0_1.scen"), four.replace("4_0.0_0.map", "3_0.0_1.map")).unwrap();
+    let two = std::fs::read_to_string(inst.join("3_0.0_2.scen")).unwrap();
+    std::fs::write(inst.join("3_0.0_2.scen"), two.replace("3_0.0_2.map", "3_0.0_0.map")).unwrap();
+    std::fs::copy(inst.join("3_0.0_0.scen"), inst.join("3_0.0_9.scen")).unwrap();
+    ["3_0.0_1.scen", "3_0.0_2.scen", "3_0.0_9.scen"]
+}
+
+#[test]
+fn eval_names_every_bad_file_and_runs_nothing() {
+    let inst = tmp("bad-files");
+    let bad = folder_with_bad_files(&inst);
+    let out = tmp("bad-files-out");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out)]);
+    assert!(e.contains("3 invalid instance file(s); nothing was evaluated"), "{e}");
+    assert!(e.contains("--skip-invalid"), "{e}");
+    assert!(e.contains("3_0.0_1.scen: the name says 3 agents, the scenario has 4 rows"), "{e}");
+    assert!(e.contains("3_0.0_2.scen:2: the row names map '3_0.0_0.map'"), "{e}");
+    assert!(e.contains("paired with '3_0.0_2.map'"), "{e}");
+    assert!(e.contains("3_0.0_9.scen has no map beside it"), "{e}");
+    for b in bad {
+        assert!(e.contains(b), "{b} is not named: {e}");
+    }
+    assert!(names_in(&out).is_empty(), "nothing is written: {:?}", names_in(&out));
+}
+
+#[test]
+fn eval_skip_invalid_reports_bad_files_and_runs_the_rest() {
+    let inst = tmp("skip-invalid");
+    let bad = folder_with_bad_files(&inst);
+    let out = tmp("skip-invalid-out");
+    let args = ["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--skip-invalid", "--quiet"];
+    let run = ok(&args);
+    let stderr = String::from_utf8_lossy(&run.stderr);
+    let md = std::fs::read_to_string(out.join("summary.md")).unwrap();
+    let csv = std::fs::read_to_string(out.join("skipped.csv")).unwrap();
+    assert!(md.contains("Skipped invalid files (--skip-invalid), 3, also in skipped.csv"), "{md}");
+    assert_eq!(csv.lines().count(), 4, "a header and one row per bad file: {csv}");
+    for b in bad {
+        assert!(stderr.contains(b), "stderr does not name {b}: {stderr}");
+        assert!(md.lines().any(|l| l.starts_with("- ") && l.contains(b)), "summary.md does not list {b}");
+        assert!(csv.lines().any(|l| l.starts_with(&format!("\"{}", s(&inst.join(b))))), "{b} not in {csv}");
+    }
+    let want = ["3_0.0_0.txt", "3_0.0_3.txt", "skipped.csv", "summary.csv", "summary.md"];
+    assert_eq!(names_in(&out), want);
+    let cells = summary(&out);
+    assert_eq!((cells.len(), cells[0].2[0]), (1, 2.0), "two instances evaluated: {cells:?}");
+    // Only the two that ran have results (no --require-all).
+    assert_eq!(check(&inst, &out, &[]), "checked 2 files: 0 violations");
+    // With nothing valid left there is nothing to run, and it says why.
+    let only_bad = tmp("skip-invalid-only-bad");
+    std::fs::copy(inst.join("3_0.0_9.scen"), only_bad.join("3_0.0_9.scen")).unwrap();
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&only_bad), "--out", s(&out), "--skip-invalid"]);
+    assert!(e.contains("every selected instance in") && e.contains("3_0.0_9.scen has no map beside it"), "{e}");
+}
+
+#[test]
+fn eval_refuses_a_used_output_folder_unless_told_to_overwrite() {
+    let inst = tmp("used-out-inst");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "3", "--out", s(&inst)]);
+    let out = tmp("used-out");
+    ok(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--quiet"]);
+    std::fs::write(out.join("notes.txt"), "not eval's").unwrap();
+    let e = fails(&["eval", "--policy", "greedy", "--instances", s(&inst), "--out", s(&out), "--quiet"]);
+    assert!(e.contains(&format!("output folder {} already holds results", s(&out))), "{e}");
+    assert!(e.contains("5 files, 3_0.0_0.txt among them") && e.contains("--overwrite"), "{e}");
+    assert!(std::fs::read_to_string(out.join("3_0.0_0.txt")).unwrap().contains("solver=pibt"), "left as it was");
+    // A smaller second run: the result it no longer writes must not stay.
+    for ext in ["map", "scen"] {
+        std::fs::remove_file(inst.join(format!("3_0.0_2.{ext}"))).unwrap();
+    }
+    ok(&["eval", "--policy", "greedy", "--instances", s(&inst), "--out", s(&out), "--quiet", "--overwrite"]);
+    assert_eq!(names_in(&out), ["3_0.0_0.txt", "3_0.0_1.txt", "notes.txt", "summary.csv", "summary.md"]);
+    assert!(std::fs::read_to_string(out.join("3_0.0_0.txt")).unwrap().contains("solver=greedy"));
+    assert_eq!(std::fs::read_to_string(out.join("notes.txt")).unwrap(), "not eval's");
+    // A run that fails before evaluating clears nothing, even with --overwrite.
+    let bad = "checkpoint:/nonexistent/model.safetensors";
+    fails(&["eval", "--policy", bad, "--instances", s(&inst), "--out", s(&out), "--quiet", "--overwrite"]);
+    assert_eq!(names_in(&out).len(), 5);
+}
+
+#[test]
+fn eval_and_generate_flags_are_checked() {
+    let inst = tmp("flags-inst");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "1", "--out", s(&inst)]);
+    let out = tmp("flags-out");
+    let eval = |extra: &[&str]| {
+        let mut args = vec!["eval", "--instances", s(&inst), "--out", s(&out)];
+        args.extend_from_slice(extra);
+        fails(&args)
+    };
+    for policy in ["pibt", "greedy", "random"] {
+        for eps in ["0.1", "0"] {
+            let e = eval(&["--policy", policy, "--epsilon", eps]);
+            assert!(e.contains("--epsilon applies only to checkpoint: policies"), "{policy} {eps}: {e}");
+        }
+    }
+    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--epsilon", "1.5"]);
+    assert!(e.contains("--epsilon 1.5: expected a number in [0, 1]"), "{e}");
+    let e = eval(&["--policy", "pibt", "--threads", "0"]);
+    assert!(e.contains("invalid value '0' for '--threads <THREADS>'") && e.contains("1.."), "{e}");
+    let e = eval(&["--policy", "pibt", "--agents", "-3"]);
+    assert!(e.contains("invalid value '-3' for '--agents <AGENTS>'"), "{e}");
+    let e = fails(&["generate", "--agents", "-3", "--out", s(&out)]);
+    assert!(e.contains("invalid value '-3' for '--agents <AGENTS>'"), "{e}");
+    assert!(names_in(&out).is_empty());
+}
+
+#[test]
+fn eval_says_what_is_missing() {
+    let out = tmp("missing-out");
+    let empty = tmp("missing-empty");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&empty), "--out", s(&out)]);
+    assert!(e.contains(&format!("folder {} holds no .scen files", s(&empty))), "{e}");
+    // A scenario without its map, and a map without its scenario.
+    let half = tmp("missing-half");
+    ok(&["generate", "--size", "8", "--agents", "3", "--count", "2", "--out", s(&half)]);
+    std::fs::remove_file(half.join("3_0.0_0.map")).unwrap();
+    std::fs::remove_file(half.join("3_0.0_1.scen")).unwrap();
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&half), "--out", s(&out)]);
+    let (scen, map) = (half.join("3_0.0_0.scen"), half.join("3_0.0_1.map"));
+    assert!(e.contains(&format!("{} has no map beside it (expected {})", s(&scen), s(&half.join("3_0.0_0.map")))));
+    assert!(e.contains(&format!("{} has no scenario beside it", s(&map))), "{e}");
+    assert!(!e.contains("no instances"), "{e}");
+}
+
+#[test]
+fn eval_refuses_an_unreachable_goal_before_running() {
+    // One agent shut in at (0,0) by the obstacles at (1,0) and (0,1).
+    let inst = tmp("walled");
+    let mut map = String::from("type octile\nheight 8\nwidth 8\nmap\n.@......\n@.......\n");
+    map.push_str(&"........\n".repeat(6));
+    std::fs::write(inst.join("1_0.0_0.map"), map).unwrap();
+    std::fs::write(inst.join("1_0.0_0.scen"), "version 1\n0\t1_0.0_0.map\t8\t8\t0\t0\t7\t7\t14\n").unwrap();
+    let out = tmp("walled-out");
+    let e = fails(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out)]);
+    let want = "1_0.0_0.scen:2: agent 0 cannot reach its goal: no free path joins start (0,0) to goal (7,7)";
+    assert!(e.contains(want), "{e}");
+    assert!(names_in(&out).is_empty());
 }
