@@ -86,6 +86,10 @@ pub enum Command {
         /// No progress bar.
         #[arg(long)]
         quiet: bool,
+        /// Also draw the first N episodes as animated SVGs, in `<out>/render/`
+        /// (what `cpl-actor render` draws from a result file).
+        #[arg(long, value_name = "N")]
+        render: Option<usize>,
     },
     /// Draw one episode (a map and a result file) as an animated SVG, and optionally PNG stills.
     Render(RenderArgs),

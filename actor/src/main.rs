@@ -55,6 +55,7 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             threads,
             quiet,
+            render,
         } => {
             let policy: PolicySpec = policy.parse()?;
             if max_steps == 0 {
@@ -80,6 +81,9 @@ fn run(cli: Cli) -> Result<()> {
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, epsilon, progress: !quiet };
             let started = std::time::Instant::now();
             let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;
+            if let Some(n) = render {
+                render_first(&selection.instances, n, &out)?;
+            }
             let cells = summarize(&results, reference.as_ref());
             let title = format!("{policy} on {}", instances.display());
             let skipped = skip_invalid.then_some(&selection.invalid[..]);
@@ -95,5 +99,22 @@ fn run(cli: Cli) -> Result<()> {
             );
         }
     }
+    Ok(())
+}
+
+/// Draws the first `n` evaluated episodes (their result files in `out`) as
+/// `out/render/{name}.svg`.
+fn render_first(instances: &[cpl_actor::instances::LoadedInstance], n: usize, out: &std::path::Path) -> Result<()> {
+    let dir = out.join("render");
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    let style = cpl_actor::render::Style::new(24, 300)?;
+    for loaded in instances.iter().take(n) {
+        let name = &loaded.file.name;
+        let episode = cpl_actor::render::Episode::load(&loaded.file.map, &out.join(format!("{name}.txt")))?;
+        let path = dir.join(format!("{name}.svg"));
+        let svg = cpl_actor::render::animated_svg(&episode, &style);
+        std::fs::write(&path, svg).with_context(|| format!("cannot write {}", path.display()))?;
+    }
+    tracing::info!(episodes = n.min(instances.len()), dir = %dir.display(), "rendered");
     Ok(())
 }

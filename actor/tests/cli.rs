@@ -411,3 +411,18 @@ fn eval_refuses_an_unreachable_goal_before_running() {
     assert!(e.contains(want), "{e}");
     assert!(names_in(&out).is_empty());
 }
+
+#[test]
+fn eval_render_draws_the_first_episodes_beside_the_results() {
+    let inst = tmp("render-eval-inst");
+    ok(&["generate", "--size", "10", "--density", "0.1", "--agents", "3", "--count", "4", "--seed", "2", "--out", s(&inst)]);
+    let out = tmp("render-eval");
+    ok(&["eval", "--policy", "pibt", "--instances", s(&inst), "--out", s(&out), "--quiet", "--render", "2"]);
+    let drawn = names_in(&out.join("render"));
+    assert_eq!(drawn.len(), 2, "the first two episodes: {drawn:?}");
+    for name in drawn {
+        let svg = std::fs::read_to_string(out.join("render").join(&name)).unwrap();
+        assert!(name.ends_with(".svg") && svg.contains("<svg") && svg.contains("<animate"), "{name}");
+        assert!(out.join(name.replace(".svg", ".txt")).exists(), "{name} is drawn from its result file");
+    }
+}
