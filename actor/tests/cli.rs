@@ -238,8 +238,8 @@ fn checker_self_tests_pass() {
 /// The shipped model still loads and acts as measured with today's code (a
 /// change to the observation or the network would break it): greedy on the
 /// 100 8-agent worlds at 0 % of the benchmark, where it solved 83 %
-/// (docs/learning.md). Greedy evaluation is deterministic, so this is an
-/// exact reproduction of the recorded figure.
+/// (docs/learning.md). Greedy evaluation is deterministic: here it gives
+/// the recorded figure exactly.
 #[test]
 fn the_shipped_model_reproduces_its_recorded_figure() {
     let instances = shared_benchmarks().join("pico-20x20");
@@ -252,7 +252,18 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     let cells = summary(&out);
     assert_eq!(cells.len(), 1);
     let (sr, ms) = (cells[0].2[3], cells[0].2[4]);
-    assert_eq!((sr, ms), (83.0, 66.26), "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}");
+    // A floor well under the recorded figure: a network loaded wrongly acts
+    // all but at random, and random legal moves solve none of the 1,600
+    // benchmark worlds (docs/baselines.md).
+    assert!(sr >= 75.0 && ms <= 80.0, "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}, below the floor");
+    // The recorded figure is 83 % and MS 66.26, exactly, on this machine.
+    // Another CPU's matrix kernels (other SIMD widths, FMA or not) round
+    // differently, and a near-tie between two actions may then flip in a
+    // few of the 100 episodes: the pin allows 2 episodes either way.
+    assert!(
+        (sr - 83.0).abs() <= 2.0 && (ms - 66.26).abs() <= 2.5,
+        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 83 and 66.26"
+    );
 }
 
 /// The files in `dir`, sorted.
