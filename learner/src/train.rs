@@ -96,7 +96,6 @@ pub(crate) struct Run {
     log_consumed: LogMark,
     /// Accepted sequence numbers per actor incarnation.
     pub(crate) seen: Seen,
-    rng: Rng,
     batch: Batch,
     last: UpdateStats,
     recent: VecDeque<(bool, usize)>,
@@ -244,7 +243,10 @@ impl Run {
             index: if stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot },
             layout: layout(&self.cfg),
         };
-        self.replay.sample(&spec, &mut self.rng, &mut self.batch)?;
+        // Drawn from the update count alone, so a resumed run samples as the
+        // uninterrupted one would have.
+        let mut rng = Rng::derive(self.cfg.train.seed, self.progress.updates.wrapping_add(0xC0FFEE));
+        self.replay.sample(&spec, &mut rng, &mut self.batch)?;
         let warming_up = self.progress.updates - self.progress.stage_start_update < self.cfg.train.mixer_warmup_updates;
         self.last = self.trainer.update(&self.batch, stage, stage == 3 && warming_up)?;
         self.progress.updates += 1;
@@ -387,7 +389,6 @@ impl Run {
         let replay_all = resume && !resuming && dir.replay_log().exists();
         std::fs::create_dir_all(&dir.root).with_context(|| format!("creating {}", dir.root.display()))?;
         let mut run = Run {
-            rng: Rng::derive(cfg.train.seed, progress.updates.wrapping_add(0xC0FFEE)),
             replay,
             batch: Batch::default(),
             last: UpdateStats::default(),
@@ -818,6 +819,15 @@ mod tests {
             compared.insert(format!("{:?}", a.dtype()));
         }
         assert!(compared.len() >= 2, "floats and the integer step were both compared: {compared:?}");
+        // And the next update is the one the uninterrupted run makes.
+        let mut back = back;
+        run.update().unwrap();
+        back.update().unwrap();
+        let agent = |r: &Run| {
+            let t = r.trainer.checkpoint_tensors().unwrap();
+            t.into_iter().filter(|(n, _)| n.starts_with("agent")).map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect::<Vec<_>>()
+        };
+        assert_eq!(agent(&back), agent(&run), "one update after the resume, bit for bit");
         // Without --resume the folder is refused, saying how to go on; with
         // --fresh it starts over.
         let refused = Run::open(cfg.clone(), Start::New).err().expect("a used folder is refused").to_string();
