@@ -26,13 +26,15 @@ pub fn bar() -> Option<&'static ProgressBar> {
     .as_ref()
 }
 
-/// Sets the bar to stage `stage`: `done` of `budget` episodes, with `msg`.
-pub fn show(stage: u8, done: u64, budget: u64, msg: impl Into<std::borrow::Cow<'static, str>>) {
+/// Sets the bar to stage `stage`: `done` of `budget` episodes, with the
+/// message `msg` makes (only called when there is a bar: the loop calls
+/// this on every pass).
+pub fn show(stage: u8, done: u64, budget: u64, msg: impl FnOnce() -> String) {
     if let Some(bar) = bar() {
         bar.set_prefix(format!("stage {stage}"));
         bar.set_length(budget);
         bar.set_position(done.min(budget));
-        bar.set_message(msg);
+        bar.set_message(msg());
     }
 }
 

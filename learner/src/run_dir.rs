@@ -120,6 +120,14 @@ pub struct LearnerState {
     pub seen: Seen,
 }
 
+impl LearnerState {
+    /// The learner state in `sidecar`, the sidecar of the checkpoint `checkpoint`.
+    pub fn of(sidecar: &cpl_common::checkpoint::Sidecar, checkpoint: &Path) -> anyhow::Result<LearnerState> {
+        use anyhow::Context;
+        serde_json::from_value(sidecar.learner.clone()).with_context(|| format!("{}: learner state", checkpoint.display()))
+    }
+}
+
 /// A run folder's replay log beside what its checkpoint counted.
 #[derive(Debug, Serialize)]
 pub struct LogReport {
@@ -130,7 +138,6 @@ pub struct LogReport {
 
 impl LogReport {
     pub fn read(root: &Path) -> anyhow::Result<LogReport> {
-        use anyhow::Context;
         let dir = RunDir::new(root);
         if !root.is_dir() {
             anyhow::bail!("{}: no such run folder", root.display());
@@ -139,9 +146,7 @@ impl LogReport {
         let ckpt = dir.checkpoint();
         let checkpoint = if ckpt.exists() {
             let sidecar = cpl_common::checkpoint::read_sidecar(&ckpt)?;
-            let state: LearnerState = serde_json::from_value(sidecar.learner)
-                .with_context(|| format!("{}: learner state", ckpt.display()))?;
-            Some(state.progress)
+            Some(LearnerState::of(&sidecar, &ckpt)?.progress)
         } else {
             None
         };

@@ -159,31 +159,25 @@ impl Run {
             self.log_curve();
         }
         let was_finished = self.curriculum.finished();
-        match self.curriculum.on_episode(ep_stage, success) {
-            Some(next) => {
-                // Keep each stage's final network for evaluation beside the
-                // run's checkpoint (the weights do not change at the switch).
-                let snapshot = self.dir.stage_snapshot(stage);
-                self.save(&snapshot, stage)?;
-                tracing::info!(stage = next, episodes = self.progress.episodes, snapshot = %snapshot.display(), "next curriculum stage");
-                if next == 2 {
-                    // Stage 1's one-agent episodes cannot feed k-agent batches.
-                    self.replay.clear();
-                }
-                self.trainer.begin_stage(next)?;
-                self.progress.stage_start_update = self.progress.updates;
-                self.recent.clear();
-                Ok(true)
-            }
-            None if !was_finished && self.curriculum.finished() => {
-                // The last stage's network, like every other stage's.
-                let snapshot = self.dir.stage_snapshot(stage);
-                self.save(&snapshot, stage)?;
-                tracing::info!(stage, episodes = self.progress.episodes, snapshot = %snapshot.display(), "curriculum finished");
-                Ok(false)
-            }
-            None => Ok(false),
+        let next = self.curriculum.on_episode(ep_stage, success);
+        if next.is_some() || (!was_finished && self.curriculum.finished()) {
+            // Keep each stage's final network, the last stage's too, for
+            // evaluation beside the run's checkpoint (the weights do not
+            // change at the switch).
+            let snapshot = self.dir.stage_snapshot(stage);
+            self.save(&snapshot, stage)?;
+            let then = next.map_or("the curriculum is finished".to_string(), |n| format!("stage {n} begins"));
+            tracing::info!(stage, episodes = self.progress.episodes, snapshot = %snapshot.display(), "stage ended: {then}");
         }
+        let Some(next) = next else { return Ok(false) };
+        if next == 2 {
+            // Stage 1's one-agent episodes cannot feed k-agent batches.
+            self.replay.clear();
+        }
+        self.trainer.begin_stage(next)?;
+        self.progress.stage_start_update = self.progress.updates;
+        self.recent.clear();
+        Ok(true)
     }
 
     /// The current stage, its episodes so far and its budget.
@@ -352,8 +346,7 @@ impl Run {
         let resuming = resume && ckpt.exists();
         if resuming {
             let (sidecar, bytes) = cpl_common::checkpoint::read_checkpoint(&ckpt)?;
-            let state: LearnerState = serde_json::from_value(sidecar.learner.clone())
-                .with_context(|| format!("{}: learner state", ckpt.display()))?;
+            let state = LearnerState::of(&sidecar, &ckpt)?;
             cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt)?;
             let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
@@ -447,8 +440,10 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
             }
             acting.tick(&run)?;
             let (stage, done, budget) = run.stage_progress();
-            let left = limits.left(&run).map_or(String::new(), |s| format!("  {} left", clock(s)));
-            progress::show(stage, done, budget, format!("success {:.2}  updates {}{left}", run.success_rate(), run.progress.updates));
+            progress::show(stage, done, budget, || {
+                let left = limits.left(&run).map_or(String::new(), |s| format!("  {} left", clock(s)));
+                format!("success {:.2}  updates {}{left}", run.success_rate(), run.progress.updates)
+            });
             // Progress every 10 s, whether the loop is updating or collecting.
             if last_log.elapsed() >= Duration::from_secs(10) {
                 last_log = Instant::now();
