@@ -222,18 +222,23 @@ fn scan_segment(
     Ok(0)
 }
 
+/// The envelope of the record `body` of `segment` that ends at `end`; an
+/// error names the segment and the record's offset.
+fn decode(dir: &Path, end: LogMark, body: &[u8]) -> Result<Envelope, ReplayLogError> {
+    Envelope::decode(body).map_err(|what| ReplayLogError::Corrupt {
+        path: segment_path(dir, end.segment),
+        offset: end.offset - body.len() as u64 - 8,
+        what,
+    })
+}
+
 /// Every record after `from`, in order, with the end of each.
 pub fn read_after(dir: &Path, from: LogMark) -> Result<Vec<(Envelope, LogMark)>, ReplayLogError> {
     let mut out = Vec::new();
     for segment in segments(dir)?.into_iter().filter(|&s| s >= from.segment) {
         scan_segment(dir, segment, |mark, body| {
             if mark > from {
-                let envelope = Envelope::decode(body).map_err(|what| ReplayLogError::Corrupt {
-                    path: segment_path(dir, segment),
-                    offset: mark.offset - body.len() as u64 - 8,
-                    what,
-                })?;
-                out.push((envelope, mark));
+                out.push((decode(dir, mark, body)?, mark));
             }
             Ok(())
         })?;
@@ -266,13 +271,7 @@ pub fn summarize(dir: &Path) -> Result<LogSummary, ReplayLogError> {
     for segment in segments(dir)? {
         s.segments += 1;
         s.torn_bytes += scan_segment(dir, segment, |mark, body| {
-            let origin = Envelope::decode(body)
-                .map_err(|what| ReplayLogError::Corrupt {
-                    path: segment_path(dir, segment),
-                    offset: mark.offset - body.len() as u64 - 8,
-                    what,
-                })?
-                .origin;
+            let origin = decode(dir, mark, body)?.origin;
             if !origins.insert((origin.incarnation, origin.seq)) {
                 s.duplicates += 1;
             }
