@@ -167,18 +167,29 @@ impl Cluster {
     /// Polls the stats until `ok` holds; panics with the last snapshot
     /// after [`PATIENCE`].
     fn wait(&self, what: &str, ok: impl Fn(&StatsSnapshot) -> bool) -> (StatsSnapshot, Duration) {
-        let start = Instant::now();
-        let mut last = None;
-        while start.elapsed() < PATIENCE {
-            if let Some(s) = self.stats() {
-                if ok(&s) {
-                    return (s, start.elapsed());
-                }
-                last = Some(s);
+        until(what, |last| {
+            let s = self.stats()?;
+            if ok(&s) {
+                return Some(s);
             }
-            std::thread::sleep(Duration::from_millis(250));
+            *last = format!("last stats: {s:#?}");
+            None
+        })
+    }
+}
+
+/// Polls `poll` every 250 ms until it gives a value, and says how long that
+/// took; after [`PATIENCE`] panics with what `poll` last wrote of itself.
+fn until<T>(what: &str, mut poll: impl FnMut(&mut String) -> Option<T>) -> (T, Duration) {
+    let (start, mut last) = (Instant::now(), String::new());
+    loop {
+        if let Some(v) = poll(&mut last) {
+            return (v, start.elapsed());
         }
-        panic!("waited {PATIENCE:?} for {what}; last stats: {last:#?}");
+        if start.elapsed() >= PATIENCE {
+            panic!("waited {PATIENCE:?} for {what}; {last}");
+        }
+        std::thread::sleep(Duration::from_millis(250));
     }
 }
 
@@ -305,7 +316,6 @@ fn the_compose_cluster_survives_killed_actors_a_restarted_learner_and_a_cut_netw
     let before = s.episodes;
     let incarnations: Vec<u64> =
         actors_of(&s, &shm1).chain(actors_of(&s, &grpc1)).filter(|a| a.alive).map(|a| a.incarnation).collect();
-    let killed = Instant::now();
     docker(&["kill", "-s", "SIGQUIT", &shm1.id, &grpc1.id]);
     let (s, gone) = cl.wait("both killed actors marked gone", |s| {
         s.actors.iter().filter(|a| incarnations.contains(&a.incarnation)).all(|a| !a.alive)
@@ -330,7 +340,6 @@ fn the_compose_cluster_survives_killed_actors_a_restarted_learner_and_a_cut_netw
     ));
     assert!(shm1.restarts() >= 1 && grpc1.restarts() >= 1, "the restart policy brought them back");
     assert!(node_gone, "the learner should see a killed shm actor's node die, not only go silent");
-    let _ = killed;
 
     // 4. The learner restarts (a: `docker restart`, which stops it with
     // SIGTERM and so a final checkpoint; b: a crash, which the restart
@@ -346,11 +355,7 @@ fn the_compose_cluster_survives_killed_actors_a_restarted_learner_and_a_cut_netw
         } else {
             docker(&["restart", "-t", "60", &learner.id]);
         }
-        let start = Instant::now();
-        while cl.logs_of(&learner).matches("resumed").count() <= resumes_before {
-            assert!(start.elapsed() < PATIENCE, "the learner did not resume within {PATIENCE:?}");
-            std::thread::sleep(Duration::from_millis(250));
-        }
+        until("the learner to resume", |_| (cl.logs_of(&learner).matches("resumed").count() > resumes_before).then_some(()));
         let (r, _) = cl.wait("the restarted learner to answer", |_| true);
         let (_, all_back) = cl.wait("all four actors on the restarted learner, and progress", |x| {
             alive_by(x, TransportKind::Shm) == 2 && alive_by(x, TransportKind::Grpc) == 2 && x.episodes > r.episodes
