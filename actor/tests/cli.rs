@@ -4,42 +4,13 @@
 
 #[path = "../../common/tests/support/benchmarks.rs"]
 mod benchmarks;
+mod support;
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Command;
 
 use benchmarks::shared_benchmarks;
-
-fn actor(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cpl-actor")).args(args).env("RUST_LOG", "warn").output().expect("run cpl-actor")
-}
-
-fn ok(args: &[&str]) -> Output {
-    let out = actor(args);
-    assert!(out.status.success(), "cpl-actor {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-    out
-}
-
-fn fails(args: &[&str]) -> String {
-    let out = actor(args);
-    assert!(!out.status.success(), "cpl-actor {args:?} should have failed");
-    String::from_utf8_lossy(&out.stderr).into_owned()
-}
-
-fn repo() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("cpl-actor-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use support::{fails, ok, repo, s, tmp};
 
 /// Runs the independent checker with `extra` options; fails on any
 /// violation, and returns its last line.

@@ -4,20 +4,16 @@
 
 #[path = "../../common/tests/support/benchmarks.rs"]
 mod benchmarks;
+mod support;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use cpl_actor::generate::generate;
 use cpl_actor::instances::{Filter, InstanceError, density_tolerance, discover, discover_all, load_all, select};
 use cpl_common::movingai::{map_text, scen_text};
 use cpl_common::{Instance, Rng, WorldSpec};
+use support::tmp;
 
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("cpl-actor-instances-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
 
 /// Writes `world` as the pair `{name}.map` / `{name}.scen` in `dir`.
 fn write_pair(dir: &Path, name: &str, world: &Instance) {

@@ -6,31 +6,15 @@
 //! The browser test needs Chromium (`apt-get install -y chromium`); with
 //! `CPL_SKIP_BROWSER=1` it is skipped instead of failing.
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
 
 use cpl_actor::render::{CollisionKind, Episode, Style, agent_colour};
+use support::{actor, ok, s, tmp};
 
-fn actor(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cpl-actor")).args(args).env("RUST_LOG", "warn").output().expect("run cpl-actor")
-}
-
-fn ok(args: &[&str]) {
-    let out = actor(args);
-    assert!(out.status.success(), "cpl-actor {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("cpl-render-test-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).unwrap();
-    dir
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
 
 /// A 6x4 world with one obstacle: agent 0 goes from (0,0) to (4,0) along
 /// the top row, agent 1 from (2,1) down to (2,3).
