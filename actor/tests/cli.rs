@@ -150,19 +150,33 @@ fn eval_selects_by_agents_and_density() {
     assert_eq!(std::fs::read_dir(&out).unwrap().count(), 202, "200 result files and two summaries");
 }
 
-/// A density as summary.csv writes it, and the lowest and highest SR there.
-type SrRange = (&'static str, f64, f64);
-
-/// Kei18's pypibt on the same 1,600 worlds, 256-step cap, three
-/// tie-breaking seeds: the SR range per (agents, density) cell. These are
-/// the figures docs/baselines.md reports as given in the issue; the script
-/// that produced them is not in this repository.
-const PYPIBT_SR: [(usize, [SrRange; 4]); 4] = [
-    (8, [("0.0", 100.0, 100.0), ("0.1", 100.0, 100.0), ("0.2", 100.0, 100.0), ("0.3", 99.0, 99.0)]),
-    (16, [("0.0", 100.0, 100.0), ("0.1", 100.0, 100.0), ("0.2", 99.0, 99.0), ("0.3", 88.0, 92.0)]),
-    (32, [("0.0", 100.0, 100.0), ("0.1", 99.0, 99.0), ("0.2", 85.0, 85.0), ("0.3", 61.0, 69.0)]),
-    (64, [("0.0", 99.0, 99.0), ("0.1", 91.0, 91.0), ("0.2", 62.0, 62.0), ("0.3", 14.0, 25.0)]),
-];
+/// Kei18's pypibt on the same 1,600 worlds, 256-step cap, tie-breaking
+/// seeds 0-2, as `tools/pypibt_reference.py` wrote it: the lowest and highest
+/// SR % over the seeds, per (agents, density) cell.
+fn pypibt_sr() -> Vec<((usize, String), (f64, f64))> {
+    let path = repo().join("docs/pypibt-pico-20x20.csv");
+    let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    let mut lines = text.lines();
+    assert_eq!(lines.next(), Some("instance,agents,density,seed,solved,makespan"));
+    // (agents, density) -> seed -> (solved, worlds)
+    let mut cells = std::collections::BTreeMap::<(usize, String), std::collections::BTreeMap<u64, (u32, u32)>>::new();
+    for (i, l) in lines.enumerate() {
+        let f: Vec<&str> = l.split(',').collect();
+        assert_eq!(f.len(), 6, "{} line {}: {l}", path.display(), i + 2);
+        let num = |k: usize| f[k].parse::<u64>().unwrap_or_else(|_| panic!("{} line {}: {l}", path.display(), i + 2));
+        let cell = cells.entry((num(1) as usize, f[2].to_string())).or_default().entry(num(3)).or_default();
+        cell.0 += num(4) as u32;
+        cell.1 += 1;
+    }
+    cells
+        .into_iter()
+        .map(|(cell, seeds)| {
+            assert_eq!(seeds.len(), 3, "{cell:?}: three seeds");
+            let srs = seeds.values().map(|&(solved, n)| 100.0 * f64::from(solved) / f64::from(n));
+            (cell, srs.fold((f64::MAX, f64::MIN), |(lo, hi), sr| (lo.min(sr), hi.max(sr))))
+        })
+        .collect()
+}
 
 #[test]
 fn pibt_and_greedy_on_the_shared_benchmark() {
@@ -179,17 +193,17 @@ fn pibt_and_greedy_on_the_shared_benchmark() {
         assert!(md.contains("pico-20x20-lacam SR %"), "{md}");
         assert!(md.contains("- MS gap: the policy's makespan minus pico-20x20-lacam's"), "{md}");
         if policy == "pibt" {
-            for (agents, densities) in PYPIBT_SR {
-                for (density, lo, hi) in densities {
-                    let cell = cells.iter().find(|c| c.0 == agents && c.1 == density);
-                    let (_, _, v) = cell.unwrap_or_else(|| panic!("no {agents}-agent cell at {density}"));
-                    let sr = v[3];
-                    assert!(
-                        sr >= lo - 8.0 && sr <= hi + 8.0,
-                        "pibt SR {sr} at {agents} agents, density {density}: over 8 points from pypibt's {lo}-{hi}"
-                    );
-                    assert_eq!(v[1], 0.0, "PIBT plans are collision-free, so CA must be 0");
-                }
+            let reference = pypibt_sr();
+            assert_eq!(reference.len(), 16, "pypibt's 16 cells");
+            for ((agents, density), (lo, hi)) in reference {
+                let cell = cells.iter().find(|c| c.0 == agents && c.1 == density);
+                let (_, _, v) = cell.unwrap_or_else(|| panic!("no {agents}-agent cell at {density}"));
+                let sr = v[3];
+                assert!(
+                    sr >= lo - 8.0 && sr <= hi + 8.0,
+                    "pibt SR {sr} at {agents} agents, density {density}: over 8 points from pypibt's {lo}-{hi}"
+                );
+                assert_eq!(v[1], 0.0, "PIBT plans are collision-free, so CA must be 0");
             }
         }
     }
