@@ -354,6 +354,27 @@ fn episodes_are_acked_in_order_with_their_origin() {
     eventually("the server to see the actor leave", || ingest.left.lock().unwrap().contains(&id));
 }
 
+/// SIGTERM triggers the actor's shutdown and then flushes the spool: the
+/// link must go on until every episode has its verdict.
+#[test]
+fn a_stopping_actor_still_gets_the_verdicts_it_waits_for() {
+    let ingest = FakeIngest::holding();
+    let server = start(&ingest, local(), Shutdown::new());
+    let shutdown = Shutdown::new();
+    let mut actor = GrpcActor::connect(&url(&server), request(43), options(), shutdown.clone()).unwrap();
+    for i in 0..10 {
+        actor.send(episode(i)).unwrap();
+    }
+    eventually("the learner to hold a submit", || ingest.submits.load(Ordering::SeqCst) > 0);
+    assert!(actor.flush(Duration::from_millis(1)) > 0, "some episodes are unanswered");
+    shutdown.trigger();
+    // The link sees the shutdown while the learner still holds the episodes.
+    std::thread::sleep(Duration::from_millis(300));
+    ingest.release();
+    assert_eq!(actor.flush(Duration::from_secs(20)), 0, "every episode answered after the shutdown");
+    assert_eq!(ingest.accepted_seqs(), (0..10).collect::<Vec<_>>());
+}
+
 #[test]
 fn weights_larger_than_the_message_limit_arrive_whole() {
     let ingest = FakeIngest::new();

@@ -365,6 +365,33 @@ fn an_actor_killed_with_sigkill_leaves_and_the_others_keep_being_served() {
     assert!(!ingest.log().left.contains(&stayer.reply().actor));
 }
 
+/// SIGTERM triggers the run's shutdown and then flushes the spool: the
+/// session must outlive the shutdown until every episode has its verdict.
+#[test]
+fn a_stopping_actor_still_gets_the_verdicts_it_waits_for() {
+    let run = run_name("drain");
+    let ingest = FakeIngest::holding_after(&run, 3);
+    let _server = server(&run, &ingest);
+    let shutdown = Shutdown::new();
+    let mut a = actor(&run, "drain", 0xd7a1, &shutdown);
+    let id = a.reply().actor;
+    push(&mut a, 0..10);
+    // The learner answers at most 3, whatever the batching, then holds.
+    std::thread::sleep(Duration::from_millis(500));
+    assert!(ingest.accepted_seqs(id).len() <= 3);
+    assert!(a.flush(Duration::from_millis(1)) > 0, "some episodes are unanswered");
+    shutdown.trigger();
+    // The session sees the shutdown while the learner still holds the rest.
+    std::thread::sleep(Duration::from_millis(300));
+    ingest.release();
+    // The episode an actor was playing when the signal came, finished after it.
+    push(&mut a, 10..11);
+    assert_eq!(a.flush(Duration::from_secs(20)), 0, "every episode answered after the shutdown");
+    assert_eq!(ingest.accepted_seqs(id), (0..11).collect::<Vec<_>>());
+    drop(a);
+    assert!(wait_until(LONG, || ingest.log().left.contains(&id)), "the actor leaves once dropped");
+}
+
 #[test]
 fn a_restarted_learner_gets_its_actor_back_with_the_unanswered_episodes() {
     let run = run_name("restart");

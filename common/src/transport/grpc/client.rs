@@ -283,8 +283,11 @@ struct Shared {
     playing: AtomicU64,
     /// The id of the latest join (a restarted learner may hand out another).
     actor: AtomicU32,
-    /// Triggered by the run's shutdown, a refusal, or dropping the handle.
+    /// Triggered by the run's shutdown, a refusal, or dropping the handle:
+    /// no more playing, nor joining.
     stop: Shutdown,
+    /// Triggered by dropping the handle: a joined session ends.
+    dropped: Shutdown,
     /// Why the connection gave up, if it did.
     failure: Mutex<Option<LinkError>>,
 }
@@ -310,6 +313,7 @@ impl GrpcActor {
             playing: AtomicU64::new(0),
             actor: AtomicU32::new(0),
             stop: Shutdown::new(),
+            dropped: Shutdown::new(),
             failure: Mutex::new(None),
         });
         let link = Link {
@@ -339,6 +343,7 @@ impl GrpcActor {
             Ok(Ok(reply)) => Ok(GrpcActor { shared, reply, episodes, thread: Some(thread) }),
             answer => {
                 shared.stop.trigger();
+                shared.dropped.trigger();
                 let _ = thread.join();
                 let failure = shared.failure.lock().unwrap_or_else(|e| e.into_inner()).clone();
                 Err(match answer {
@@ -401,6 +406,7 @@ impl WeightsSource for GrpcActor {
 impl Drop for GrpcActor {
     fn drop(&mut self) {
         self.shared.stop.trigger();
+        self.shared.dropped.trigger();
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -566,9 +572,12 @@ impl Link {
         // After a busy stretch, one beat, not a burst of the missed ones.
         heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let mut progress = false;
+        // A stop (SIGTERM) does not end the session: the actor's last
+        // episodes and its flush still need the learner's verdicts.
+        // Dropping the handle ends it.
         loop {
             tokio::select! {
-                _ = self.shared.stop.triggered() => return End::Stopped,
+                _ = self.shared.dropped.triggered() => return End::Stopped,
                 next = episodes.recv() => {
                     let Some(envelope) = next else { return End::Stopped };
                     if self.sent_up_to.is_some_and(|s| envelope.origin.seq <= s) {

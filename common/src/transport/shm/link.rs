@@ -268,7 +268,10 @@ impl Link {
         let mut last_beat = Instant::now() - self.cfg.heartbeat;
         let mut idle = Idle::new();
         loop {
-            if self.stopped() {
+            // The run's shutdown (SIGTERM) does not end a joined session:
+            // the actor's last episodes and its flush still need the
+            // learner's verdicts. Dropping the actor (`stop`) ends it.
+            if self.stop.is_triggered() {
                 return Ended::Stopped;
             }
             let mut busy = false;
@@ -345,8 +348,8 @@ impl Link {
             busy |= self.receive_weights(&ports.weights);
             if busy {
                 idle.busy();
-            } else if self.pause(idle.sleep()) {
-                return Ended::Stopped;
+            } else {
+                self.stop.wait_timeout(idle.sleep());
             }
         }
     }
