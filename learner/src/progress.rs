@@ -16,7 +16,7 @@ pub fn bar() -> Option<&'static ProgressBar> {
         std::io::IsTerminal::is_terminal(&std::io::stderr()).then(|| {
             let bar = ProgressBar::with_draw_target(Some(0), ProgressDrawTarget::stderr());
             bar.set_style(
-                ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} episodes  {msg}")
+                ProgressStyle::with_template("{prefix} [{bar:20}] {pos}/{len} episodes  {wide_msg}")
                     .expect("a valid template")
                     .progress_chars("=> "),
             );

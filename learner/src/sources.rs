@@ -151,7 +151,18 @@ impl ChildActor {
                 Ok(())
             });
         }
-        let child = cmd.spawn().with_context(|| format!("starting {} {}", bin.display(), self.command.join(" ")))?;
+        // Its log lines pass through ours, so they keep clear of the
+        // progress bar (and carry no colour codes).
+        cmd.stderr(std::process::Stdio::piped());
+        let mut child = cmd.spawn().with_context(|| format!("starting {} {}", bin.display(), self.command.join(" ")))?;
+        if let Some(stderr) = child.stderr.take() {
+            std::thread::Builder::new().name(format!("{}-stderr", self.name)).spawn(move || {
+                use std::io::{BufRead, Write};
+                for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
+                    let _ = crate::progress::Stderr.write_all(format!("{line}\n").as_bytes());
+                }
+            })?;
+        }
         tracing::info!(actor = %self.name, pid = child.id(), "started an actor process");
         self.child = Some(child);
         self.started = Instant::now();
