@@ -95,6 +95,11 @@ pub struct LearnConfig {
     /// TD loss: 0 for the paper's squared error, else the Huber loss with
     /// this threshold (quadratic within it, linear beyond).
     pub huber: f64,
+    /// Steps of reward in each TD target before it bootstraps (1: the
+    /// paper's one-step target). Uncorrected n-step returns inside the
+    /// sampled rows, cut at the episode's end and at the row's end; they
+    /// carry the arrival bonus back n steps per update instead of one.
+    pub n_step: usize,
     /// Exploration epsilon of the actors once annealed (paper: 0.05).
     pub epsilon: f64,
     /// Epsilon at the start of training; equal to `epsilon` for no anneal.
@@ -135,6 +140,7 @@ impl Default for LearnConfig {
             target_update_every: 500,
             grad_clip: 10.0,
             huber: 0.0,
+            n_step: 1,
             mixer_warmup_updates: 0,
             epsilon: 0.05,
             epsilon_start: 0.05,
@@ -439,6 +445,14 @@ impl TrainConfig {
             if v == 0 {
                 return bad(format!("{name} = 0: expected at least 1"));
             }
+        }
+        let counted = r.seq_len - r.burn_in;
+        if !(1..=counted).contains(&t.n_step) {
+            return bad(format!(
+                "train.n_step = {}: expected 1 to {counted} (replay.seq_len - replay.burn_in), since a target only \
+                 sums rewards inside the steps a row counts",
+                t.n_step
+            ));
         }
         let c = &self.curriculum;
         if !matches!(c.start_stage, 1 | 3) {

@@ -64,6 +64,43 @@ pub fn td_target(rewards: &Tensor, terminal: &Tensor, next: &Tensor, gamma: f64)
     rewards + (next * keep)?
 }
 
+/// n-step targets inside each row: `rewards`, `terminal`, `next`, `counted`
+/// are `[rows, t]` (`next` at step i is the value of the observation after
+/// it, `counted` 1 on the steps the loss counts). A counted step's target is
+/// `r_i + g (1 - d_i) (r_{i+1} + g (1 - d_{i+1}) (... + g (1 - d_j) next_j))`
+/// with `j` the last of the next `n` steps that is still counted in the
+/// row: the sum stops at an episode's end (padding is never counted) and at
+/// the row's end, and bootstraps there. `n = 1` is [`td_target`]. Targets
+/// of steps not counted are 0.
+pub fn n_step_target(
+    rewards: &Tensor,
+    terminal: &Tensor,
+    next: &Tensor,
+    counted: &Tensor,
+    gamma: f64,
+    n: usize,
+) -> Result<Tensor> {
+    let (rows, t) = rewards.dims2()?;
+    let [r, d, v, c] = [rewards, terminal, next, counted].map(|x| x.to_dtype(DType::F64)?.flatten_all()?.to_vec1::<f64>());
+    let (r, d, v, c) = (r?, d?, v?, c?);
+    let mut y = vec![0f64; rows * t];
+    for row in 0..rows {
+        let at = row * t;
+        for i in (0..t).filter(|&i| c[at + i] > 0.0) {
+            let mut last = i;
+            while last + 1 < t && last + 1 - i < n && c[at + last + 1] > 0.0 {
+                last += 1;
+            }
+            let mut acc = v[at + last];
+            for s in (i..=last).rev() {
+                acc = r[at + s] + gamma * (1.0 - d[at + s]) * acc;
+            }
+            y[at + i] = acc;
+        }
+    }
+    Tensor::from_vec(y, (rows, t), rewards.device())?.to_dtype(rewards.dtype())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -85,6 +122,43 @@ mod tests {
         assert_eq!(v2, [[20.0]], "online picks action 1 (Q 9)");
         let v3 = next_values(&online, &target, &masks2, false).unwrap().to_vec2::<f32>().unwrap();
         assert_eq!(v3, [[30.0]], "plain max over legal target values");
+    }
+
+    #[test]
+    fn n_step_targets_by_hand() {
+        let dev = Device::Cpu;
+        let g = 0.5;
+        // Row 0: five counted steps, the episode solved on step 3 (terminal),
+        // step 4 padding. Row 1: burn-in on step 0, then four counted steps
+        // of a cut episode, so every sum runs to the row's end.
+        let r = Tensor::new(&[[1f32, 2., 3., 4., 0.], [9., 1., 1., 1., 1.]], &dev).unwrap();
+        let d = Tensor::new(&[[0f32, 0., 0., 1., 0.], [0., 0., 0., 0., 0.]], &dev).unwrap();
+        let v = Tensor::new(&[[10f32, 20., 30., 40., 50.], [90., 8., 8., 8., 16.]], &dev).unwrap();
+        let c = Tensor::new(&[[1f32, 1., 1., 1., 0.], [0., 1., 1., 1., 1.]], &dev).unwrap();
+        let y = |n| n_step_target(&r, &d, &v, &c, g, n).unwrap().to_vec2::<f32>().unwrap();
+        // n = 1 is the one-step target on counted steps, 0 elsewhere.
+        let one = td_target(&r, &d, &v, g).unwrap().to_vec2::<f32>().unwrap();
+        for (row, (a, b)) in y(1).iter().zip(&one).enumerate() {
+            for (i, (a, b)) in a.iter().zip(b).enumerate() {
+                let want = if c.to_vec2::<f32>().unwrap()[row][i] > 0.0 { *b } else { 0.0 };
+                assert!((a - want).abs() < 1e-6, "n=1 row {row} step {i}: {a} vs {want}");
+            }
+        }
+        let three = y(3);
+        // Step 0: 1 + .5 (2 + .5 (3 + .5 * 30)) = 1 + .5 (2 + 9) = 6.5.
+        // Step 1: 2 + .5 (3 + .5 (4 + .5 * 0 * 40)) = 2 + .5 * 5 = 4.5.
+        // Step 2: 3 + .5 (4 + 0) = 5 (stops at the terminal step 3).
+        // Step 3: 4 (terminal). Step 4: padding, 0.
+        let want0 = [6.5f32, 4.5, 5.0, 4.0, 0.0];
+        // Row 1, step 1: 1 + .5 (1 + .5 (1 + .5 * 8)) = 1 + .5 * 3.5 = 2.75;
+        // step 2: 1 + .5 (1 + .5 (1 + .5 * 16)) = 3.75; step 3: 1 + .5 (1 +
+        // .5 * 16) = 5.5; step 4: 1 + .5 * 16 = 9 (the row's end bootstraps).
+        let want1 = [0f32, 2.75, 3.75, 5.5, 9.0];
+        for (got, want) in three.iter().zip([want0, want1]) {
+            for (a, b) in got.iter().zip(want) {
+                assert!((a - b).abs() < 1e-5, "{got:?} vs {want:?}");
+            }
+        }
     }
 
     #[test]

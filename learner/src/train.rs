@@ -641,6 +641,40 @@ mod tests {
     }
 
     #[test]
+    fn n_step_targets_reach_the_loss_in_every_stage() {
+        // The loss of the first update in each stage, same batches, same
+        // weights: n = 3 sums rewards the one-step target does not.
+        let losses = |n_step| {
+            let mut cfg = config(&format!("nstep{n_step}"));
+            cfg.replay.seq_len = 6;
+            cfg.train.n_step = n_step;
+            let mut run = Run::open(cfg, Start::New).unwrap();
+            let mut out = Vec::new();
+            run.accept(episode(1, 1, 1)).unwrap();
+            run.update().unwrap();
+            out.push(run.last.loss);
+            run.accept(episode(1, 1, 2)).unwrap();
+            for seed in 4..7 {
+                run.accept(episode(2, 3, seed)).unwrap();
+                if run.curriculum.stage() == 2 {
+                    run.update().unwrap();
+                    out.push(run.last.loss);
+                }
+            }
+            assert_eq!(run.curriculum.stage(), 3);
+            run.update().unwrap();
+            out.push(run.last.loss);
+            out
+        };
+        let (one, three) = (losses(1), losses(3));
+        assert_eq!(one.len(), 4);
+        assert!(one.iter().chain(&three).all(|l| l.is_finite()), "{one:?} {three:?}");
+        assert_ne!(one[0], three[0], "stage 1");
+        assert_ne!(one[1], three[1], "stage 2");
+        assert_ne!(one[3], three[3], "stage 3");
+    }
+
+    #[test]
     fn stage_hand_overs_keep_weights_and_stage_two_replay() {
         let mut run = Run::open(config("handover"), Start::New).unwrap();
         assert_eq!(run.curriculum.stage(), 1);

@@ -14,7 +14,7 @@ use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerC
 use cpl_common::obs::{OBS_CHANNELS, OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL, STATE_CHANNELS, VECTOR_BASE};
 
 use crate::config::LearnConfig;
-use crate::losses::{chosen, masked_td_loss, next_values, td_target};
+use crate::losses::{chosen, masked_td_loss, n_step_target, next_values, td_target};
 use crate::replay::Batch;
 
 /// Tensor name prefixes in a checkpoint.
@@ -225,7 +225,7 @@ impl Trainer {
                 let on_goal = tensor(&batch.on_goal, (b, t, k), dev)?.permute((0, 2, 1))?.reshape((b * k, t))?;
                 done = (((done.neg()? + 1.0)? * (on_goal.neg()? + 1.0)?)?.neg()? + 1.0)?;
             }
-            let y = td_target(&rewards, &done, &next, self.learn.gamma)?;
+            let y = self.target(&rewards, &done, &next, &per_agent(&loss_mask)?)?;
             // Eq. 2 sums the agents' squared TD errors; average over steps.
             masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted, self.learn.huber)?
         } else {
@@ -237,7 +237,8 @@ impl Trainer {
             let q_tot = self.mixer.net.forward(&by_step(&q_taken)?, &s_now)?; // [b*t]
             let next_tot = self.target_mixer.net.forward(&by_step(&next)?, &s_next)?.detach();
             let team = tensor(&batch.team_rewards, (b * t,), dev)?;
-            let y = td_target(&team, &terminal.reshape((b * t,))?, &next_tot, self.learn.gamma)?;
+            let rows = |x: &Tensor| x.reshape((b, t));
+            let y = self.target(&rows(&team)?, &terminal, &rows(&next_tot)?, &loss_mask)?.reshape((b * t,))?;
             masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted, self.learn.huber)?
         };
 
@@ -259,6 +260,15 @@ impl Trainer {
         let q_mean = ((q_taken.detach() * &mask_bk)?.sum_all()?.to_scalar::<f32>()? as f64
             / (steps_counted * k as f64).max(1.0)) as f32;
         Ok(UpdateStats { loss: loss.to_scalar::<f32>()?, grad_norm, q_mean })
+    }
+
+    /// The TD targets of `[rows, t]` steps: one-step (the paper's) or, with
+    /// `n_step` above 1, n-step sums inside the counted steps of each row.
+    fn target(&self, rewards: &Tensor, done: &Tensor, next: &Tensor, counted: &Tensor) -> Result<Tensor> {
+        match self.learn.n_step {
+            0 | 1 => td_target(rewards, done, next, self.learn.gamma),
+            n => n_step_target(rewards, done, next, counted, self.learn.gamma, n),
+        }
     }
 
     /// Hard copy of the online weights into the targets.
