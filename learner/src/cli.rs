@@ -33,6 +33,11 @@ pub struct RunArgs {
     /// Override train.seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Override one setting, as `section.key=value` in TOML
+    /// (`--set train.n_step=4 --set env.density_max=0.3`); after --config,
+    /// before --out and --seed.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
 }
 
 #[derive(Subcommand)]

@@ -29,10 +29,7 @@ fn main() -> ExitCode {
 }
 
 fn load(args: &RunArgs) -> Result<TrainConfig> {
-    let mut cfg = match &args.config {
-        Some(p) => TrainConfig::load(p)?,
-        None => TrainConfig::default(),
-    };
+    let mut cfg = TrainConfig::load_with(args.config.as_deref(), &args.set)?;
     if let Some(o) = &args.out {
         cfg.run.out_dir = o.clone();
     }
