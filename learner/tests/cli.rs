@@ -56,6 +56,10 @@ fn bad_configs_are_refused_with_the_field_named() {
     assert!(e.contains("c.toml"), "{e}");
     let e = stderr_of(&["train", "--config", "/nonexistent/x.toml"]);
     assert!(e.contains("cannot read /nonexistent/x.toml"), "{e}");
+    let e = stderr_of(&["train", "--set", "train.n_step=2", "--set", "train.nstep=2"]);
+    assert!(e.contains("--set train.nstep=2: ") && e.contains("unknown field `nstep`"), "{e}");
+    let e = stderr_of(&["serve", "--set", "train.n_step=0"]);
+    assert!(e.contains("train.n_step = 0: expected 1 to 8"), "{e}");
 }
 
 #[test]
