@@ -152,6 +152,18 @@ impl Episode {
         &self.rewards[t * k..(t + 1) * k]
     }
 
+    /// CA of the episode: the moves another agent stopped, one per agent
+    /// and step (a legal move whose agent did not change cell).
+    pub fn blocked_moves(&self) -> usize {
+        (0..self.len())
+            .map(|t| {
+                let (now, next) = (self.positions_at(t), self.positions_at(t + 1));
+                let moves = self.actions_at(t).iter().zip(now.iter().zip(next));
+                moves.filter(|(a, (p, q))| p == q && self.grid.apply(**p, **a).is_some_and(|to| to != **p)).count()
+            })
+            .sum()
+    }
+
     /// Memory held: the struct itself plus its heap buffers (by capacity).
     pub fn bytes(&self) -> usize {
         use std::mem::size_of;

@@ -68,7 +68,9 @@ fn rollout(instance: &Instance, max_steps: u32, greed: f64, seed: u64) -> (Episo
         seen.success = step.success;
     }
     assert_eq!(recorder.len() as u32, env.t());
-    (recorder.finish(&env), seen)
+    let episode = recorder.finish(&env);
+    assert_eq!(episode.blocked_moves(), env.metrics().ca as usize, "the episode's CA is the environment's");
+    (episode, seen)
 }
 
 #[test]
@@ -104,6 +106,13 @@ fn recorded_episode_is_the_rollout() {
         assert_eq!(episode.positions.capacity(), episode.positions.len());
     }
     assert!(solved >= 5 && cut >= 5, "both kinds of ending are exercised: {solved} solved, {cut} cut");
+    let collided = (0..40u64)
+        .filter(|&seed| {
+            let spec = WorldSpec { width: 12, height: 10, density: 0.2, agents: 1 + seed as usize % 6 };
+            rollout(&spec.generate(&mut Rng::derive(11, seed)).unwrap(), 48, 0.8, seed).0.blocked_moves() > 0
+        })
+        .count();
+    assert!(collided >= 5, "collisions are exercised: {collided} of 40 episodes have some");
 }
 
 #[test]

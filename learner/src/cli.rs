@@ -107,6 +107,18 @@ pub enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Draw learning curves as SVG: SR, CA, MS, loss and mean Q against
+    /// episodes and wall clock, the stage changes marked; one colour per
+    /// input, for comparing runs.
+    Plot {
+        /// Run folders (their curve.csv) or curve files.
+        #[arg(required = true)]
+        inputs: Vec<PathBuf>,
+        /// The SVG to write (default: curves.svg in the first run folder,
+        /// or the first curve file's name with .svg).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Print the default config as TOML.
     DefaultConfig,
     /// One actor process, as `cpl-actor run` (what `train` starts).

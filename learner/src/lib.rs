@@ -18,6 +18,7 @@
 //! - [`run_dir`]: the run folder: paths, persisted state, the curve.
 //! - [`stats`]: what the `Stats` service reports.
 //! - [`final_eval`]: the short greedy evaluation `train` ends with.
+//! - [`plot`]: learning curves as SVG (`cpl-learner plot`).
 //! - [`progress`]: the progress bar at a terminal, and the log writer that keeps clear of it.
 //! - [`train`]: the loop: limiter, broadcasts, stage switches, checkpoints.
 
@@ -28,6 +29,7 @@ pub mod endpoints;
 pub mod final_eval;
 pub mod ingest;
 pub mod losses;
+pub mod plot;
 pub mod progress;
 pub mod replay;
 pub mod replay_file;

@@ -104,6 +104,13 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Log { run, json } => cpl_learner::run_dir::print_log_summary(&run, json)?,
         Command::RunActor(args) => cpl_actor::serve::run_command(args)?,
+        Command::Plot { inputs, out } => {
+            let curves = inputs.iter().map(|p| cpl_learner::plot::Curve::read(p)).collect::<Result<Vec<_>>>()?;
+            let out = out.unwrap_or_else(|| cpl_learner::plot::default_out(&inputs[0]));
+            cpl_common::checkpoint::write_atomic(&out, cpl_learner::plot::svg(&curves).as_bytes())
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!("{}", out.display());
+        }
         Command::DefaultConfig => print!("{}", TrainConfig::default().to_documented_toml()?),
     }
     Ok(())

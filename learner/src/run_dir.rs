@@ -21,7 +21,11 @@ use cpl_common::checkpoint::sidecar_path;
 use crate::config::TrainConfig;
 use crate::ingest::Seen;
 
-pub const CURVE_HEADER: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
+pub const CURVE_HEADER: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds,collisions\n";
+
+/// The header before `collisions` (CA per episode) was added: a resumed
+/// run's curve gets the new header, its old rows one field short.
+const CURVE_HEADER_V1: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
 
 /// The run folder's paths.
 #[derive(Clone, Debug)]
@@ -73,6 +77,9 @@ impl RunDir {
     pub fn append_curve(&self, rows: &str) -> anyhow::Result<()> {
         let path = self.curve();
         let mut text = std::fs::read_to_string(&path).unwrap_or_else(|_| CURVE_HEADER.to_string());
+        if let Some(rows) = text.strip_prefix(CURVE_HEADER_V1) {
+            text = format!("{CURVE_HEADER}{rows}");
+        }
         text.push_str(rows);
         cpl_common::checkpoint::write_atomic(&path, text.as_bytes())?;
         Ok(())

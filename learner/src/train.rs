@@ -98,7 +98,8 @@ pub(crate) struct Run {
     pub(crate) seen: Seen,
     batch: Batch,
     last: UpdateStats,
-    recent: VecDeque<(bool, usize)>,
+    /// The latest episodes of the stage: success, length, CA.
+    recent: VecDeque<(bool, usize, usize)>,
     curve: String,
     started: Instant,
     seconds_before: f64,
@@ -149,7 +150,7 @@ impl Run {
         }
         self.progress.episodes += 1;
         self.progress.env_steps += ep.len() as u64;
-        self.recent.push_back((ep.success, ep.len()));
+        self.recent.push_back((ep.success, ep.len(), ep.blocked_moves()));
         if self.recent.len() > self.cfg.curriculum.success_window {
             self.recent.pop_front();
         }
@@ -187,34 +188,32 @@ impl Run {
     }
 
     pub(crate) fn success_rate(&self) -> f64 {
-        if self.recent.is_empty() {
-            0.0
-        } else {
-            self.recent.iter().filter(|r| r.0).count() as f64 / self.recent.len() as f64
-        }
+        self.recent_mean(|r| usize::from(r.0))
     }
 
-    fn mean_len(&self) -> f64 {
+    /// The mean over the recent episodes of `f`.
+    fn recent_mean(&self, f: impl Fn(&(bool, usize, usize)) -> usize) -> f64 {
         if self.recent.is_empty() {
             0.0
         } else {
-            self.recent.iter().map(|r| r.1 as f64).sum::<f64>() / self.recent.len() as f64
+            self.recent.iter().map(|r| f(r) as f64).sum::<f64>() / self.recent.len() as f64
         }
     }
 
     fn log_curve(&mut self) {
         let _ = writeln!(
             self.curve,
-            "{},{},{},{},{:.4},{:.1},{:.5},{:.3},{:.1}",
+            "{},{},{},{},{:.4},{:.1},{:.5},{:.3},{:.1},{:.2}",
             self.progress.episodes,
             self.curriculum.stage(),
             self.progress.updates,
             self.progress.env_steps,
             self.success_rate(),
-            self.mean_len(),
+            self.recent_mean(|r| r.1),
             self.last.loss,
             self.last.q_mean,
             self.seconds(),
+            self.recent_mean(|r| r.2),
         );
     }
 

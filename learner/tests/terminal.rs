@@ -170,4 +170,15 @@ fn off_a_terminal_there_is_no_bar_and_no_colour() {
     let lines = nonblank(&err);
     assert!(lines.len() >= 5 && lines.iter().all(|l| is_log(l)), "{err}");
     assert!(lines.iter().any(|l| l.contains("stage_episodes=") || l.contains("stage ended")), "{err}");
+    // The run's curves as a picture: every panel drawn, CA included.
+    let run = d.join("run");
+    let plot = Command::new(env!("CARGO_BIN_EXE_cpl-learner")).arg("plot").arg(&run).output().unwrap();
+    assert!(plot.status.success(), "{}", String::from_utf8_lossy(&plot.stderr));
+    let svg = std::fs::read_to_string(run.join("curves.svg")).unwrap();
+    assert_eq!(svg.matches(r#"class="panel""#).count(), 10);
+    assert_eq!(svg.matches(r#"<polyline class="curve" data-curve="run""#).count(), 10, "a line in every panel");
+    assert!(svg.matches(r#"class="stage""#).count() >= 2 * 2, "stages 2 and 3 marked in both SR panels at least");
+    let missing = Command::new(env!("CARGO_BIN_EXE_cpl-learner")).args(["plot", "/nonexistent/run"]).output().unwrap();
+    let e = String::from_utf8_lossy(&missing.stderr);
+    assert!(!missing.status.success() && e.contains("cannot read /nonexistent/run"), "{e}");
 }
