@@ -144,7 +144,7 @@ const PANEL_W: f64 = 440.0;
 const PANEL_H: f64 = 170.0;
 const LEFT: f64 = 60.0;
 const GAP_X: f64 = 50.0;
-const TOP: f64 = 70.0;
+const TOP: f64 = 84.0;
 const GAP_Y: f64 = 60.0;
 
 /// The SVG of `curves`.
@@ -169,7 +169,7 @@ pub fn svg(curves: &[Curve]) -> String {
         );
         x += 40.0 + 7.0 * c.name.chars().count() as f64;
     }
-    let _ = writeln!(s, r##"<text x="{LEFT}" y="50" fill="#555">dashed: a stage begins (stage number above the line)</text>"##);
+    let _ = writeln!(s, r##"<text x="{LEFT}" y="48" fill="#555">dashed: a stage begins (stage number above the line)</text>"##);
     for (row, (title, _, what)) in PANELS.iter().enumerate() {
         let y0 = TOP + row as f64 * (PANEL_H + GAP_Y);
         for (col, clock) in [false, true].into_iter().enumerate() {
@@ -337,11 +337,11 @@ mod tests {
         // Two stage changes per curve, in each of the ten panels.
         assert_eq!(svg.matches(r##"class="stage""##).count(), 2 * 2 * 10);
         assert_eq!(svg.matches(r##"class="legend""##).count(), 2);
-        // The SR panel's fixed 0..1 scale: 0.5 at mid-height of a 170 px panel at y=70.
+        // The SR panel's fixed 0..1 scale: 0.5 at mid-height of the panel.
         let sr = svg.split(r##"data-panel="SR" data-x="episodes""##).nth(1).unwrap();
         let line = sr.split(r##"data-curve="a" points=""##).nth(1).unwrap().split('"').next().unwrap();
         let ys: Vec<f64> = line.split(' ').map(|p| p.split(',').nth(1).unwrap().parse().unwrap()).collect();
-        assert_eq!(ys[1], 70.0 + 85.0);
+        assert_eq!(ys[1], TOP + PANEL_H / 2.0);
         assert!(!svg.contains("NaN"));
     }
 }
