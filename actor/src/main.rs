@@ -14,6 +14,7 @@ use cpl_common::WorldSpec;
 
 fn main() -> ExitCode {
     cpl_common::nets::single_threaded_candle_pool();
+    cpl_common::nets::keep_freed_memory();
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),

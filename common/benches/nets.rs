@@ -132,6 +132,10 @@ fn main() -> candle_core::Result<()> {
     let mut rows = Vec::new();
 
     let mut fast = Learner::new(&cpu, layout, &dev)?;
+    // The baseline first: glibc's allocator as it comes, then as the
+    // binaries set it (nets::keep_freed_memory cannot be undone).
+    rows.push(time("(a0) train step, glibc malloc defaults", ROUNDS, || fast.train_step(&b))?);
+    cpl_common::nets::keep_freed_memory();
     rows.push(time("(a) train step, cpu preset, im2col", ROUNDS, || fast.train_step(&b))?);
     rows.push(time("    forward_seq + loss only", ROUNDS, || fast.loss(&b).map(|_| ()))?);
     rows.push(time("    forward + backward", ROUNDS, || fast.loss(&b)?.backward().map(|_| ()))?);
@@ -199,6 +203,9 @@ fn main() -> candle_core::Result<()> {
     }
     let median =
         |prefix: &str| rows.iter().find(|r| r.name.starts_with(prefix)).map(|r| r.times_ms[r.times_ms.len() / 2]);
+    if let (Some(a0), Some(a)) = (median("(a0)"), median("(a)")) {
+        println!("keep_freed_memory on the train step: {a0:.1} -> {a:.1} ms ({:.2}x)", a0 / a);
+    }
     if let (Some(a), Some(c)) = (median("(a)"), median("(c)")) {
         println!("speedup of im2col over candle conv2d on the train step: {:.1}x", c / a);
     }

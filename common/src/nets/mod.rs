@@ -55,6 +55,27 @@ pub fn single_threaded_candle_pool() {
     }
 }
 
+/// Keeps freed memory in the process for the next allocation, instead of
+/// glibc's default of handing large blocks back to the kernel. A training
+/// step frees and reallocates the same few megabytes of activations and
+/// gradients every time; with the defaults each came back as fresh pages,
+/// and perf put about 15 % of the step in page faults, page clearing and
+/// TLB shootdowns. Measured back to back in one process (the `nets`
+/// bench's "(a0)" row against "(a)"): see docs/learning.md, "Speed". Call
+/// first thing in `main`; does nothing off glibc.
+pub fn keep_freed_memory() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only sets allocator parameters; called before other
+    // threads allocate.
+    unsafe {
+        // Blocks up to 32 MB (glibc's ceiling for this) come from the heap,
+        // and the heap is not trimmed below 1 GB of free space.
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 /// What is wrong with a network config.
 #[derive(Debug, thiserror::Error, PartialEq)]
 pub enum NetsError {
