@@ -52,6 +52,11 @@ pub enum Command {
         /// Exploration rate of a checkpoint: policy, in [0, 1] (default 0: greedy).
         #[arg(long)]
         epsilon: Option<f64>,
+        /// Start a checkpoint: policy's LSTM states afresh every N steps
+        /// (training sees replay.seq_len-step sequences; this measures
+        /// whether the network leans on longer memory).
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        lstm_reset: Option<u32>,
         /// Directory of {agents}_{density}_{id}.map/.scen pairs.
         #[arg(long)]
         instances: PathBuf,

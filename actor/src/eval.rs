@@ -10,7 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
 use crate::instances::{InstanceError, InstanceFile, LoadedInstance, load_all, parse_name};
-use crate::policy::{LearnedError, PolicySpec};
+use crate::policy::{LearnedError, LearnedOptions, PolicySpec};
 use crate::result::{ResultHeader, result_text};
 use crate::rollout::rollout;
 use crate::summary::SUMMARY_FILES;
@@ -24,8 +24,8 @@ pub struct EvalOptions {
     /// Base seed of the policies' randomness; each instance derives its own
     /// from this and its name, so a result does not depend on the filter.
     pub seed: u64,
-    /// Exploration rate of a learned policy during evaluation (0: greedy).
-    pub epsilon: f64,
+    /// How a learned policy acts (greedy by default).
+    pub learned: LearnedOptions,
     /// Show a progress bar on standard error.
     pub progress: bool,
 }
@@ -140,7 +140,7 @@ fn policy_err(opts: &EvalOptions, e: &LearnedError) -> EvalError {
 /// Builds one policy up front, so a bad checkpoint or a team too large for
 /// it is reported before any work is spent.
 fn check_policy(instances: &[LoadedInstance], opts: &EvalOptions) -> Result<(), EvalError> {
-    let probe = opts.policy.build(opts.epsilon).map_err(|e| policy_err(opts, &e))?;
+    let probe = opts.policy.build(opts.learned).map_err(|e| policy_err(opts, &e))?;
     if let Some(max) = probe.max_agents()
         && let Some(f) = instances.iter().map(|l| &l.file).find(|f| f.agents > max)
     {
@@ -165,7 +165,7 @@ fn run(instances: &[LoadedInstance], opts: &EvalOptions, out: &Path) -> Result<V
     let results = instances
         .par_iter()
         .map_init(
-            || opts.policy.build(opts.epsilon),
+            || opts.policy.build(opts.learned),
             |policy, LoadedInstance { file, instance }| {
                 let policy = policy.as_mut().map_err(|e| policy_err(opts, e))?;
                 let seed = instance_seed(opts.seed, &file.name);

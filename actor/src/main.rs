@@ -8,7 +8,7 @@ use cpl_actor::cli::{Cli, Command};
 use cpl_actor::eval::{EvalOptions, evaluate_into_fresh};
 use cpl_actor::generate::generate;
 use cpl_actor::instances::{Filter, select};
-use cpl_actor::policy::PolicySpec;
+use cpl_actor::policy::{LearnedOptions, PolicySpec};
 use cpl_actor::summary::{Reference, summarize, write_summaries};
 use cpl_common::WorldSpec;
 
@@ -45,6 +45,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval {
             policy,
             epsilon,
+            lstm_reset,
             instances,
             agents,
             densities,
@@ -79,7 +80,11 @@ fn run(cli: Cli) -> Result<()> {
                 tracing::warn!("skipping an invalid instance: {e}");
             }
             tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
-            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, epsilon, progress: !quiet };
+            if lstm_reset.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
+                bail!("--lstm-reset applies only to checkpoint: policies (a learned network); {policy} has no memory");
+            }
+            let learned = LearnedOptions { epsilon, lstm_reset };
+            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet };
             let started = std::time::Instant::now();
             let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;
             if let Some(n) = render {

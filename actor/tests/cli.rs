@@ -251,6 +251,31 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     );
 }
 
+/// `--lstm-reset N` starts the LSTM states afresh every N steps: past the
+/// step cap it changes nothing, every step it changes the episodes.
+#[test]
+fn lstm_reset_changes_only_what_it_reaches() {
+    let worlds = tmp("lstm-worlds");
+    ok(&["generate", "--size", "20", "--density", "0.1", "--agents", "8", "--count", "12", "--seed", "5", "--out", s(&worlds)]);
+    let policy = format!("checkpoint:{}", s(&repo().join("models/cpl-8.safetensors")));
+    let run = |name: &str, extra: &[&str]| {
+        let out = tmp(name);
+        let mut args = vec!["eval", "--policy", &policy, "--instances", s(&worlds), "--out", s(&out), "--quiet"];
+        args.extend_from_slice(extra);
+        ok(&args);
+        names_in(&out)
+            .iter()
+            .filter(|n| n.ends_with(".txt"))
+            .map(|n| std::fs::read_to_string(out.join(n)).unwrap().lines().filter(|l| !l.starts_with("comp_time=")).collect::<Vec<_>>().join("\n"))
+            .collect::<Vec<_>>()
+    };
+    let plain = run("lstm-plain", &[]);
+    assert_eq!(plain.len(), 12);
+    assert_eq!(run("lstm-never", &["--lstm-reset", "256"]), plain, "a reset at the cap never happens");
+    let every = run("lstm-every", &["--lstm-reset", "1"]);
+    assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "no memory at all changes episodes");
+}
+
 /// The files in `dir`, sorted.
 fn names_in(dir: &Path) -> Vec<String> {
     let mut names: Vec<String> =
@@ -366,6 +391,10 @@ fn eval_and_generate_flags_are_checked() {
     }
     let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--epsilon", "1.5"]);
     assert!(e.contains("--epsilon 1.5: expected a number in [0, 1]"), "{e}");
+    let e = eval(&["--policy", "pibt", "--lstm-reset", "24"]);
+    assert!(e.contains("--lstm-reset applies only to checkpoint: policies"), "{e}");
+    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--lstm-reset", "0"]);
+    assert!(e.contains("invalid value '0' for '--lstm-reset <N>'"), "{e}");
     let e = eval(&["--policy", "pibt", "--threads", "0"]);
     assert!(e.contains("invalid value '0' for '--threads <THREADS>'") && e.contains("1.."), "{e}");
     let e = eval(&["--policy", "pibt", "--agents", "-3"]);

@@ -38,7 +38,7 @@ pub fn final_eval(cfg: &TrainConfig, checkpoint: &Path, stage: u8) -> Result<Str
         policy: PolicySpec::Checkpoint(checkpoint.to_path_buf()),
         max_steps: cfg.env.max_steps,
         seed: 0,
-        epsilon: 0.0,
+        learned: Default::default(),
         progress: false,
     };
     let results = evaluate(&files, &opts, &root.join("results")).context("evaluating the final network")?;

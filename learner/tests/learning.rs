@@ -67,7 +67,7 @@ fn evaluate_on(checkpoint: &Path, worlds: &Path, out: &Path, max_steps: u32, eps
         policy: PolicySpec::Checkpoint(checkpoint.to_path_buf()),
         max_steps,
         seed: 0,
-        epsilon,
+        learned: cpl_actor::policy::LearnedOptions { epsilon, ..Default::default() },
         progress: false,
     };
     let results = evaluate(&files, &opts, out).unwrap();

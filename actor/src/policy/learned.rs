@@ -6,15 +6,17 @@ use std::path::Path;
 
 use cpl_common::{Action, AgentIndex, Env, Rng};
 
-use super::Policy;
+use super::{LearnedOptions, Policy};
 use super::network::{NetworkDriver, greedy_legal};
 use cpl_common::checkpoint::{CheckpointError, read_checkpoint};
 
 pub struct Learned {
     driver: NetworkDriver,
     index: AgentIndex,
-    epsilon: f64,
+    opts: LearnedOptions,
     rng: Rng,
+    /// Steps taken in the episode.
+    steps: u32,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -26,12 +28,12 @@ pub enum LearnedError {
 }
 
 impl Learned {
-    pub fn load(path: &Path, epsilon: f64) -> Result<Learned, LearnedError> {
+    pub fn load(path: &Path, opts: LearnedOptions) -> Result<Learned, LearnedError> {
         let (sidecar, bytes) = read_checkpoint(path)?;
         let driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
             .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
         let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
-        Ok(Learned { driver, index, epsilon, rng: Rng::new(0) })
+        Ok(Learned { driver, index, opts, rng: Rng::new(0), steps: 0 })
     }
 
 }
@@ -39,16 +41,25 @@ impl Learned {
 impl Policy for Learned {
     fn reset(&mut self, env: &Env, seed: u64) {
         self.rng = Rng::new(seed);
+        self.steps = 0;
         // The harness checks team sizes before running (see `eval`), so a
         // failure here is a bug, not bad input.
         self.driver.reset(env).expect("observer for a validated instance");
     }
 
     fn act(&mut self, env: &Env, actions: &mut [Action]) {
+        if let Some(n) = self.opts.lstm_reset
+            && self.steps > 0
+            && self.steps.is_multiple_of(n)
+        {
+            self.driver.forget(env.num_agents()).expect("a fresh LSTM state of a validated shape");
+        }
+        self.steps += 1;
+        let epsilon = self.opts.epsilon;
         let q = self.driver.q_values(env, self.index).expect("network step on validated shapes");
         for (i, a) in actions.iter_mut().enumerate() {
             let legal = env.legal_actions(i);
-            *a = if self.epsilon > 0.0 && self.rng.unit_f64() < self.epsilon {
+            *a = if epsilon > 0.0 && self.rng.unit_f64() < epsilon {
                 let choices: Vec<Action> = Action::ALL.into_iter().filter(|a| legal[a.index()]).collect();
                 choices[self.rng.below(choices.len() as u32) as usize]
             } else {

@@ -52,16 +52,28 @@ pub enum PolicySpec {
 impl PolicySpec {
     pub const NAMES: &'static str = "random, greedy, pibt, checkpoint:PATH";
 
-    /// A fresh policy of this kind; `epsilon` is the exploration rate of a
-    /// learned policy (0 for greedy) and is ignored by the others.
-    pub fn build(&self, epsilon: f64) -> Result<Box<dyn Policy>, LearnedError> {
+    /// A fresh policy of this kind; `learned` applies to a learned policy
+    /// and is ignored by the others.
+    pub fn build(&self, learned: LearnedOptions) -> Result<Box<dyn Policy>, LearnedError> {
         Ok(match self {
             PolicySpec::Random => Box::new(RandomLegal::default()),
             PolicySpec::Greedy => Box::new(Greedy::default()),
             PolicySpec::Pibt => Box::new(Pibt::default()),
-            PolicySpec::Checkpoint(path) => Box::new(Learned::load(path, epsilon)?),
+            PolicySpec::Checkpoint(path) => Box::new(Learned::load(path, learned)?),
         })
     }
+}
+
+/// How a learned policy acts.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LearnedOptions {
+    /// Exploration rate (0: greedy).
+    pub epsilon: f64,
+    /// Start every agent's LSTM state afresh every this many steps (None:
+    /// one state through the episode). Training sees sequences of
+    /// `replay.seq_len` steps; this measures whether the network relies on
+    /// memory longer than that.
+    pub lstm_reset: Option<u32>,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]

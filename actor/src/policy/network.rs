@@ -60,6 +60,12 @@ impl NetworkDriver {
         Ok(())
     }
 
+    /// Zeroes every agent's LSTM state mid-episode (`k` agents).
+    pub fn forget(&mut self, k: usize) -> Result<(), NetworkError> {
+        self.state = Some(self.net.initial_state(k, &self.device)?);
+        Ok(())
+    }
+
     /// Q-values of every agent for the current state, `Action::COUNT` per
     /// agent, advancing the LSTM states.
     pub fn q_values(&mut self, env: &Env, index: AgentIndex) -> Result<&[f32], NetworkError> {
