@@ -33,7 +33,7 @@ use crate::instances::parse_name;
 use crate::policy::PolicySpec;
 use crate::result::{ResultFile, read_result};
 
-pub use draw::{HOLD_STEPS, Style, agent_colour, animated_svg, still_svg};
+pub use draw::{HOLD_STEPS, Style, agent_colour, animated_svg, still_svg, xml_escape};
 
 /// `cpl-actor render`'s flags.
 #[derive(Clone, Debug, clap::Args)]

@@ -7,6 +7,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result, bail};
+use cpl_actor::render::xml_escape as escape;
 
 /// One run's curve: the rows of its `curve.csv`.
 #[derive(Clone, Debug)]
@@ -134,10 +135,6 @@ fn label(v: f64) -> String {
         let s = format!("{v:.3}");
         s.trim_end_matches('0').trim_end_matches('.').to_string()
     }
-}
-
-fn escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
 
 const PANEL_W: f64 = 440.0;

@@ -287,8 +287,9 @@ fn caption(ep: &Episode) -> String {
     s
 }
 
-fn escape(text: &str) -> String {
-    text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+/// `text` safe inside an SVG/XML element or a double-quoted attribute.
+pub fn xml_escape(text: &str) -> String {
+    text.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
 
 /// The loop's timing: every timestep, then the last one held.
@@ -368,7 +369,7 @@ pub fn animated_svg(ep: &Episode, style: &Style) -> String {
     let (c, band, k, last) = (lay.c, lay.band, ep.agents(), ep.timesteps() - 1);
     let mut s = String::with_capacity(16 * 1024);
     open_svg(&mut s, lay.width, lay.height);
-    let _ = write!(s, "<title>{}</title>", escape(&caption(ep)));
+    let _ = write!(s, "<title>{}</title>", xml_escape(&caption(ep)));
     lay.board(&mut s);
     for i in 0..k {
         // The trail is dashed as long as itself and shifted, so exactly the
@@ -433,7 +434,7 @@ pub fn animated_svg(ep: &Episode, style: &Style) -> String {
     if number_end + char_w * (1.0 + with_caption.chars().count() as f64) <= lay.width {
         tail = with_caption;
     }
-    let _ = write!(s, r#"</g></g><text x="{}" y="{baseline}">{}</text></g>"#, n(number_end + char_w), escape(&tail));
+    let _ = write!(s, r#"</g></g><text x="{}" y="{baseline}">{}</text></g>"#, n(number_end + char_w), xml_escape(&tail));
     s.push_str("</svg>\n");
     s
 }
