@@ -1,19 +1,16 @@
 //! Black-box tests of the `cpl-learner` binary: config refusals, a tiny
 //! run end to end, and resuming it.
 
-use std::path::PathBuf;
+mod support;
+
 use std::process::{Command, Output};
+
+use support::{tiny_config, tmp};
 
 fn learner(args: &[&str]) -> Output {
     Command::new(env!("CARGO_BIN_EXE_cpl-learner")).args(args).env("RUST_LOG", "warn").output().unwrap()
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cpl-learner-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 fn stderr_of(args: &[&str]) -> String {
     let out = learner(args);
@@ -21,17 +18,6 @@ fn stderr_of(args: &[&str]) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-/// A config of tiny worlds written to `d/name`, with these lines in its
-/// `[curriculum]` and `[run]` tables; and its run folder, `d/run`.
-fn tiny_config(d: &std::path::Path, name: &str, curriculum: &str, run: &str) -> (PathBuf, PathBuf) {
-    let (cfg, out) = (d.join(name), d.join("run"));
-    let text = format!(
-        "[env]\nsize = 8\nagents = 2\nmax_steps = 16\n[replay]\nbatch = 4\nseq_len = 4\nburn_in = 2\nwarmup_steps = 20\n\
-         [curriculum]\n{curriculum}\n[run]\nout_dir = {out:?}\n{run}\n"
-    );
-    std::fs::write(&cfg, text).unwrap();
-    (cfg, out)
-}
 
 /// A field of the learner state in `out`'s checkpoint sidecar.
 fn progress(out: &std::path::Path, field: &str) -> serde_json::Value {

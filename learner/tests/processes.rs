@@ -2,6 +2,8 @@
 //! `cpl-actor run`, killed, restarted and fed bad input, observed only
 //! from outside (the `Stats` service, the run folder, the exit codes).
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -11,16 +13,10 @@ use cpl_common::transport::grpc::{GrpcClientOptions, get_stats};
 use cpl_common::transport::stats::StatsSnapshot;
 use cpl_common::transport::{LogMark, PROTOCOL_VERSION, RejectReason, TransportKind};
 use cpl_learner::config::TrainConfig;
+use support::tmp;
 
 /// Generous: only a hang should hit it (the machine is shared and slow).
 const PATIENCE: Duration = Duration::from_secs(90);
-
-fn dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cpl-processes-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
 
 /// Tiny worlds, stage 1 only, frequent checkpoints: a run that keeps
 /// going for as long as a test needs.
@@ -163,7 +159,7 @@ fn shm_name(test: &str) -> String {
 /// Kills an actor over `via` beside a steady one over each transport.
 fn a_killed_actor(via: TransportKind) {
     let name = format!("kill-actor-{via}");
-    let root = dir(&name);
+    let root = tmp(&name);
     let shm = shm_name(&name);
     let (learner, url) = serve(&root, &["--shm", &shm], &[], "1");
     let target = |kind: TransportKind| match kind {
@@ -215,7 +211,7 @@ fn a_killed_shm_actor_is_marked_gone_a_new_one_joins_and_nothing_acknowledged_is
 
 #[test]
 fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back() {
-    let root = dir("kill-learner");
+    let root = tmp("kill-learner");
     let shm = shm_name("kill-learner");
     let (mut learner, url) = serve(&root, &["--shm", &shm], &[], "1");
     let port = url.rsplit(':').next().unwrap().to_string();
@@ -259,7 +255,7 @@ fn join_request(protocol: u32) -> pb::JoinRequest {
 
 #[test]
 fn bad_messages_and_mismatched_actors_are_refused_with_reasons_and_the_learner_goes_on() {
-    let root = dir("bad-input");
+    let root = tmp("bad-input");
     let (learner, url) = serve(&root, &[], &[], "1");
     let _good = actor(&root, "good", &["--learner", &url], &[]);
     wait_for(&url, "a good actor delivering", &learner, |s| accepted(s) >= 2);
@@ -327,7 +323,7 @@ fn bad_messages_and_mismatched_actors_are_refused_with_reasons_and_the_learner_g
 
 #[test]
 fn a_token_guards_the_learner_but_not_its_stats() {
-    let root = dir("token");
+    let root = tmp("token");
     let (learner, url) = serve(&root, &[], &[("CPL_TOKEN", "sesame")], "1");
     // Stats and health answer without it.
     stats(&url);
@@ -349,7 +345,7 @@ fn a_token_guards_the_learner_but_not_its_stats() {
 
 #[test]
 fn tls_with_a_certificate_the_test_makes() {
-    let root = dir("tls");
+    let root = tmp("tls");
     let key = rcgen::generate_simple_self_signed(vec!["localhost".to_string()]).unwrap();
     let (cert, pem) = (root.join("cert.pem"), root.join("key.pem"));
     std::fs::write(&cert, key.cert.pem()).unwrap();
@@ -380,7 +376,7 @@ fn raw_shm_verdict(run: &str, bytes: &[u8]) -> cpl_common::transport::Verdict {
 #[test]
 fn bad_episodes_over_shared_memory_are_dropped_and_counted_and_the_learner_goes_on() {
     use cpl_common::transport::Verdict;
-    let root = dir("bad-shm");
+    let root = tmp("bad-shm");
     let shm = shm_name("bad-shm");
     let (learner, url) = serve(&root, &["--shm", &shm], &[], "1");
     let _good = actor(&root, "good", &["--shm", &shm], &[]);

@@ -2,27 +2,18 @@
 //! in a real terminal (tmux), its screen read back while it runs and after.
 //! Needs `tmux` (`.ci/run` installs it).
 
+mod support;
+
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cpl-learner-terminal-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use support::{tiny_config, tmp};
 
-/// A config of tiny worlds whose run takes a few seconds, and its run folder.
+/// A config of tiny worlds whose run takes a few seconds (its run folder is
+/// `d/run`).
 fn config(d: &Path) -> PathBuf {
-    let cfg = d.join("c.toml");
-    let text = format!(
-        "[env]\nsize = 8\nagents = 2\nmax_steps = 16\n[replay]\nbatch = 4\nseq_len = 4\nburn_in = 2\nwarmup_steps = 20\n\
-         [curriculum]\nstage1_episodes = 300\nstage2_episodes = 100\nstage3_episodes = 100\n[run]\nout_dir = {:?}\n",
-        d.join("run")
-    );
-    std::fs::write(&cfg, text).unwrap();
-    cfg
+    tiny_config(d, "c.toml", "stage1_episodes = 300\nstage2_episodes = 100\nstage3_episodes = 100", "").0
 }
 
 /// A tmux server of this test's own, with one window of `width` columns.
