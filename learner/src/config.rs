@@ -92,6 +92,19 @@ pub struct LearnConfig {
     /// mixer's large early TD errors out of the inherited agent network; not
     /// yet measured (docs/learning.md).
     pub mixer_warmup_updates: u64,
+    /// Stage 3: the agent network keeps its Adam moments (and their step
+    /// counts) from stage 2, and the mixer joins with fresh ones. Off (the
+    /// default, as a new QMIX learner would start): one fresh Adam over
+    /// both.
+    pub keep_agent_moments: bool,
+    /// Stage 3: the agent network's learning rate as a multiple of `lr`
+    /// (the mixer's stays `lr`; 1 as in the paper).
+    pub stage3_agent_lr_scale: f64,
+    /// Stage 3: adds the stage-2 loss (Eq. 2, the agents' individual TD
+    /// errors on their own rewards) times this weight to the QMIX loss, so
+    /// the agent network keeps its individual values while the mixer
+    /// learns the team's. 0: QMIX alone, as in the paper.
+    pub individual_td_weight: f64,
     /// TD loss: 0 for the paper's squared error, else the Huber loss with
     /// this threshold (quadratic within it, linear beyond).
     pub huber: f64,
@@ -142,6 +155,9 @@ impl Default for LearnConfig {
             huber: 0.0,
             n_step: 1,
             mixer_warmup_updates: 0,
+            keep_agent_moments: false,
+            stage3_agent_lr_scale: 1.0,
+            individual_td_weight: 0.0,
             epsilon: 0.05,
             epsilon_start: 0.05,
             epsilon_anneal_episodes: 0,
@@ -474,7 +490,11 @@ impl TrainConfig {
                 return bad(format!("{name} = {v}: expected [0, 1]"));
             }
         }
-        for (name, v) in [("train.grad_clip", t.grad_clip), ("train.updates_per_step", t.updates_per_step)] {
+        for (name, v) in [
+            ("train.grad_clip", t.grad_clip),
+            ("train.updates_per_step", t.updates_per_step),
+            ("train.stage3_agent_lr_scale", t.stage3_agent_lr_scale),
+        ] {
             if !(v > 0.0 && v.is_finite()) {
                 return bad(format!("{name} = {v}: expected a positive number"));
             }
@@ -483,6 +503,9 @@ impl TrainConfig {
             if v == 0 {
                 return bad(format!("{name} = 0: expected at least 1"));
             }
+        }
+        if !(t.individual_td_weight >= 0.0 && t.individual_td_weight.is_finite()) {
+            return bad(format!("train.individual_td_weight = {}: expected 0 or more", t.individual_td_weight));
         }
         let counted = r.seq_len - r.burn_in;
         if !(1..=counted).contains(&t.n_step) {

@@ -673,6 +673,91 @@ mod tests {
         assert_ne!(one[3], three[3], "stage 3");
     }
 
+    /// A run taken through its 2 stage-1 and 3 stage-2 episodes, with one
+    /// stage-1 update and two in stage 2, as `set` configures it: at the
+    /// start of stage 3 unless `set` ends the curriculum at stage 2.
+    fn through_stage_two(name: &str, set: impl FnOnce(&mut TrainConfig)) -> Run {
+        let mut cfg = config(name);
+        set(&mut cfg);
+        let mut run = Run::open(cfg, Start::New).unwrap();
+        run.accept(episode(1, 1, 1)).unwrap();
+        run.update().unwrap();
+        run.accept(episode(1, 1, 2)).unwrap();
+        for seed in 4..6 {
+            run.accept(episode(2, 3, seed)).unwrap();
+            run.update().unwrap();
+        }
+        run.accept(episode(2, 3, 6)).unwrap();
+        run
+    }
+
+    fn at_stage_three(name: &str, set: impl FnOnce(&mut TrainConfig)) -> Run {
+        let run = through_stage_two(name, set);
+        assert_eq!(run.curriculum.stage(), 3);
+        run
+    }
+
+    /// Deep copies of the trainer's checkpoint tensors whose name starts
+    /// with `prefix`, in name order, flattened.
+    fn tensors(run: &Run, prefix: &str) -> Vec<(String, Vec<f32>)> {
+        let all = run.trainer.checkpoint_tensors().unwrap().into_iter();
+        let mut all: Vec<_> = all.filter(|(n, _)| n.starts_with(prefix)).collect();
+        all.sort_by(|a, b| a.0.cmp(&b.0));
+        let flat = |t: candle_core::Tensor| {
+            t.to_dtype(candle_core::DType::F32).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        all.into_iter().map(|(n, t)| (n, flat(t))).collect()
+    }
+
+    #[test]
+    fn stage_three_can_keep_the_agents_moments_and_scale_their_rate() {
+        let moments = |keep| {
+            let run = at_stage_three(&format!("moments-{keep}"), |c| c.train.keep_agent_moments = keep);
+            (tensors(&run, "adam/adam.m.agent."), tensors(&run, "adam/adam.t."))
+        };
+        // The moments stage 2 left: the same run, ending there.
+        let ends_at_two = through_stage_two("moments-stage2", |c| c.curriculum.last_stage = 2);
+        let stage2 = tensors(&ends_at_two, "adam/adam.m.agent.");
+        let (kept, counts) = moments(true);
+        assert!(stage2.iter().any(|(_, m)| m.iter().any(|&x| x != 0.0)), "stage 2 moved the moments");
+        assert_eq!(kept, stage2, "kept across the switch");
+        for (name, t) in &counts {
+            let want = if name.starts_with("adam/adam.t.agent.") { 3 } else { 0 };
+            assert_eq!(t, &[want as f32], "{name}: 3 agent updates before stage 3, none of the mixer");
+        }
+        let (fresh, _) = moments(false);
+        assert!(fresh.iter().all(|(_, m)| m.iter().all(|&x| x == 0.0)), "the paper's switch starts Adam afresh");
+
+        // The first stage-3 step of the agent network, at full and half rate.
+        let step = |scale: f64| {
+            let mut run = at_stage_three(&format!("rate-{scale}"), |c| c.train.stage3_agent_lr_scale = scale);
+            let (agent0, mixer0) = (tensors(&run, "agent."), tensors(&run, "mixer."));
+            run.update().unwrap();
+            let delta = |a: Vec<(String, Vec<f32>)>, b: Vec<(String, Vec<f32>)>| {
+                let each = a.iter().zip(&b).flat_map(|(x, y)| x.1.iter().zip(&y.1).map(|(p, q)| (p - q).abs()));
+                each.fold(0f32, f32::max)
+            };
+            (delta(agent0, tensors(&run, "agent.")), delta(mixer0, tensors(&run, "mixer.")))
+        };
+        let ((agent1, mixer1), (agent_half, mixer_half)) = (step(1.0), step(0.5));
+        assert!(agent1 > 0.0 && mixer1 > 0.0);
+        assert!((agent_half / agent1 - 0.5).abs() < 1e-3, "agent step {agent_half} at half rate, {agent1} at full");
+        assert!((mixer_half / mixer1 - 1.0).abs() < 1e-3, "the mixer's rate stays: {mixer_half} vs {mixer1}");
+    }
+
+    #[test]
+    fn the_individual_td_term_adds_to_stage_three_loss_linearly() {
+        let first_loss = |w: f64| {
+            let mut run = at_stage_three(&format!("aux-{w}"), |c| c.train.individual_td_weight = w);
+            run.update().unwrap();
+            run.last.loss as f64
+        };
+        let (l0, l1, l2) = (first_loss(0.0), first_loss(1.0), first_loss(2.0));
+        let individual = l1 - l0;
+        assert!(individual > 1e-4, "the individual term adds a positive loss: {l0} -> {l1}");
+        assert!(((l2 - l0) - 2.0 * individual).abs() < 1e-3 * l2.abs().max(1.0), "{l0} {l1} {l2}");
+    }
+
     #[test]
     fn stage_hand_overs_keep_weights_and_stage_two_replay() {
         let mut run = Run::open(config("handover"), Start::New).unwrap();

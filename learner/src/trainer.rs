@@ -171,15 +171,26 @@ impl Trainer {
     }
 
     /// Prepares for `stage`: stage 3 trains the mixer with the agent
-    /// network, so its optimiser takes both (fresh moments for the pair).
+    /// network, so its optimiser takes both: fresh moments for the pair, or
+    /// (`keep_agent_moments`) the agent's kept and the mixer's fresh; the
+    /// agent's rate scaled by `stage3_agent_lr_scale`.
     pub fn begin_stage(&mut self, stage: u8) -> Result<()> {
         let want_mixer = stage == 3;
         if want_mixer != self.adam_with_mixer {
-            let mut vars = sorted_vars(&self.agent.vars);
-            if want_mixer {
-                vars.extend(sorted_vars(&self.mixer.vars));
+            let config = AdamConfig { lr: self.learn.lr, ..AdamConfig::default() };
+            if want_mixer && self.learn.keep_agent_moments {
+                self.adam.extend(sorted_vars(&self.mixer.vars))?;
+            } else {
+                let mut vars = sorted_vars(&self.agent.vars);
+                if want_mixer {
+                    vars.extend(sorted_vars(&self.mixer.vars));
+                }
+                self.adam = Adam::new(vars, config)?;
             }
-            self.adam = Adam::new(vars, AdamConfig { lr: self.learn.lr, ..AdamConfig::default() })?;
+            if want_mixer {
+                let scale = self.learn.stage3_agent_lr_scale;
+                self.adam.set_lr_scale(|name| name.starts_with(&format!("{AGENT}.")).then_some(scale));
+            }
             self.adam_with_mixer = want_mixer;
         }
         Ok(())
@@ -214,7 +225,9 @@ impl Trainer {
         let q_taken = chosen(&q, &actions)?; // [b*k, t]
         let next = next_values(&q, &q_target, &masks, self.learn.double_q)?.detach(); // [b*k, t]
 
-        let loss = if stage < 3 {
+        // Eq. 2, the agents' own TD errors on their own rewards: the loss of
+        // stages 1-2, and stage 3's auxiliary term.
+        let individual = || -> Result<Tensor> {
             let rewards = tensor(&batch.rewards, (b, t, k), dev)?.permute((0, 2, 1))?.reshape((b * k, t))?;
             let per_agent = |x: &Tensor| x.unsqueeze(1)?.broadcast_as((b, k, t))?.reshape((b * k, t));
             let mut done = per_agent(&terminal)?;
@@ -227,7 +240,10 @@ impl Trainer {
             }
             let y = self.target(&rewards, &done, &next, &per_agent(&loss_mask)?)?;
             // Eq. 2 sums the agents' squared TD errors; average over steps.
-            masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted, self.learn.huber)?
+            masked_td_loss(&q_taken, &y, &per_agent(&loss_mask)?, steps_counted, self.learn.huber)
+        };
+        let loss = if stage < 3 {
+            individual()?
         } else {
             let (hh, ww) = batch.grid_hw;
             let states = tensor(&batch.states, (b, t1, STATE_CHANNELS, hh, ww), dev)?;
@@ -239,7 +255,9 @@ impl Trainer {
             let team = tensor(&batch.team_rewards, (b * t,), dev)?;
             let rows = |x: &Tensor| x.reshape((b, t));
             let y = self.target(&rows(&team)?, &terminal, &rows(&next_tot)?, &loss_mask)?.reshape((b * t,))?;
-            masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted, self.learn.huber)?
+            let qmix = masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted, self.learn.huber)?;
+            let w = self.learn.individual_td_weight;
+            if w > 0.0 { (qmix + (individual()? * w)?)? } else { qmix }
         };
 
         let mut grads = loss.backward()?;

@@ -19,11 +19,18 @@
 //! on the grid size; [`Readout::Flatten`] keeps the positions, with heads
 //! sized from `(H, W)` at construction (`H' * W' * C'` inputs each).
 //!
+//! Sum skip ([`MixerConfig::sum_skip`], off by default): `Q_tot = sum_i Q_i
+//! + mixer(Q, s)`, with the mixer's output heads (`w2`, `b2.out`) drawn at
+//! [`SKIP_INIT_SCALE`] of their usual range, so a fresh mixer starts as a
+//! plain sum of the agents' values (VDN) and learns the rest. Still
+//! monotonic: every `dQ_tot / dQ_i` is 1 plus a non-negative term.
+//!
 //! Weights, under the caller's prefix (`vb.pp("mixer")`): `trunk.conv1..`
 //! (shared) or `w1.trunk.conv1..`, `b1.trunk..`, `w2.trunk..`,
 //! `b2.trunk..` (per head); heads `w1`, `b1`, `w2`, `b2.hidden`, `b2.out`.
 
 use candle_core::{Module, Result, Tensor};
+use candle_nn::init::Init;
 use candle_nn::{Linear, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -68,6 +75,24 @@ pub struct MixerConfig {
     pub readout: Readout,
     /// Convolution kernel, as in the agent network.
     pub conv: ConvImpl,
+    /// Adds the plain sum of the agents' Q-values to the mixer's output,
+    /// and starts the mixer's own output near 0 (see the module doc). Off:
+    /// QMIX as the paper has it.
+    pub sum_skip: bool,
+}
+
+/// With [`MixerConfig::sum_skip`], the output heads' initial range as a
+/// fraction of candle's default for a linear layer.
+pub const SKIP_INIT_SCALE: f64 = 0.01;
+
+/// A linear layer drawn uniformly within `scale / sqrt(inputs)` (candle's
+/// bias range; its weights' Kaiming range is of the same order).
+fn small_linear(inputs: usize, outputs: usize, scale: f64, vb: VarBuilder) -> Result<Linear> {
+    let bound = scale / (inputs as f64).sqrt();
+    let init = Init::Uniform { lo: -bound, up: bound };
+    let weight = vb.get_with_hints((outputs, inputs), "weight", init)?;
+    let bias = vb.get_with_hints(outputs, "bias", init)?;
+    Ok(Linear::new(weight, Some(bias)))
 }
 
 impl Default for MixerConfig {
@@ -78,6 +103,7 @@ impl Default for MixerConfig {
             trunks: Trunks::Shared,
             readout: Readout::Mean,
             conv: ConvImpl::Im2col,
+            sum_skip: false,
         }
     }
 }
@@ -109,6 +135,7 @@ pub struct Mixer {
     embed: usize,
     agents: usize,
     state_shape: (usize, usize, usize),
+    sum_skip: bool,
 }
 
 impl Mixer {
@@ -135,17 +162,22 @@ impl Mixer {
             Readout::Flatten => h * w * c,
         };
         let e = cfg.embed;
+        let head = |inputs, outputs, vb: VarBuilder| match cfg.sum_skip {
+            true => small_linear(inputs, outputs, SKIP_INIT_SCALE, vb),
+            false => candle_nn::linear(inputs, outputs, vb),
+        };
         Ok(Mixer {
             trunks,
             readout: cfg.readout,
             w1: candle_nn::linear(features, agents * e, vb.pp("w1"))?,
             b1: candle_nn::linear(features, e, vb.pp("b1"))?,
-            w2: candle_nn::linear(features, e, vb.pp("w2"))?,
+            w2: head(features, e, vb.pp("w2"))?,
             b2_hidden: candle_nn::linear(features, e, vb.pp("b2").pp("hidden"))?,
-            b2_out: candle_nn::linear(e, 1, vb.pp("b2").pp("out"))?,
+            b2_out: head(e, 1, vb.pp("b2").pp("out"))?,
             embed: e,
             agents,
             state_shape: (state_channels, height, width),
+            sum_skip: cfg.sum_skip,
         })
     }
 
@@ -182,7 +214,8 @@ impl Mixer {
         let hidden = agent_qs.reshape((b, 1, k))?.matmul(&w1)?.add(&b1)?.elu(1.0)?;
         let w2 = self.w2.forward(input(2))?.abs()?.reshape((b, e, 1))?;
         let b2 = self.b2_out.forward(&self.b2_hidden.forward(input(3))?.relu()?)?;
-        hidden.matmul(&w2)?.reshape(b)?.add(&b2.reshape(b)?)
+        let mixed = hidden.matmul(&w2)?.reshape(b)?.add(&b2.reshape(b)?)?;
+        if self.sum_skip { mixed + agent_qs.sum(1)? } else { Ok(mixed) }
     }
 }
 
@@ -214,6 +247,33 @@ mod tests {
                 assert!(dq.iter().any(|&d| d > 0.0));
             }
         }
+    }
+
+    #[test]
+    fn with_the_sum_skip_a_fresh_mixer_is_close_to_the_plain_sum_and_stays_monotonic() {
+        let dev = Device::Cpu;
+        let vm = VarMap::new();
+        let cfg = MixerConfig { sum_skip: true, ..MixerConfig::default() };
+        let vb = crate::nets::seeded(&vm, 7, DType::F32, &dev);
+        let mixer = Mixer::new(vb, &cfg, STATE_CHANNELS, 8, 8, 4).unwrap();
+        // Q-values of stage-2 size (tens), as the hand-over gives the mixer.
+        let qs = Var::randn(0f32, 20.0, (16, 4), &dev).unwrap();
+        let state = Tensor::rand(0f32, 1.0, (16, STATE_CHANNELS, 8, 8), &dev).unwrap();
+        let q_tot = mixer.forward(qs.as_tensor(), &state).unwrap();
+        let sum = qs.as_tensor().sum(1).unwrap();
+        let gap = (&q_tot - &sum).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let scale = sum.abs().unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(gap < 0.05 * scale, "Q_tot differs from the sum by up to {gap} (sums around {scale})");
+        let grads = q_tot.sum_all().unwrap().backward().unwrap();
+        let dq = grads.get(&qs).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(dq.iter().all(|&d| d >= 1.0), "{dq:?}");
+        // The plain mixer, from the same seed, is nowhere near the sum.
+        let vm = VarMap::new();
+        let vb = crate::nets::seeded(&vm, 7, DType::F32, &dev);
+        let plain = Mixer::new(vb, &MixerConfig::default(), STATE_CHANNELS, 8, 8, 4).unwrap();
+        let q_plain = plain.forward(qs.as_tensor(), &state).unwrap();
+        let gap = (&q_plain - &sum).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(gap > 0.2 * scale, "{gap} vs {scale}");
     }
 
     #[test]

@@ -5,8 +5,10 @@
 //! The update is PyTorch's `Adam` without weight decay:
 //! `m = β1 m + (1 - β1) g`, `v = β2 v + (1 - β2) g²`,
 //! `θ -= lr · (m / (1 - β1^t)) / (sqrt(v / (1 - β2^t)) + ε)`,
-//! with one step counter `t` for all variables (PyTorch keeps one per
-//! parameter; they agree while every parameter gets a gradient each step).
+//! with a step counter `t` per variable, as PyTorch keeps one per
+//! parameter: a variable that skips a step (no gradient) or joins later
+//! ([`Adam::extend`]) has its moments corrected for the steps it took.
+//! Each variable's rate may be scaled ([`Adam::set_lr_scale`]).
 
 use std::collections::HashMap;
 
@@ -59,6 +61,10 @@ struct Param {
     var: Var,
     m: Tensor,
     v: Tensor,
+    /// Steps this variable has taken.
+    step: u64,
+    /// Multiplies `lr` for this variable.
+    lr_scale: f64,
 }
 
 /// Adam over named variables.
@@ -72,23 +78,54 @@ pub struct Adam {
 /// Name of the step counter in [`Adam::state_tensors`].
 pub const STEP_NAME: &str = "adam.step";
 
+fn fresh_param(name: String, var: Var) -> Result<Param> {
+    let m = var.zeros_like()?;
+    let v = var.zeros_like()?;
+    Ok(Param { name, var, m, v, step: 0, lr_scale: 1.0 })
+}
+
+/// The single count of `key` in a checkpoint's Adam state, if present.
+fn count(tensors: &HashMap<String, Tensor>, key: &str) -> Result<Option<u64>> {
+    let Some(t) = tensors.get(key) else { return Ok(None) };
+    match t.to_dtype(DType::I64)?.flatten_all()?.to_vec1::<i64>()?.as_slice() {
+        [s] if *s >= 0 => Ok(Some(*s as u64)),
+        other => candle_core::bail!("adam state: {key} must hold one non-negative count, got {other:?}"),
+    }
+}
+
 impl Adam {
     /// Adam over `vars`, kept in name order.
     pub fn new(vars: Vec<(String, Var)>, cfg: AdamConfig) -> Result<Adam> {
         cfg.validate().map_err(candle_core::Error::Msg)?;
-        let mut params = vars
-            .into_iter()
-            .map(|(name, var)| {
-                let m = var.zeros_like()?;
-                let v = var.zeros_like()?;
-                Ok(Param { name, var, m, v })
-            })
-            .collect::<Result<Vec<_>>>()?;
-        params.sort_by(|a, b| a.name.cmp(&b.name));
-        if let Some(w) = params.windows(2).find(|w| w[0].name == w[1].name) {
-            candle_core::bail!("adam: variable {} given twice", w[0].name);
+        let mut adam = Adam { cfg, step: 0, params: Vec::new() };
+        adam.extend(vars)?;
+        Ok(adam)
+    }
+
+    /// Adds `vars` with fresh moments (and step counts), keeping those of
+    /// the variables already here.
+    pub fn extend(&mut self, vars: Vec<(String, Var)>) -> Result<()> {
+        let old = self.params.iter().map(|p| p.name.as_str());
+        let mut names: Vec<&str> = old.chain(vars.iter().map(|v| v.0.as_str())).collect();
+        names.sort_unstable();
+        if let Some(w) = names.windows(2).find(|w| w[0] == w[1]) {
+            candle_core::bail!("adam: variable {} given twice", w[0]);
         }
-        Ok(Adam { cfg, step: 0, params })
+        for (name, var) in vars {
+            self.params.push(fresh_param(name, var)?);
+        }
+        self.params.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(())
+    }
+
+    /// Scales the learning rate of every variable whose name `scale` maps
+    /// to `Some(factor)`; the others keep theirs.
+    pub fn set_lr_scale(&mut self, scale: impl Fn(&str) -> Option<f64>) {
+        for p in &mut self.params {
+            if let Some(f) = scale(&p.name) {
+                p.lr_scale = f;
+            }
+        }
     }
 
     /// Adam over every variable of `varmap`, by its name there.
@@ -105,7 +142,7 @@ impl Adam {
         self.cfg.lr = lr;
     }
 
-    /// Steps taken.
+    /// Steps taken (by the optimiser, whatever its variables took).
     pub fn step_count(&self) -> u64 {
         self.step
     }
@@ -120,42 +157,42 @@ impl Adam {
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
         self.step += 1;
         let AdamConfig { lr, beta1, beta2, eps } = self.cfg;
-        let t = self.step as i32;
-        let bc1 = 1.0 - beta1.powi(t);
-        let bc2 = 1.0 - beta2.powi(t);
         for p in &mut self.params {
             let Some(g) = grads.get(p.var.as_tensor()) else { continue };
+            p.step += 1;
+            let t = p.step.min(i32::MAX as u64) as i32;
+            let bc1 = 1.0 - beta1.powi(t);
+            let bc2 = 1.0 - beta2.powi(t);
             p.m = ((&p.m * beta1)? + (g * (1.0 - beta1))?)?;
             p.v = ((&p.v * beta2)? + (g.sqr()? * (1.0 - beta2))?)?;
             let denom = ((&p.v / bc2)?.sqrt()? + eps)?;
-            let update = ((&p.m * (lr / bc1))? / denom)?;
+            let update = ((&p.m * (lr * p.lr_scale / bc1))? / denom)?;
             p.var.set(&(p.var.as_tensor() - update)?)?;
         }
         Ok(())
     }
 
-    /// The step counter (`adam.step`, i64 `[1]`) and the moments
-    /// (`adam.m.<var>`, `adam.v.<var>`), for a checkpoint.
+    /// The step counter (`adam.step`, i64 `[1]`), the moments (`adam.m.<var>`,
+    /// `adam.v.<var>`) and each variable's own step count (`adam.t.<var>`),
+    /// for a checkpoint.
     pub fn state_tensors(&self) -> Result<Vec<(String, Tensor)>> {
         let device = self.params.first().map(|p| p.var.device().clone()).unwrap_or(candle_core::Device::Cpu);
         let mut out = vec![(STEP_NAME.to_string(), Tensor::new(&[self.step as i64], &device)?)];
         for p in &self.params {
             out.push((format!("adam.m.{}", p.name), p.m.clone()));
             out.push((format!("adam.v.{}", p.name), p.v.clone()));
+            out.push((format!("adam.t.{}", p.name), Tensor::new(&[p.step as i64], &device)?));
         }
         Ok(out)
     }
 
     /// Restores what [`Adam::state_tensors`] saved. Every variable's
-    /// moments must be present with its shape; nothing changes on error.
+    /// moments must be present with its shape; a variable without its own
+    /// step count (a checkpoint from before they were kept) takes the
+    /// optimiser's. Nothing changes on error.
     pub fn load_state(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
-        let step = match tensors.get(STEP_NAME) {
-            Some(t) => t.to_dtype(DType::I64)?.flatten_all()?.to_vec1::<i64>()?,
-            None => candle_core::bail!("adam state: {STEP_NAME} is missing"),
-        };
-        let step = match step.as_slice() {
-            [s] if *s >= 0 => *s as u64,
-            other => candle_core::bail!("adam state: {STEP_NAME} must hold one non-negative count, got {other:?}"),
+        let Some(step) = count(tensors, STEP_NAME)? else {
+            candle_core::bail!("adam state: {STEP_NAME} is missing")
         };
         let mut moments = Vec::with_capacity(self.params.len());
         for p in &self.params {
@@ -169,12 +206,14 @@ impl Adam {
                     Some(t) => t.to_dtype(p.var.dtype())?.to_device(p.var.device()),
                 }
             };
-            moments.push((get("m")?, get("v")?));
+            let own = count(tensors, &format!("adam.t.{}", p.name))?.unwrap_or(step);
+            moments.push((get("m")?, get("v")?, own));
         }
         self.step = step;
-        for (p, (m, v)) in self.params.iter_mut().zip(moments) {
+        for (p, (m, v, own)) in self.params.iter_mut().zip(moments) {
             p.m = m;
             p.v = v;
+            p.step = own;
         }
         Ok(())
     }
@@ -253,7 +292,7 @@ mod tests {
         let saved: HashMap<String, Tensor> = adam.state_tensors().unwrap().into_iter().collect();
         let mut names: Vec<&String> = saved.keys().collect();
         names.sort();
-        assert_eq!(names, ["adam.m.x", "adam.step", "adam.v.x"]);
+        assert_eq!(names, ["adam.m.x", "adam.step", "adam.t.x", "adam.v.x"]);
         let x_saved = values(&x);
         run(&mut adam, &x, 2);
         let reference = values(&x);
@@ -270,6 +309,51 @@ mod tests {
         let err = resumed.load_state(&missing).unwrap_err().to_string();
         assert!(err.contains("adam.v.x is missing"), "{err}");
         assert_eq!(resumed.step_count(), 5, "a failed load changes nothing");
+
+        // A checkpoint from before per-variable counts: each takes the
+        // optimiser's count, which is what it was then.
+        let mut old = saved.clone();
+        old.remove("adam.t.x");
+        let z = Var::from_slice(&x_saved, 3, &dev).unwrap();
+        let mut from_old = Adam::new(vec![("x".into(), z.clone())], AdamConfig::default()).unwrap();
+        from_old.load_state(&old).unwrap();
+        run(&mut from_old, &z, 2);
+        assert_eq!(values(&z), reference);
+    }
+
+    #[test]
+    fn a_variable_that_joins_later_or_skips_steps_counts_its_own() {
+        let dev = Device::Cpu;
+        let grads_of = |vars: &[&Var]| {
+            let loss = vars.iter().map(|v| v.as_tensor().sqr().unwrap().sum_all().unwrap()).reduce(|a, b| (a + b).unwrap());
+            loss.unwrap().backward().unwrap()
+        };
+        let cfg = AdamConfig { lr: 0.1, ..AdamConfig::default() };
+        let x = Var::from_slice(&[1f32, -2.], 2, &dev).unwrap();
+        let mut adam = Adam::new(vec![("x".into(), x.clone())], cfg.clone()).unwrap();
+        // The same x under its own Adam, the reference for x's moments.
+        let x_alone = Var::from_slice(&[1f32, -2.], 2, &dev).unwrap();
+        let mut alone = Adam::new(vec![("x".into(), x_alone.clone())], cfg.clone()).unwrap();
+        for _ in 0..3 {
+            adam.step(&grads_of(&[&x])).unwrap();
+            alone.step(&grads_of(&[&x_alone])).unwrap();
+        }
+        // y joins at step 4 at half the rate; its first step is Adam's
+        // first (bias-corrected, so |dy| = lr * 0.5), not a fourth.
+        let y = Var::from_slice(&[3f32], 1, &dev).unwrap();
+        adam.extend(vec![("y".into(), y.clone())]).unwrap();
+        adam.set_lr_scale(|name| (name == "y").then_some(0.5));
+        assert!(adam.extend(vec![("x".into(), x.clone())]).is_err(), "x is already there");
+        adam.step(&grads_of(&[&x, &y])).unwrap();
+        alone.step(&grads_of(&[&x_alone])).unwrap();
+        assert_eq!(values(&x), values(&x_alone), "x keeps its moments and its count");
+        assert!((values(&y)[0] - 2.95).abs() < 1e-6, "{:?}", values(&y));
+        // A step without y's gradient leaves y, its moments and its count.
+        adam.step(&grads_of(&[&x])).unwrap();
+        assert!((values(&y)[0] - 2.95).abs() < 1e-6);
+        let state: HashMap<String, Tensor> = adam.state_tensors().unwrap().into_iter().collect();
+        let t = |k: &str| state[k].to_vec1::<i64>().unwrap();
+        assert_eq!((t("adam.step"), t("adam.t.x"), t("adam.t.y")), (vec![5], vec![5], vec![1]));
     }
 
     #[test]
