@@ -201,6 +201,21 @@ const BUDGET_KEYS: [&str; 5] = [
     "run.time_limit_secs",
 ];
 
+/// Keys that shape only stage 3 (the mixer and how it trains): a run that
+/// has not reached stage 3 takes them as they are now, since nothing of
+/// stage 3 is in its state yet. This is how stage-3 variants branch from
+/// one stage-2 checkpoint.
+fn is_stage_three_key(key: &str) -> bool {
+    key.starts_with("mixer.")
+        || [
+            "train.keep_agent_moments",
+            "train.stage3_agent_lr_scale",
+            "train.individual_td_weight",
+            "train.mixer_warmup_updates",
+        ]
+        .contains(&key)
+}
+
 /// Keys about where and how the run is hosted, which a resumed run takes as
 /// they are now.
 fn is_hosting_key(key: &str) -> bool {
@@ -224,9 +239,10 @@ fn leaves(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<St
 
 /// The config a resumed run goes on with: `now`, if it differs from the
 /// one the run was made with (`saved`, TOML) only in budget and hosting
-/// keys, which are applied and logged. A difference anywhere else is
-/// refused, listing every differing key.
-pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path) -> anyhow::Result<TrainConfig> {
+/// keys, or in stage-3 keys while the checkpoint's `stage` is before 3,
+/// which are applied and logged. A difference anywhere else is refused,
+/// listing every differing key.
+pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8) -> anyhow::Result<TrainConfig> {
     let saved: TrainConfig = match toml::from_str(saved) {
         Ok(c) => c,
         Err(e) => {
@@ -246,7 +262,7 @@ pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path) -> anyhow::Re
             continue;
         }
         let change = format!("{key} {was} -> {is}");
-        if BUDGET_KEYS.contains(&key.as_str()) {
+        if BUDGET_KEYS.contains(&key.as_str()) || (stage < 3 && is_stage_three_key(key)) {
             applied.push(change);
         } else if !is_hosting_key(key) {
             refused.push(change);
@@ -263,7 +279,7 @@ pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path) -> anyhow::Re
         );
     }
     for change in &applied {
-        tracing::info!(%change, "resuming with a changed budget");
+        tracing::info!(%change, "resuming with a changed budget or stage-3 setting");
     }
     Ok(now)
 }

@@ -346,7 +346,7 @@ impl Run {
         if resuming {
             let (sidecar, bytes) = cpl_common::checkpoint::read_checkpoint(&ckpt)?;
             let state = LearnerState::of(&sidecar, &ckpt)?;
-            cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt)?;
+            cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt, sidecar.stage)?;
             let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
             curriculum = state.curriculum;
@@ -743,6 +743,50 @@ mod tests {
         assert!(agent1 > 0.0 && mixer1 > 0.0);
         assert!((agent_half / agent1 - 0.5).abs() < 1e-3, "agent step {agent_half} at half rate, {agent1} at full");
         assert!((mixer_half / mixer1 - 1.0).abs() < 1e-3, "the mixer's rate stays: {mixer_half} vs {mixer1}");
+    }
+
+    #[test]
+    fn stage_three_settings_may_change_when_a_run_resumes_before_stage_three_and_not_after() {
+        let mut run = through_stage_two("branch", |c| c.curriculum.last_stage = 2);
+        run.checkpoint().unwrap();
+        let dir = run.cfg.run.out_dir.clone();
+        let saved_w2 = tensors(&run, "mixer.w2.weight");
+        drop(run);
+        let again = |set: &dyn Fn(&mut TrainConfig)| {
+            let mut cfg = config("branch-unused");
+            cfg.run.out_dir = dir.clone();
+            set(&mut cfg);
+            Run::open(cfg, Start::Resume)
+        };
+        let refused = again(&|c| c.train.lr = 1e-3).err().expect("train.lr shapes stages 1-2 too").to_string();
+        assert!(refused.contains("train.lr"), "{refused}");
+        let mut run = again(&|c| {
+            c.curriculum.last_stage = 3;
+            c.train.individual_td_weight = 0.5;
+            c.mixer.sum_skip = true;
+        })
+        .unwrap();
+        assert_eq!(run.cfg.train.individual_td_weight, 0.5);
+        // The mixer is the one the new config makes, near 0 at its output.
+        let w2 = tensors(&run, "mixer.w2.weight");
+        assert_ne!(w2, saved_w2);
+        let widest = w2[0].1.iter().fold(0f32, |m, x| m.max(x.abs()));
+        assert!(widest <= cpl_common::nets::mixer::SKIP_INIT_SCALE as f32, "{widest}");
+        // Into stage 3, where the same change is refused.
+        for seed in 7..9 {
+            run.accept(episode(2, 3, seed)).unwrap();
+        }
+        assert_eq!(run.curriculum.stage(), 3);
+        run.update().unwrap();
+        run.checkpoint().unwrap();
+        drop(run);
+        let refused = again(&|c| {
+            c.curriculum.last_stage = 3;
+            c.train.individual_td_weight = 1.0;
+            c.mixer.sum_skip = true;
+        });
+        let refused = refused.err().expect("stage 3 has begun").to_string();
+        assert!(refused.contains("train.individual_td_weight 0.5 -> 1"), "{refused}");
     }
 
     #[test]

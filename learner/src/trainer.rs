@@ -332,10 +332,14 @@ impl Trainer {
         Ok(out)
     }
 
-    /// Restores what [`Trainer::checkpoint_tensors`] saved; `adam_with_mixer`
-    /// must match the stage the checkpoint was taken in (see `begin_stage`).
+    /// Restores what [`Trainer::checkpoint_tensors`] saved, from a
+    /// checkpoint taken in `stage` (which sets the optimiser's variables,
+    /// see `begin_stage`). Before stage 3 the mixers have never trained,
+    /// so they keep this trainer's initial weights (what the checkpoint
+    /// holds, unless the mixer's config changed since).
     pub fn restore(&mut self, tensors: &HashMap<String, Tensor>, stage: u8, updates: u64) -> Result<()> {
-        for (key, var) in self.keyed_vars() {
+        let untrained = |key: &str| stage < 3 && (key.starts_with(&format!("{MIXER}.")) || key.starts_with(TARGET_MIXER));
+        for (key, var) in self.keyed_vars().into_iter().filter(|(key, _)| !untrained(key)) {
             let t = tensors
                 .get(&key)
                 .ok_or_else(|| candle_core::Error::Msg(format!("checkpoint has no tensor '{key}'")))?;
