@@ -680,6 +680,18 @@ mod tests {
     }
 
     #[test]
+    fn every_shipped_config_loads_and_validates() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
+        files.retain(|p| p.extension().is_some_and(|e| e == "toml"));
+        assert!(files.len() >= 4, "{files:?}");
+        for file in files {
+            let cfg = TrainConfig::load(&file).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+            cfg.validate().unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+        }
+    }
+
+    #[test]
     fn defaults_are_valid_and_round_trip() {
         let cfg = TrainConfig::default();
         cfg.validate().unwrap();
