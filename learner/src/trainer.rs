@@ -338,7 +338,8 @@ impl Trainer {
     /// so they keep this trainer's initial weights (what the checkpoint
     /// holds, unless the mixer's config changed since).
     pub fn restore(&mut self, tensors: &HashMap<String, Tensor>, stage: u8, updates: u64) -> Result<()> {
-        let untrained = |key: &str| stage < 3 && (key.starts_with(&format!("{MIXER}.")) || key.starts_with(TARGET_MIXER));
+        let mixer = |key: &str| key.starts_with(&format!("{MIXER}.")) || key.starts_with(TARGET_MIXER);
+        let untrained = |key: &str| stage < 3 && mixer(key);
         for (key, var) in self.keyed_vars().into_iter().filter(|(key, _)| !untrained(key)) {
             let t = tensors
                 .get(&key)

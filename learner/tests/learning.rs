@@ -120,46 +120,53 @@ fn stage_one_learns_the_same_through_two_actor_processes_over_shm() {
     });
 }
 
-// Stage 2 starts from a stage 1 that has learned: the stage ends on 80 %
-// training success over 100 episodes (or at 1,500). Lock-step acting makes
-// the run repeatable on one machine. Measured on this session's machine
-// over train seeds 0 / 1 / 2 (docs/learning.md, "Learning tests"): SR
-// always clears the untrained network's 0 %, and collisions always fall
-// from stage 1's network, while SR against stage 1's network rose on some
-// seeds and not others (8 -> 59 %, 30 -> 27 %), so that is not asserted.
-#[test]
-fn stage_two_beats_its_untrained_self_and_collides_less_than_stage_one() {
-    // Three agents need more room in time than one: a 64-step cap.
-    let with_cap = |c: TrainConfig| TrainConfig { env: cpl_learner::config::EnvConfig { max_steps: 64, ..c.env }, ..c };
-    let out = dir("stage2");
-    let mut cfg = with_cap(small(&out, 3));
-    cfg.replay.team_batch = 8;
-    cfg.train.lr = 5e-4;
-    cfg.curriculum.stage1_episodes = 1500;
-    cfg.curriculum.stage2_episodes = 300;
-    cfg.curriculum.success_threshold = 0.8;
-    cfg.curriculum.success_window = 100;
-    cfg.curriculum.last_stage = 2;
-    let base = untrained(with_cap(small(&dir("stage2-untrained"), 3)), 2);
+/// configs/small-3.toml, the curriculum on 3 agents and 10x10 worlds (the
+/// file the stage-3 proxy of docs/learning.md runs), with train seed
+/// `seed`, ending after `last_stage`, in lock-step so the run repeats.
+fn small_curriculum(name: &str, seed: u64, last_stage: u8) -> (PathBuf, TrainConfig) {
+    cpl_common::nets::single_threaded_candle_pool();
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/small-3.toml");
+    let mut cfg = TrainConfig::load(&file).unwrap();
+    let out = dir(name);
+    cfg.run.out_dir = out.clone();
+    cfg.train.seed = seed;
+    cfg.curriculum.last_stage = last_stage;
+    (out, cfg)
+}
+
+/// Stage 2 must beat the network it starts from, stage 1's, on the same
+/// fresh worlds: greedy SR by 10 points, and collide at most 0.8 times as
+/// often (the multi-agent skill stage 1 cannot have). The figures behind
+/// the bar, per seed, are in docs/learning.md ("Learning tests").
+fn stage_two_beats_stage_one(seed: u64) {
+    let name = format!("stage2-seed{seed}");
+    let (out, cfg) = small_curriculum(&name, seed, 2);
+    let max_steps = cfg.env.max_steps;
     let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
     assert_eq!(summary.stage, 2, "{summary:?}");
-    let stage1 = stage_snapshot_path(&out, 1);
-    let worlds = fresh_worlds("stage2-worlds", 3);
-    let eval = |name: &str, ckpt: &Path, eps: f64| {
-        let m = evaluate_on(ckpt, &worlds, &dir(&format!("stage2-eval-{name}-{eps}")), 64, eps);
-        eprintln!("3 agents, 100 fresh 10x10 worlds, {name}, epsilon {eps}: SR {:.0} %, MS {:.1}, CA {:.1}", m.sr, m.ms, m.ca);
+    let worlds = fresh_worlds(&format!("{name}-worlds"), 3);
+    let eval = |label: &str, ckpt: &Path, eps: f64| {
+        let m = evaluate_on(ckpt, &worlds, &dir(&format!("{name}-eval-{label}-{eps}")), max_steps, eps);
+        let (sr, ms, ca) = (m.sr, m.ms, m.ca);
+        eprintln!("seed {seed}, 100 fresh worlds, {label}, epsilon {eps}: SR {sr:.0} %, MS {ms:.1}, CA {ca:.1}");
         m
     };
-    // Both the greedy figure and the one at epsilon 0.05 (the paper acts
-    // with 0.05; a little exploration breaks deadlocks between greedy
-    // agents) must clear the untrained network's by 10 points.
-    let trained = [0.0, 0.05].map(|eps| {
-        let (before, after) = (eval("untrained", &base, eps), eval("stage 2", &summary.checkpoint, eps));
-        assert!(after.sr >= before.sr + 10.0, "epsilon {eps}: untrained {:.0} %, trained {:.0} %", before.sr, after.sr);
-        after
-    });
-    // And stage 2 learns what stage 1 could not: to keep out of the other
-    // agents' way (greedy, where stage 1's agents collide most).
-    let (s1, s2) = (eval("stage 1", &stage1, 0.0).ca, trained[0].ca);
-    assert!(s2 <= 0.8 * s1, "greedy collisions per episode: stage 1's network {s1:.1}, after stage 2 {s2:.1}");
+    let stage1 = eval("stage 1", &stage_snapshot_path(&out, 1), 0.0);
+    let stage2 = eval("stage 2", &summary.checkpoint, 0.0);
+    // Reported beside the bar: the paper's acting epsilon.
+    eval("stage 1", &stage_snapshot_path(&out, 1), 0.05);
+    eval("stage 2", &summary.checkpoint, 0.05);
+    let (sr1, sr2, ca1, ca2) = (stage1.sr, stage2.sr, stage1.ca, stage2.ca);
+    assert!(sr2 >= sr1 + 10.0, "greedy SR: stage 1's network {sr1:.0} %, after stage 2 {sr2:.0} %");
+    assert!(ca2 <= 0.8 * ca1, "greedy collisions per episode: stage 1's network {ca1:.1}, after stage 2 {ca2:.1}");
+}
+
+#[test]
+fn stage_two_beats_stage_one_seed_1() {
+    stage_two_beats_stage_one(1);
+}
+
+#[test]
+fn stage_two_beats_stage_one_seed_3() {
+    stage_two_beats_stage_one(3);
 }

@@ -15,7 +15,9 @@
 # name,seed,network,epsilon,SR,MS,CA (stage 1 and 2 under the name "base").
 # The validation worlds are made once in ROOT/val (`cpl-actor generate
 # --size 10 --density 0.1 --agents 3 --count 200 --seed 31337`, a seed no
-# actor uses). Needs the binaries on PATH.
+# actor uses). With BASE=NAME in the environment, variants branch from
+# ROOT/NAME-sSEED instead, a base made elsewhere (say, one whose stage 2 was
+# resumed to a longer budget). Needs the binaries on PATH.
 set -euo pipefail
 root=$1 name=$2 seed=$3
 shift 3
@@ -34,7 +36,7 @@ eval_net() {
             'NR == 2 { print n "," s "," net "," e "," $6 "," $7 "," $4 }' "$out/summary.csv" >> "$root/results.csv"
     done
 }
-base="$root/base-s$seed"
+base="$root/${BASE:-base}-s$seed"
 if [ ! -e "$base/stage2.json" ]; then
     resume=()
     [ -e "$base/checkpoint.json" ] && resume=(--resume)

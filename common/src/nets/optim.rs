@@ -325,8 +325,8 @@ mod tests {
     fn a_variable_that_joins_later_or_skips_steps_counts_its_own() {
         let dev = Device::Cpu;
         let grads_of = |vars: &[&Var]| {
-            let loss = vars.iter().map(|v| v.as_tensor().sqr().unwrap().sum_all().unwrap()).reduce(|a, b| (a + b).unwrap());
-            loss.unwrap().backward().unwrap()
+            let squares = vars.iter().map(|v| v.as_tensor().sqr().unwrap().sum_all().unwrap());
+            squares.reduce(|a, b| (a + b).unwrap()).unwrap().backward().unwrap()
         };
         let cfg = AdamConfig { lr: 0.1, ..AdamConfig::default() };
         let x = Var::from_slice(&[1f32, -2.], 2, &dev).unwrap();
