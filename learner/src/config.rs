@@ -105,6 +105,12 @@ pub struct LearnConfig {
     /// the agent network keeps its individual values while the mixer
     /// learns the team's. 0: QMIX alone, as in the paper.
     pub individual_td_weight: f64,
+    /// Stage 3: the team reward also pays each agent's first-arrival bonus
+    /// on the step it arrives (its positive individual reward; under Table
+    /// I nothing else is positive), so the team return is the sum of the
+    /// individual returns plus the team bonus. Off: the paper's sparse team
+    /// reward, which leaves the arrivals out.
+    pub team_reward_arrivals: bool,
     /// TD loss: 0 for the paper's squared error, else the Huber loss with
     /// this threshold (quadratic within it, linear beyond).
     pub huber: f64,
@@ -158,6 +164,7 @@ impl Default for LearnConfig {
             keep_agent_moments: false,
             stage3_agent_lr_scale: 1.0,
             individual_td_weight: 0.0,
+            team_reward_arrivals: false,
             epsilon: 0.05,
             epsilon_start: 0.05,
             epsilon_anneal_episodes: 0,

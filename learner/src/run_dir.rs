@@ -211,6 +211,7 @@ fn is_stage_three_key(key: &str) -> bool {
             "train.keep_agent_moments",
             "train.stage3_agent_lr_scale",
             "train.individual_td_weight",
+            "train.team_reward_arrivals",
             "train.mixer_warmup_updates",
         ]
         .contains(&key)

@@ -790,6 +790,31 @@ mod tests {
     }
 
     #[test]
+    fn the_team_reward_can_pay_the_arrivals_and_only_stage_three_sees_it() {
+        let losses = |arrivals: bool| {
+            let name = format!("arrivals-{arrivals}");
+            let mut run = through_stage_two(&name, |c| c.train.team_reward_arrivals = arrivals);
+            let stage2 = run.last.loss;
+            // Arrivals in the stage-3 batches for sure: replay holds the
+            // random walks of seeds 4-6, and these.
+            for seed in 7..12 {
+                run.accept(episode(2, 3, seed)).unwrap();
+            }
+            let arrived = run.replay.iter().any(|e| e.rewards.iter().any(|&r| r > 0.0));
+            assert!(arrived, "some random walk reaches a goal");
+            let mut stage3 = Vec::new();
+            for _ in 0..30 {
+                run.update().unwrap();
+                stage3.push(run.last.loss);
+            }
+            (stage2, stage3)
+        };
+        let (off, on) = (losses(false), losses(true));
+        assert_eq!(off.0, on.0, "stages 1-2 train on the individual rewards either way");
+        assert_ne!(off.1, on.1, "stage 3's targets pay the arrivals");
+    }
+
+    #[test]
     fn the_individual_td_term_adds_to_stage_three_loss_linearly() {
         let first_loss = |w: f64| {
             let mut run = at_stage_three(&format!("aux-{w}"), |c| c.train.individual_td_weight = w);

@@ -252,7 +252,12 @@ impl Trainer {
             let by_step = |x: &Tensor| x.reshape((b, k, t))?.permute((0, 2, 1))?.reshape((b * t, k));
             let q_tot = self.mixer.net.forward(&by_step(&q_taken)?, &s_now)?; // [b*t]
             let next_tot = self.target_mixer.net.forward(&by_step(&next)?, &s_next)?.detach();
-            let team = tensor(&batch.team_rewards, (b * t,), dev)?;
+            let mut team = tensor(&batch.team_rewards, (b * t,), dev)?;
+            if self.learn.team_reward_arrivals {
+                // Each agent's arrival bonus: its positive individual rewards.
+                let rewards = tensor(&batch.rewards, (b * t, k), dev)?;
+                team = (team + rewards.relu()?.sum(1)?)?;
+            }
             let rows = |x: &Tensor| x.reshape((b, t));
             let y = self.target(&rows(&team)?, &terminal, &rows(&next_tot)?, &loss_mask)?.reshape((b * t,))?;
             let qmix = masked_td_loss(&q_tot, &y, &loss_mask.reshape((b * t,))?, steps_counted, self.learn.huber)?;
