@@ -854,7 +854,7 @@ mod tests {
             assert_eq!(read_sidecar(&snapshot).unwrap().stage, stage, "stage {stage} leaves its network behind");
         }
         let snapshot = std::fs::read(run.dir.stage_snapshot(2)).unwrap();
-        let tensors = candle_core::safetensors::load_buffer(&snapshot, &candle_core::Device::Cpu).unwrap();
+        let saved = candle_core::safetensors::load_buffer(&snapshot, &candle_core::Device::Cpu).unwrap();
         let agent_bytes = |all: &HashMap<String, candle_core::Tensor>| {
             let mut names: Vec<_> = all.keys().filter(|n| n.starts_with("agent.")).cloned().collect();
             names.sort();
@@ -862,24 +862,14 @@ mod tests {
         };
         let now: HashMap<_, _> = run.trainer.checkpoint_tensors().unwrap().into_iter().collect();
         assert_eq!(
-            agent_bytes(&tensors),
+            agent_bytes(&saved),
             agent_bytes(&now),
             "the stage-2 snapshot holds the network stage 3 starts from"
         );
         // Stage 3 trains the mixer too, on the inherited replay.
-        let mixer = |run: &Run| {
-            // Deep copies: the checkpoint tensors share storage with the
-            // variables, which Adam updates in place.
-            let all = run.trainer.checkpoint_tensors().unwrap().into_iter();
-            all.filter(|(n, _)| n.starts_with("mixer.")).map(|(n, t)| (n, t.copy().unwrap())).collect::<Vec<_>>()
-        };
-        let m0 = mixer(&run);
+        let m0 = tensors(&run, "mixer.");
         run.update().unwrap();
-        let m1 = mixer(&run);
-        let changed = m0.iter().zip(&m1).any(|((_, a), (_, b))| {
-            (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0
-        });
-        assert!(changed, "a stage-3 update moves the mixer");
+        assert_ne!(tensors(&run, "mixer."), m0, "a stage-3 update moves the mixer");
         assert!(
             run.accept(episode(2, 3, 7)).is_ok() && run.replay.len() == 4,
             "stage-2 episodes still in flight are used"
@@ -896,7 +886,7 @@ mod tests {
         let mut resumed = Run::open(cfg, Start::Resume).unwrap();
         assert_eq!(resumed.curriculum.stage(), 3);
         let now: HashMap<_, _> = resumed.trainer.checkpoint_tensors().unwrap().into_iter().collect();
-        assert_eq!(agent_bytes(&tensors), agent_bytes(&now), "resumed from the stage-2 network");
+        assert_eq!(agent_bytes(&saved), agent_bytes(&now), "resumed from the stage-2 network");
         for seed in 8..11 {
             resumed.accept(episode(2, 3, seed)).unwrap();
         }
@@ -913,11 +903,7 @@ mod tests {
             run.accept(episode(3, 3, seed)).unwrap();
         }
         let agent = |run: &Run| run.trainer.agent_safetensors().unwrap();
-        let mixer = |run: &Run| {
-            let all = run.trainer.checkpoint_tensors().unwrap().into_iter();
-            let mixer: Vec<_> = all.filter(|(n, _)| n.starts_with("mixer.")).collect();
-            mixer.iter().map(|(_, t)| t.flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect::<Vec<_>>()
-        };
+        let mixer = |run: &Run| tensors(run, "mixer.");
         for _ in 0..2 {
             let (a0, m0) = (agent(&run), mixer(&run));
             run.update().unwrap();

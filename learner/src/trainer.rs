@@ -177,7 +177,6 @@ impl Trainer {
     pub fn begin_stage(&mut self, stage: u8) -> Result<()> {
         let want_mixer = stage == 3;
         if want_mixer != self.adam_with_mixer {
-            let config = AdamConfig { lr: self.learn.lr, ..AdamConfig::default() };
             if want_mixer && self.learn.keep_agent_moments {
                 self.adam.extend(sorted_vars(&self.mixer.vars))?;
             } else {
@@ -185,7 +184,7 @@ impl Trainer {
                 if want_mixer {
                     vars.extend(sorted_vars(&self.mixer.vars));
                 }
-                self.adam = Adam::new(vars, config)?;
+                self.adam = Adam::new(vars, AdamConfig { lr: self.learn.lr, ..AdamConfig::default() })?;
             }
             if want_mixer {
                 let scale = self.learn.stage3_agent_lr_scale;

@@ -122,26 +122,26 @@ fn stage_one_learns_the_same_through_two_actor_processes_over_shm() {
 
 /// configs/small-3.toml, the curriculum on 3 agents and 10x10 worlds (the
 /// file the stage-3 proxy of docs/learning.md runs), with train seed
-/// `seed`, ending after `last_stage`, in lock-step so the run repeats.
-fn small_curriculum(name: &str, seed: u64, last_stage: u8) -> (PathBuf, TrainConfig) {
+/// `seed`, ending after stage 2, in lock-step so the run repeats.
+fn small_stages_one_and_two(name: &str, seed: u64) -> TrainConfig {
     cpl_common::nets::single_threaded_candle_pool();
     let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/small-3.toml");
     let mut cfg = TrainConfig::load(&file).unwrap();
-    let out = dir(name);
-    cfg.run.out_dir = out.clone();
+    cfg.run.out_dir = dir(name);
     cfg.train.seed = seed;
-    cfg.curriculum.last_stage = last_stage;
-    (out, cfg)
+    cfg.curriculum.last_stage = 2;
+    cfg
 }
 
 /// Stage 2 must beat the network it starts from, stage 1's, on the same
-/// fresh worlds: greedy SR by 10 points, and collide at most 0.8 times as
-/// often (the multi-agent skill stage 1 cannot have). The figures behind
-/// the bar, per seed, are in docs/learning.md ("Learning tests").
+/// fresh worlds: SR by 10 points, greedy and at the paper's acting epsilon
+/// 0.05, and collide at most 0.8 times as often greedy (the multi-agent
+/// skill stage 1 cannot have). The figures behind the bar, per seed, are
+/// in docs/learning.md ("Learning tests").
 fn stage_two_beats_stage_one(seed: u64) {
     let name = format!("stage2-seed{seed}");
-    let (out, cfg) = small_curriculum(&name, seed, 2);
-    let max_steps = cfg.env.max_steps;
+    let cfg = small_stages_one_and_two(&name, seed);
+    let (out, max_steps) = (cfg.run.out_dir.clone(), cfg.env.max_steps);
     let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
     assert_eq!(summary.stage, 2, "{summary:?}");
     let worlds = fresh_worlds(&format!("{name}-worlds"), 3);
@@ -151,13 +151,14 @@ fn stage_two_beats_stage_one(seed: u64) {
         eprintln!("seed {seed}, 100 fresh worlds, {label}, epsilon {eps}: SR {sr:.0} %, MS {ms:.1}, CA {ca:.1}");
         m
     };
-    let stage1 = eval("stage 1", &stage_snapshot_path(&out, 1), 0.0);
-    let stage2 = eval("stage 2", &summary.checkpoint, 0.0);
-    // Reported beside the bar: the paper's acting epsilon.
-    eval("stage 1", &stage_snapshot_path(&out, 1), 0.05);
-    eval("stage 2", &summary.checkpoint, 0.05);
-    let (sr1, sr2, ca1, ca2) = (stage1.sr, stage2.sr, stage1.ca, stage2.ca);
-    assert!(sr2 >= sr1 + 10.0, "greedy SR: stage 1's network {sr1:.0} %, after stage 2 {sr2:.0} %");
+    let [(greedy1, greedy2), _] = [0.0, 0.05].map(|eps| {
+        let stage1 = eval("stage 1", &stage_snapshot_path(&out, 1), eps);
+        let stage2 = eval("stage 2", &summary.checkpoint, eps);
+        let (sr1, sr2) = (stage1.sr, stage2.sr);
+        assert!(sr2 >= sr1 + 10.0, "epsilon {eps}: stage 1's network {sr1:.0} %, after stage 2 {sr2:.0} %");
+        (stage1, stage2)
+    });
+    let (ca1, ca2) = (greedy1.ca, greedy2.ca);
     assert!(ca2 <= 0.8 * ca1, "greedy collisions per episode: stage 1's network {ca1:.1}, after stage 2 {ca2:.1}");
 }
 
