@@ -698,6 +698,20 @@ mod tests {
         }
     }
 
+    /// The ablation is the default run with the curriculum taken away: the
+    /// two files may differ in nothing else, so a change to cpl-8 that is
+    /// not made to its ablation fails here.
+    #[test]
+    fn the_non_cpl_ablation_is_cpl_8_without_the_curriculum() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let cpl = TrainConfig::load(&dir.join("cpl-8.toml")).unwrap();
+        let mut ablation = TrainConfig::load(&dir.join("non-cpl-8.toml")).unwrap();
+        assert_eq!((cpl.curriculum.start_stage, ablation.curriculum.start_stage), (1, 3));
+        ablation.curriculum.start_stage = cpl.curriculum.start_stage;
+        ablation.run.out_dir = cpl.run.out_dir.clone();
+        assert_eq!(ablation, cpl);
+    }
+
     #[test]
     fn defaults_are_valid_and_round_trip() {
         let cfg = TrainConfig::default();
