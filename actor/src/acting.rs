@@ -116,9 +116,12 @@ impl Actor {
         let (Some(w), Some(driver)) = (self.weights.clone(), self.driver.as_mut()) else {
             return Err(ActingError::NoWeights);
         };
-        let density = self.cfg.spec.density_min + (self.cfg.spec.density_max - self.cfg.spec.density_min) * self.rng.unit_f64();
-        let spec = WorldSpec { width: self.cfg.spec.size, height: self.cfg.spec.size, density, agents: w.agents };
-        let instance = spec.generate(&mut self.rng)?;
+        let run = &self.cfg.spec;
+        let (lo, hi) =
+            if w.stage == 1 { (run.stage1_density_min, run.stage1_density_max) } else { (run.density_min, run.density_max) };
+        let density = lo + (hi - lo) * self.rng.unit_f64();
+        let world = WorldSpec { width: run.size, height: run.size, density, agents: w.agents };
+        let instance = world.generate(&mut self.rng)?;
         let mut env = Env::new(&instance, self.cfg.spec.max_steps);
         let net_err = |source| ActingError::Network { version: w.version, source };
         driver.reset(&env).map_err(net_err)?;
@@ -126,6 +129,7 @@ impl Actor {
         let mut recorder = EpisodeRecorder::new(&env, w.version, w.stage);
         self.actions.resize(w.agents, Action::Stay);
         let mut lingered = false;
+        let mut steps = 0u32;
         loop {
             if env.is_done() && w.stage == 1 && env.solved() && !lingered {
                 env.linger(self.cfg.spec.stage1_linger);
@@ -134,6 +138,10 @@ impl Actor {
             if env.is_done() {
                 break;
             }
+            if self.cfg.spec.lstm_reset > 0 && steps > 0 && steps.is_multiple_of(self.cfg.spec.lstm_reset) {
+                driver.forget(w.agents).map_err(net_err)?;
+            }
+            steps += 1;
             let q = driver.q_values(&env, index).map_err(net_err)?;
             for (i, a) in self.actions.iter_mut().enumerate() {
                 let legal = env.legal_actions(i);
@@ -149,5 +157,68 @@ impl Actor {
             recorder.record(&self.actions, &env, step.team_reward);
         }
         Ok(recorder.finish(&env))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use cpl_common::checkpoint::read_checkpoint;
+
+    /// An actor on the shipped model's weights, as if sent for `stage`.
+    fn actor(spec: RunSpec, stage: u8, agents: usize) -> Actor {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpl-8.safetensors");
+        let (_, bytes) = read_checkpoint(&path).unwrap();
+        let mut a = Actor::new(ActingConfig::from_spec(&spec, 3));
+        let w = Weights { version: 1, stage, agents, epsilon: 0.0, safetensors: Arc::new(bytes) };
+        a.set_weights(Arc::new(w)).unwrap();
+        a
+    }
+
+    fn spec() -> RunSpec {
+        RunSpec {
+            run: "acting-test".into(),
+            size: 20,
+            density_min: 0.0,
+            density_max: 0.0,
+            max_steps: 64,
+            layout: cpl_common::ObsLayout { fov: 11, index_width: 8 },
+            model: Default::default(),
+            stage1_linger: 0,
+            stage1_density_min: 0.3,
+            stage1_density_max: 0.3,
+            lstm_reset: 0,
+            seed: 1,
+            max_policy_lag: 10,
+        }
+    }
+
+    /// Stage 1 draws its worlds from its own density range, stages 2 and 3
+    /// from the run's.
+    #[test]
+    fn stage_one_worlds_come_from_its_own_density_range() {
+        let mut alone = actor(spec(), 1, 1);
+        let mut team = actor(spec(), 2, 8);
+        // Cells are blocked one by one with the density's probability, so a
+        // 20x20 world's share scatters around it (0.34 seen at 0.3).
+        for _ in 0..3 {
+            let d = alone.episode().unwrap().grid.density();
+            assert!((0.2..0.4).contains(&d), "stage 1 at density {d}");
+            assert_eq!(team.episode().unwrap().grid.obstacle_count(), 0, "stage 2 takes the run's range");
+        }
+    }
+
+    /// `lstm_reset` starts the agents' memory afresh while they play: at
+    /// the step cap it never fires, at every step it changes what they do.
+    #[test]
+    fn acting_lstm_reset_changes_only_what_it_reaches() {
+        let play = |lstm_reset: u32| {
+            let mut a = actor(RunSpec { lstm_reset, density_max: 0.1, ..spec() }, 2, 8);
+            (0..6).map(|_| a.episode().unwrap().actions).collect::<Vec<_>>()
+        };
+        let plain = play(0);
+        assert_eq!(play(64), plain, "a reset at the cap never happens");
+        let every = play(1);
+        assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "no memory at all changes episodes");
     }
 }

@@ -101,6 +101,9 @@ fn spec() -> RunSpec {
         layout: ObsLayout { fov: 5, index_width: 2 },
         model: AgentNetConfig::default(),
         stage1_linger: 3,
+        stage1_density_min: 0.0,
+        stage1_density_max: 0.2,
+        lstm_reset: 0,
         seed: 17,
         max_policy_lag: 4,
     }

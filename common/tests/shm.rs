@@ -47,6 +47,9 @@ fn spec(run: &str) -> RunSpec {
         layout: Default::default(),
         model: Default::default(),
         stage1_linger: 0,
+        stage1_density_min: 0.1,
+        stage1_density_max: 0.1,
+        lstm_reset: 0,
         seed: 1,
         max_policy_lag: 10,
     }

@@ -146,6 +146,13 @@ pub struct LearnConfig {
     /// stage 2 inherits acts as stage 1's did. Off: those weights keep
     /// their random initial values (stage 1 cannot train them).
     pub zero_unseen_inputs: bool,
+    /// Actors start every agent's LSTM state afresh every this many steps
+    /// of an episode while they play, as `cpl-actor eval --lstm-reset`
+    /// does (0: never, the paper's execution). Training rows start from a
+    /// zero state and see at most `replay.burn_in + replay.seq_len` steps
+    /// of memory; with this at that length, the actors play on no more
+    /// memory than the network was trained on.
+    pub acting_lstm_reset: u32,
     /// Seed of everything random in the run.
     pub seed: u64,
 }
@@ -172,6 +179,7 @@ impl Default for LearnConfig {
             publish_every: 10,
             bootstrap_on_goal: true,
             zero_unseen_inputs: true,
+            acting_lstm_reset: 0,
             seed: 0,
         }
     }
@@ -205,9 +213,23 @@ pub struct CurriculumConfig {
     /// 10x10, and stage 2 with 8 agents on 20x20 then stayed at 0 % success
     /// (docs/learning.md, "Stage 2 at 8 agents").
     pub stage1_linger_steps: u32,
+    /// Stage 1's obstacle densities are drawn uniformly from
+    /// [stage1_density_min, stage1_density_max]; unset, from the `env`
+    /// range, as in the paper, which gives stage 1 no range of its own.
+    /// Stages 2 and 3 always use the `env` range.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stage1_density_min: Option<f64>,
+    /// Upper end of stage 1's density range; unset, `env.density_max`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stage1_density_max: Option<f64>,
 }
 
 impl CurriculumConfig {
+    /// Stage 1's density range: its own where set, else `env`'s.
+    pub fn stage1_densities(&self, env: &EnvConfig) -> (f64, f64) {
+        (self.stage1_density_min.unwrap_or(env.density_min), self.stage1_density_max.unwrap_or(env.density_max))
+    }
+
     /// The episode budget of `stage`.
     pub fn budget(&self, stage: u8) -> u64 {
         match stage {
@@ -229,6 +251,8 @@ impl Default for CurriculumConfig {
             success_threshold: 0.0,
             success_window: 200,
             stage1_linger_steps: 0,
+            stage1_density_min: None,
+            stage1_density_max: None,
         }
     }
 }
@@ -460,6 +484,17 @@ impl TrainConfig {
         };
         if let Err(err) = densest.generate(&mut cpl_common::Rng::new(self.train.seed)) {
             return bad(format!("env.agents = {} on {}x{} at density_max {}: {err}", e.agents, e.size, e.size, e.density_max));
+        }
+        let (s1_min, s1_max) = self.curriculum.stage1_densities(e);
+        if !(0.0 <= s1_min && s1_min <= s1_max && s1_max < 1.0) {
+            return bad(format!(
+                "curriculum.stage1_density_min = {s1_min}, curriculum.stage1_density_max = {s1_max} (each the env \
+                 range's end where unset): expected 0 <= min <= max < 1"
+            ));
+        }
+        let densest_alone = cpl_common::WorldSpec { width: e.size, height: e.size, density: s1_max, agents: 1 };
+        if let Err(err) = densest_alone.generate(&mut cpl_common::Rng::new(self.train.seed)) {
+            return bad(format!("curriculum.stage1_density_max = {s1_max} on {}x{}: {err}", e.size, e.size));
         }
         if e.max_steps == 0 {
             return bad("env.max_steps = 0: expected at least 1".into());
@@ -740,6 +775,18 @@ mod tests {
     }
 
     #[test]
+    fn stage_one_takes_its_own_density_range_where_one_is_set() {
+        let mut c = TrainConfig::default();
+        assert_eq!(c.curriculum.stage1_densities(&c.env), (0.0, 0.3), "unset: the env range, as in the paper");
+        c.curriculum.stage1_density_min = Some(0.15);
+        assert_eq!(c.curriculum.stage1_densities(&c.env), (0.15, 0.3));
+        let spec = crate::sources::run_spec(&c);
+        assert_eq!((spec.density_min, spec.stage1_density_min, spec.stage1_density_max), (0.0, 0.15, 0.3));
+        let text = toml::to_string(&c).unwrap();
+        assert_eq!(toml::from_str::<TrainConfig>(&text).unwrap(), c, "{text}");
+    }
+
+    #[test]
     fn refusals_name_the_field() {
         let err = |f: fn(&mut TrainConfig)| {
             let mut c = TrainConfig::default();
@@ -750,6 +797,15 @@ mod tests {
         assert!(err(|c| c.train.gamma = 1.0).contains("train.gamma = 1"));
         assert!(err(|c| c.curriculum.start_stage = 2).contains("expected 1 (CPL) or 3"));
         assert!(err(|c| c.env.density_max = 1.0).contains("env.density_max = 1"));
+        // Stage 1's own range is checked with the env range filling in.
+        let s1 = err(|c| c.curriculum.stage1_density_min = Some(0.35));
+        assert!(s1.contains("curriculum.stage1_density_min = 0.35, curriculum.stage1_density_max = 0.3"), "{s1}");
+        let walled = err(|c| {
+            c.env.size = 2;
+            c.env.agents = 1;
+            c.curriculum.stage1_density_max = Some(0.999);
+        });
+        assert!(walled.contains("curriculum.stage1_density_max = 0.999 on 2x2"), "{walled}");
         // Bounds by what the machine and the world hold, each naming its field.
         assert!(err(|c| c.run.actors = 100_000).contains("run.actors = 100000"));
         assert!(err(|c| c.env.size = 1000).contains("env.size = 1000"));

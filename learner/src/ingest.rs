@@ -477,6 +477,9 @@ mod tests {
             layout: ObsLayout { fov: 5, index_width: 2 },
             model: AgentNetConfig::default(),
             stage1_linger: 0,
+            stage1_density_min: 0.0,
+            stage1_density_max: 0.1,
+            lstm_reset: 0,
             seed: 1,
             max_policy_lag: 10,
         };

@@ -42,6 +42,7 @@ pub enum Mode {
 
 /// The run's spec, as the learner sends it to every actor at join.
 pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
+    let (stage1_density_min, stage1_density_max) = cfg.curriculum.stage1_densities(&cfg.env);
     RunSpec {
         run: cfg.run_name(),
         size: cfg.env.size,
@@ -51,6 +52,9 @@ pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
         layout: layout(cfg),
         model: cfg.model.clone(),
         stage1_linger: cfg.curriculum.stage1_linger_steps,
+        stage1_density_min,
+        stage1_density_max,
+        lstm_reset: cfg.train.acting_lstm_reset,
         seed: cfg.train.seed,
         max_policy_lag: cfg.transport.max_policy_lag,
     }

@@ -355,8 +355,7 @@ impl Trainer {
                      model than this config's",
                     t.dims(),
                     var.dims()
-                ))
-                .into());
+                )));
             }
             var.set(t)?;
         }

@@ -361,7 +361,7 @@ fn the_compose_cluster_survives_killed_actors_a_restarted_learner_and_a_cut_netw
             alive_by(x, TransportKind::Shm) == 2 && alive_by(x, TransportKind::Grpc) == 2 && x.episodes > r.episodes
         });
         let log = cl.logs_of(&cl.learner());
-        let resumed = log.lines().filter(|l| l.contains("resumed")).last().unwrap_or("").to_string();
+        let resumed = log.lines().rfind(|l| l.contains("resumed")).unwrap_or("").to_string();
         let from_log: u64 =
             resumed.split("from_log=").nth(1).and_then(|v| v.split_whitespace().next()?.parse().ok()).unwrap_or(0);
         cl.note(format!(

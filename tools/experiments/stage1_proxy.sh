@@ -8,7 +8,8 @@
 #
 # Trains into ROOT/NAME-sSEED (resuming it if it is there), evaluates into
 # ROOT/NAME-sSEED/val-<density>, and appends one line per density to
-# ROOT/results.csv: name,seed,density,worlds,SR,MS. The validation worlds
+# ROOT/results.csv: name,seed,density,worlds,SR,MS (and one per density for
+# NAME-r24, the same network with its LSTM reset every 24 steps). The validation worlds
 # are made once in ROOT/val/ with `cpl-actor generate --agents 1 --seed 777`
 # (200 per density). Needs the release binaries on PATH.
 set -euo pipefail
@@ -25,10 +26,16 @@ resume=()
 [ -e "$run/checkpoint.json" ] && resume=(--resume)
 cpl-learner train --config configs/cpl-8.toml --out "$run" --seed "$seed" "${resume[@]}" \
     --set curriculum.last_stage=1 --set curriculum.success_threshold=0 --set run.time_limit_secs=0 --set run.final_eval_worlds=0 "$@"
+# Each network is evaluated twice: as the paper executes it, and with its
+# LSTM state reset every 24 steps (the training rows' burn-in + sequence),
+# the second under the name NAME-r24.
 for d in 0.2 0.3; do
-    out="$run/val-$d"
-    cpl-actor eval --policy "checkpoint:$run/stage1.safetensors" --instances "$root/val/$d" --out "$out" --overwrite --quiet
-    # summary.csv: agents,density,instances,CA,CO,SR,MS,...
-    awk -F, -v n="$name" -v s="$seed" 'NR == 2 { print n "," s "," $2 "," $3 "," $6 "," $7 }' "$out/summary.csv" \
-        >> "$root/results.csv"
+    for reset in "" 24; do
+        out="$run/val-$d${reset:+-r$reset}"
+        cpl-actor eval --policy "checkpoint:$run/stage1.safetensors" --instances "$root/val/$d" --out "$out" \
+            --overwrite --quiet ${reset:+--lstm-reset $reset}
+        # summary.csv: agents,density,instances,CA,CO,SR,MS,...
+        awk -F, -v n="$name${reset:+-r$reset}" -v s="$seed" 'NR == 2 { print n "," s "," $2 "," $3 "," $6 "," $7 }' \
+            "$out/summary.csv" >> "$root/results.csv"
+    done
 done

@@ -47,7 +47,7 @@ pub use shutdown::Shutdown;
 
 /// Bumped when what actor and learner exchange changes meaning; an actor
 /// of another version is refused at join.
-pub const PROTOCOL_VERSION: u32 = 1;
+pub const PROTOCOL_VERSION: u32 = 2;
 
 /// The shared secret actors present: the first line of `file`, or else
 /// the `CPL_TOKEN` environment variable; `None` if neither is set.
@@ -180,6 +180,13 @@ pub struct RunSpec {
     pub model: AgentNetConfig,
     /// Stage 1: steps an episode runs on after the arrival.
     pub stage1_linger: u32,
+    /// Stage 1's obstacle density range (the run's own range unless its
+    /// config gives stage 1 another).
+    pub stage1_density_min: f64,
+    pub stage1_density_max: f64,
+    /// Actors start every agent's LSTM state afresh every this many steps
+    /// of an episode (0: never, the paper's execution).
+    pub lstm_reset: u32,
     /// The run's seed; an actor derives its worlds' seed from it, its id
     /// and its incarnation.
     pub seed: u64,
