@@ -104,8 +104,9 @@ impl Actor {
     /// with each new broadcast; a caller that drives [`Actor::episode`]
     /// itself hands weights over here).
     pub fn set_weights(&mut self, w: Arc<Weights>) -> Result<(), ActingError> {
-        let driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.spec.model, self.cfg.spec.layout)
+        let mut driver = NetworkDriver::from_safetensors(&w.safetensors, &self.cfg.spec.model, self.cfg.spec.layout)
             .map_err(|source| ActingError::Network { version: w.version, source })?;
+        driver.set_lstm_reset(Some(self.cfg.spec.lstm_reset));
         self.driver = Some(driver);
         self.weights = Some(w);
         Ok(())
@@ -122,26 +123,21 @@ impl Actor {
         let density = lo + (hi - lo) * self.rng.unit_f64();
         let world = WorldSpec { width: run.size, height: run.size, density, agents: w.agents };
         let instance = world.generate(&mut self.rng)?;
-        let mut env = Env::new(&instance, self.cfg.spec.max_steps);
+        let mut env = Env::new(&instance, run.max_steps);
         let net_err = |source| ActingError::Network { version: w.version, source };
         driver.reset(&env).map_err(net_err)?;
         let index = if w.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
         let mut recorder = EpisodeRecorder::new(&env, w.version, w.stage);
         self.actions.resize(w.agents, Action::Stay);
         let mut lingered = false;
-        let mut steps = 0u32;
         loop {
             if env.is_done() && w.stage == 1 && env.solved() && !lingered {
-                env.linger(self.cfg.spec.stage1_linger);
+                env.linger(run.stage1_linger);
                 lingered = true;
             }
             if env.is_done() {
                 break;
             }
-            if self.cfg.spec.lstm_reset > 0 && steps > 0 && steps.is_multiple_of(self.cfg.spec.lstm_reset) {
-                driver.forget(w.agents).map_err(net_err)?;
-            }
-            steps += 1;
             let q = driver.q_values(&env, index).map_err(net_err)?;
             for (i, a) in self.actions.iter_mut().enumerate() {
                 let legal = env.legal_actions(i);

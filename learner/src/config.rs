@@ -465,7 +465,8 @@ impl TrainConfig {
                 e.size
             ));
         }
-        if !(0.0 <= e.density_min && e.density_min <= e.density_max && e.density_max < 1.0) {
+        let density_range = |lo: f64, hi: f64| 0.0 <= lo && lo <= hi && hi < 1.0;
+        if !density_range(e.density_min, e.density_max) {
             return bad(format!(
                 "env.density_min = {}, env.density_max = {}: expected 0 <= min <= max < 1",
                 e.density_min, e.density_max
@@ -486,7 +487,7 @@ impl TrainConfig {
             return bad(format!("env.agents = {} on {}x{} at density_max {}: {err}", e.agents, e.size, e.size, e.density_max));
         }
         let (s1_min, s1_max) = self.curriculum.stage1_densities(e);
-        if !(0.0 <= s1_min && s1_min <= s1_max && s1_max < 1.0) {
+        if !density_range(s1_min, s1_max) {
             return bad(format!(
                 "curriculum.stage1_density_min = {s1_min}, curriculum.stage1_density_max = {s1_max} (each the env \
                  range's end where unset): expected 0 <= min <= max < 1"

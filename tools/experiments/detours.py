@@ -8,7 +8,8 @@ result file per instance, `solution=` listing the agent's cell per
 timestep); INSTANCES_DIR holds the `.map` files they name. The detour of a
 world is its shortest free path from start to goal minus the Manhattan
 distance (always even on a 4-connected grid): 0 when walking straight
-toward the goal can work. Prints one CSV row per detour bucket, `label,detour,worlds,solved,SR`, then one row
+toward the goal can work. Prints one CSV row per detour bucket,
+`label,detour,worlds,solved,SR`, then one row
 `label,oscillating,failed,n,share`: the failed episodes whose last 60
 timesteps visit at most 2 cells (an agent stepping back and forth).
 Standard library only.
@@ -24,8 +25,7 @@ TAIL = 60
 
 def grid(path):
     lines = open(path).read().split("\n")
-    rows = [r for r in lines[lines.index("map") + 1:] if r]
-    return rows
+    return [r for r in lines[lines.index("map") + 1:] if r]
 
 
 def shortest(rows, start, goal):
@@ -62,8 +62,9 @@ def main():
             continue
         path = os.path.join(results, name)
         text = open(path).read()
-        if field(text, "agents", path) != "1":
-            sys.exit(f"{path}: {field(text, 'agents', path)} agents; this reads one-agent results only")
+        agents = field(text, "agents", path)
+        if agents != "1":
+            sys.exit(f"{path}: {agents} agents; this reads one-agent results only")
         solved = field(text, "solved", path) == "1"
         start = tuple(map(int, re.findall(r"\d+", field(text, "starts", path))))
         goal = tuple(map(int, re.findall(r"\d+", field(text, "goals", path))))

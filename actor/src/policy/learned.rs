@@ -15,8 +15,6 @@ pub struct Learned {
     index: AgentIndex,
     opts: LearnedOptions,
     rng: Rng,
-    /// Steps taken in the episode.
-    steps: u32,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -30,10 +28,11 @@ pub enum LearnedError {
 impl Learned {
     pub fn load(path: &Path, opts: LearnedOptions) -> Result<Learned, LearnedError> {
         let (sidecar, bytes) = read_checkpoint(path)?;
-        let driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
+        let mut driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
             .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
+        driver.set_lstm_reset(opts.lstm_reset);
         let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
-        Ok(Learned { driver, index, opts, rng: Rng::new(0), steps: 0 })
+        Ok(Learned { driver, index, opts, rng: Rng::new(0) })
     }
 
 }
@@ -41,20 +40,12 @@ impl Learned {
 impl Policy for Learned {
     fn reset(&mut self, env: &Env, seed: u64) {
         self.rng = Rng::new(seed);
-        self.steps = 0;
         // The harness checks team sizes before running (see `eval`), so a
         // failure here is a bug, not bad input.
         self.driver.reset(env).expect("observer for a validated instance");
     }
 
     fn act(&mut self, env: &Env, actions: &mut [Action]) {
-        if let Some(n) = self.opts.lstm_reset
-            && self.steps > 0
-            && self.steps.is_multiple_of(n)
-        {
-            self.driver.forget(env.num_agents()).expect("a fresh LSTM state of a validated shape");
-        }
-        self.steps += 1;
         let epsilon = self.opts.epsilon;
         let q = self.driver.q_values(env, self.index).expect("network step on validated shapes");
         for (i, a) in actions.iter_mut().enumerate() {

@@ -14,6 +14,11 @@ pub struct NetworkDriver {
     device: Device,
     observer: Option<Observer>,
     state: Option<LstmState>,
+    /// Start every agent's state afresh every this many steps (`None`:
+    /// carry it through the episode).
+    lstm_reset: Option<u32>,
+    /// Steps taken since [`NetworkDriver::reset`].
+    steps: u32,
     windows: Vec<f32>,
     vectors: Vec<f32>,
     q: Vec<f32>,
@@ -40,6 +45,8 @@ impl NetworkDriver {
             device,
             observer: None,
             state: None,
+            lstm_reset: None,
+            steps: 0,
             windows: Vec::new(),
             vectors: Vec::new(),
             q: Vec::new(),
@@ -50,6 +57,13 @@ impl NetworkDriver {
         self.layout
     }
 
+    /// From the next step on, every agent's LSTM state starts afresh every
+    /// `every` steps of an episode (`None` or 0: never, the paper's
+    /// execution).
+    pub fn set_lstm_reset(&mut self, every: Option<u32>) {
+        self.lstm_reset = every.filter(|&n| n > 0);
+    }
+
     /// Starts an episode on `env`: a fresh LSTM state per agent.
     pub fn reset(&mut self, env: &Env) -> Result<(), NetworkError> {
         match &mut self.observer {
@@ -57,19 +71,22 @@ impl NetworkDriver {
             None => self.observer = Some(Observer::new(env.grid(), self.layout)?),
         }
         self.state = Some(self.net.initial_state(env.num_agents(), &self.device)?);
-        Ok(())
-    }
-
-    /// Zeroes every agent's LSTM state mid-episode (`k` agents).
-    pub fn forget(&mut self, k: usize) -> Result<(), NetworkError> {
-        self.state = Some(self.net.initial_state(k, &self.device)?);
+        self.steps = 0;
         Ok(())
     }
 
     /// Q-values of every agent for the current state, `Action::COUNT` per
-    /// agent, advancing the LSTM states.
+    /// agent, advancing the LSTM states (after zeroing them, when a reset
+    /// is due).
     pub fn q_values(&mut self, env: &Env, index: AgentIndex) -> Result<&[f32], NetworkError> {
         let k = env.num_agents();
+        if let Some(n) = self.lstm_reset
+            && self.steps > 0
+            && self.steps.is_multiple_of(n)
+        {
+            self.state = Some(self.net.initial_state(k, &self.device)?);
+        }
+        self.steps += 1;
         let lay = self.layout;
         self.windows.resize(k * lay.window_len(), 0.0);
         self.vectors.resize(k * lay.vector_len(), 0.0);
