@@ -40,7 +40,7 @@ struct Bench {
 
 impl Bench {
     fn new(case: &Case) -> Bench {
-        let layout = ObsLayout { fov: 11, index_width: case.agents };
+        let layout = ObsLayout::new(11, case.agents);
         let env = Env::new(&case.worlds[0], 256);
         let observer = Observer::new(env.grid(), layout).unwrap();
         Bench {

@@ -178,7 +178,7 @@ mod tests {
             density_min: 0.0,
             density_max: 0.0,
             max_steps: 64,
-            layout: cpl_common::ObsLayout { fov: 11, index_width: 8 },
+            layout: cpl_common::ObsLayout::new(11, 8),
             model: Default::default(),
             stage1_linger: 0,
             stage1_density_min: 0.3,

@@ -27,6 +27,10 @@ pub struct Sidecar {
     /// Agents of the stage-2/3 team; the one-hot index width.
     pub agents: usize,
     pub fov: usize,
+    /// Whether the windows carry the heuristic channels (absent in
+    /// checkpoints of the paper's windows).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub heuristic_channels: bool,
     pub model: AgentNetConfig,
     /// The learner's own state (counters, curriculum, the config as TOML).
     pub learner: serde_json::Value,
@@ -39,7 +43,7 @@ pub struct Sidecar {
 
 impl Sidecar {
     pub fn layout(&self) -> ObsLayout {
-        ObsLayout { fov: self.fov, index_width: self.agents }
+        ObsLayout { fov: self.fov, index_width: self.agents, heuristic_channels: self.heuristic_channels }
     }
 }
 
@@ -175,6 +179,7 @@ mod tests {
             stage: 1,
             agents: 1,
             fov: 3,
+            heuristic_channels: name.contains("heuristic"),
             model: AgentNetConfig::cpu(),
             learner: serde_json::Value::Null,
             weights_crc32: None,
@@ -182,6 +187,17 @@ mod tests {
         let path = dir.join("run.safetensors");
         write_checkpoint(&path, &file, &sidecar).unwrap();
         path
+    }
+
+    #[test]
+    fn the_window_layout_reads_back_and_old_sidecars_mean_the_papers() {
+        let path = checkpoint("heuristic", &[1.0]);
+        assert!(read_sidecar(&path).unwrap().layout().heuristic_channels);
+        let path = checkpoint("paper", &[1.0]);
+        let text = std::fs::read_to_string(sidecar_path(&path)).unwrap();
+        assert!(!text.contains("heuristic_channels"), "the paper's sidecars stay as they were: {text}");
+        let sidecar = read_sidecar(&path).unwrap();
+        assert_eq!(sidecar.layout(), ObsLayout::new(3, 1));
     }
 
     #[test]

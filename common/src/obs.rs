@@ -21,6 +21,19 @@
 //! `m = max(|dx|, |dy|) > r` is drawn at `(round(dx * r / m), round(dy * r / m))`, halves rounded away
 //! from zero. Projection applies to channel 2 and channel 3 alike.
 //!
+//! With [`ObsLayout::heuristic_channels`] on (a departure from the paper,
+//! after DHC, Ma et al. 2021) four more channels follow, one per move in
+//! action order (up, down, left, right):
+//!
+//! 4. to 7. 1.0 on a free cell from which that move steps onto a cell
+//!    strictly closer to the agent's own goal by shortest path; 0.0 on
+//!    obstacles, off the map, on the goal and where the goal cannot be
+//!    reached.
+//!
+//! They show the way around obstacles the window holds and those beyond
+//! it; without them a lone agent solved 0-2 of 43 worlds needing a detour
+//! of 6+ (docs/learning.md, "Single agents fail on detours").
+//!
 //! The vector input is `[ux, uy, dist, arrived, index...]`: the unit vector
 //! from the agent to its goal (`x` right, `y` down; zero on the goal), the
 //! Euclidean distance to it in cells, 1.0 once the agent has stood on its goal
@@ -38,10 +51,14 @@
 //!
 //! `STATE_CHANNELS x H x W`: obstacles, agent positions, goal positions.
 
-use crate::grid::{Cell, Grid};
+use std::collections::{HashMap, VecDeque};
 
-/// Channels of the agent window.
+use crate::grid::{Cell, Grid, UNREACHABLE};
+
+/// Channels of the agent window as the paper has it.
 pub const OBS_CHANNELS: usize = 4;
+/// Channels the heuristic adds, one per move.
+pub const HEURISTIC_CHANNELS: usize = 4;
 /// Version of what a rendered observation means (channels, their order,
 /// the vector entries). Actor and learner must render alike, so an actor
 /// process of another encoding is refused at join; bump it with any change
@@ -64,18 +81,32 @@ pub struct ObsLayout {
     pub fov: usize,
     /// Width of the one-hot agent index.
     pub index_width: usize,
+    /// Whether the window carries the four shortest-path heuristic channels
+    /// (not in the paper; see the module docs).
+    #[serde(default)]
+    pub heuristic_channels: bool,
 }
 
 impl Default for ObsLayout {
     fn default() -> Self {
-        ObsLayout { fov: 11, index_width: 8 }
+        ObsLayout::new(11, 8)
     }
 }
 
 impl ObsLayout {
+    /// The paper's window (no heuristic channels).
+    pub fn new(fov: usize, index_width: usize) -> ObsLayout {
+        ObsLayout { fov, index_width, heuristic_channels: false }
+    }
+
+    /// Channels of an agent window.
+    pub fn channels(&self) -> usize {
+        OBS_CHANNELS + if self.heuristic_channels { HEURISTIC_CHANNELS } else { 0 }
+    }
+
     /// Floats per agent window.
     pub fn window_len(&self) -> usize {
-        OBS_CHANNELS * self.fov * self.fov
+        self.channels() * self.fov * self.fov
     }
 
     /// Floats per agent vector input.
@@ -156,6 +187,15 @@ pub struct Observer {
     by_row_x: Vec<i32>,
     /// Next free slot of each row while sorting.
     row_fill: Vec<u32>,
+    /// Heuristic channels: [`HEURISTIC_CHANNELS`] padded planes per goal
+    /// seen since the last reset, slot `guide_slot[goal]`.
+    guides: Vec<f32>,
+    guide_slot: HashMap<Cell, u32>,
+    /// Each agent's slot during an `encode` call.
+    agent_guides: Vec<u32>,
+    /// Breadth-first scratch, in padded cells.
+    distance: Vec<u32>,
+    queue: VecDeque<u32>,
 }
 
 impl Observer {
@@ -179,6 +219,11 @@ impl Observer {
             by_row: Vec::new(),
             by_row_x: Vec::new(),
             row_fill: Vec::new(),
+            guides: Vec::new(),
+            guide_slot: HashMap::new(),
+            agent_guides: Vec::new(),
+            distance: Vec::new(),
+            queue: VecDeque::new(),
         };
         observer.reset(grid);
         Ok(observer)
@@ -210,6 +255,71 @@ impl Observer {
                 self.projected.push(window_index(dx, dy, r) as u16);
             }
         }
+        self.guide_slot.clear();
+    }
+
+    /// Padded cells per plane.
+    fn plane_len(&self) -> usize {
+        self.obstacles.len()
+    }
+
+    /// The slot of `goal`'s heuristic planes, rendered on first use: a
+    /// breadth-first search from the goal over the padded obstacles, then
+    /// per free cell and move whether that move gets strictly closer.
+    fn guide(&mut self, goal: Cell) -> u32 {
+        if let Some(&slot) = self.guide_slot.get(&goal) {
+            return slot;
+        }
+        let (r, pw) = (self.layout.fov / 2, self.padded_width);
+        let plane = self.plane_len();
+        let slot = self.guide_slot.len();
+        self.guide_slot.insert(goal, slot as u32);
+        let source = (goal as usize / self.width + r) * pw + goal as usize % self.width + r;
+        let dist = &mut self.distance;
+        dist.clear();
+        dist.resize(plane, UNREACHABLE);
+        self.queue.clear();
+        if self.obstacles[source] == 0.0 {
+            dist[source] = 0;
+            self.queue.push_back(source as u32);
+        }
+        // Up, down, left, right: the moves of Action::ALL[1..]. The padding
+        // is blocked, but a window of side 1 has none.
+        let ph = plane / pw;
+        let neighbour = |c: usize, a: usize| {
+            let (x, y) = (c % pw, c / pw);
+            match a {
+                0 => (y > 0).then(|| c - pw),
+                1 => (y + 1 < ph).then(|| c + pw),
+                2 => (x > 0).then(|| c - 1),
+                _ => (x + 1 < pw).then(|| c + 1),
+            }
+        };
+        while let Some(c) = self.queue.pop_front() {
+            let d = dist[c as usize] + 1;
+            for n in (0..HEURISTIC_CHANNELS).filter_map(|a| neighbour(c as usize, a)) {
+                if self.obstacles[n] == 0.0 && dist[n] == UNREACHABLE {
+                    dist[n] = d;
+                    self.queue.push_back(n as u32);
+                }
+            }
+        }
+        let end = (slot + 1) * HEURISTIC_CHANNELS * plane;
+        if self.guides.len() < end {
+            self.guides.resize(end, 0.0);
+        }
+        let planes = &mut self.guides[slot * HEURISTIC_CHANNELS * plane..end];
+        for (a, out) in planes.chunks_exact_mut(plane).enumerate() {
+            out.fill(0.0);
+            for y in r..r + self.height {
+                for c in y * pw + r..y * pw + r + self.width {
+                    let d = dist[c];
+                    let closer = d != UNREACHABLE && neighbour(c, a).is_some_and(|n| dist[n] < d);
+                    out[c] = if closer { 1.0 } else { 0.0 };
+                }
+            }
+        }
+        slot as u32
     }
 
     pub fn layout(&self) -> ObsLayout {
@@ -277,6 +387,18 @@ impl Observer {
             self.occupant[padded] = i as u32;
             self.agent_map[padded] = 1.0;
         }
+        if lay.heuristic_channels {
+            // Bound the cache when one grid sees many goals without a reset.
+            if self.guide_slot.len() > 4 * k + 64 {
+                self.guide_slot.clear();
+            }
+            self.agent_guides.clear();
+            for &g in goals {
+                let slot = self.guide(g);
+                self.agent_guides.push(slot);
+            }
+        }
+        let plane = self.plane_len();
         let direct = k <= direct_goals_max_agents;
         if direct {
             // Counting sort of the agents by row.
@@ -307,12 +429,23 @@ impl Observer {
             let (obst, rest) = win.split_at_mut(area);
             let (agents, rest) = rest.split_at_mut(area);
             rest.fill(0.0);
-            let (their_goals, own_goal) = rest.split_at_mut(area);
+            let (their_goals, rest) = rest.split_at_mut(area);
+            let (own_goal, heuristic) = rest.split_at_mut(area);
             // In padded coordinates the window's top-left cell is (x, y).
             for wy in 0..fov {
                 let row = (y + wy) * pw + x;
                 copy_row(&mut obst[wy * fov..(wy + 1) * fov], &self.obstacles[row..row + fov]);
                 copy_row(&mut agents[wy * fov..(wy + 1) * fov], &self.agent_map[row..row + fov]);
+            }
+            if lay.heuristic_channels {
+                let first = self.agent_guides[i] as usize * HEURISTIC_CHANNELS * plane;
+                for (a, out) in heuristic.chunks_exact_mut(area).enumerate() {
+                    let src = &self.guides[first + a * plane..first + (a + 1) * plane];
+                    for wy in 0..fov {
+                        let row = (y + wy) * pw + x;
+                        copy_row(&mut out[wy * fov..(wy + 1) * fov], &src[row..row + fov]);
+                    }
+                }
             }
             agents[r * fov + r] = 0.0; // not the agent itself
             let goal_cell = |j: usize| {
@@ -445,7 +578,7 @@ mod tests {
         for seed in 0..20 {
             let spec = WorldSpec { width: 20, height: 17, density: 0.2, agents: 40 };
             let w = spec.generate(&mut Rng::new(seed)).unwrap();
-            let layout = ObsLayout { fov: 11, index_width: 40 };
+            let layout = ObsLayout::new(11, 40);
             let mut obs = Observer::new(&w.grid, layout).unwrap();
             let k = w.num_agents();
             let mut out = [vec![0.0; k * layout.window_len()], vec![0.0; k * layout.window_len()]];

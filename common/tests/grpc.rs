@@ -98,7 +98,7 @@ fn spec() -> RunSpec {
         density_min: 0.0,
         density_max: 0.2,
         max_steps: 8,
-        layout: ObsLayout { fov: 5, index_width: 2 },
+        layout: ObsLayout::new(5, 2),
         model: AgentNetConfig::default(),
         stage1_linger: 3,
         stage1_density_min: 0.0,

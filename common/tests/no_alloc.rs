@@ -55,7 +55,7 @@ fn step_and_encode_do_not_allocate() {
     for (agents, density) in [(8, 0.1), (64, 0.3), (200, 0.1)] {
         let spec = WorldSpec { width: 20, height: 20, density, agents };
         let worlds: Vec<_> = (0..4).map(|i| spec.generate(&mut Rng::derive(5, i)).unwrap()).collect();
-        let layout = ObsLayout { fov: 11, index_width: agents };
+        let layout = ObsLayout::new(11, agents);
         let mut env = Env::new(&worlds[0], 64);
         let mut obs = Observer::new(env.grid(), layout).unwrap();
         let mut windows = vec![0.0; agents * layout.window_len()];

@@ -1,7 +1,7 @@
 //! Observation encoding, checked cell by cell on hand-built examples.
 
-use cpl_common::grid::{Cell, Grid};
-use cpl_common::obs::{OBS_CHANNELS, ObsError, STATE_CHANNELS, VECTOR_BASE, project};
+use cpl_common::grid::{Action, Cell, Grid, UNREACHABLE};
+use cpl_common::obs::{HEURISTIC_CHANNELS, OBS_CHANNELS, ObsError, STATE_CHANNELS, VECTOR_BASE, project};
 use cpl_common::{AgentIndex, ObsLayout, Observer};
 
 type Xy = (u32, u32);
@@ -88,8 +88,61 @@ fn layout_sizes() {
     assert_eq!(d.window_len(), OBS_CHANNELS * 121);
     assert_eq!(d.vector_len(), VECTOR_BASE + 8);
     assert_eq!((OBS_CHANNELS, STATE_CHANNELS, VECTOR_BASE), (4, 3, 4));
-    let l = ObsLayout { fov: 3, index_width: 0 };
+    let l = ObsLayout::new(3, 0);
     assert_eq!((l.window_len(), l.vector_len()), (36, 4));
+}
+
+#[test]
+fn heuristic_channels_by_hand() {
+    // The goal G at (0, 2) is reached from the agent A at (1, 0) by going
+    // left and down: distances 3 at A, 2 at (0, 0), 1 at (0, 1).
+    //   . A .
+    //   . @ .
+    //   G @ .
+    let g = Grid::from_ascii(&["...", ".@.", ".@."]);
+    let lay = ObsLayout { heuristic_channels: true, ..ObsLayout::new(3, 1) };
+    assert_eq!(lay.window_len(), (OBS_CHANNELS + HEURISTIC_CHANNELS) * 9);
+    let e = encode(&g, lay, &cells(&g, &[(1, 0)]), &cells(&g, &[(0, 2)]), AgentIndex::Zeros);
+    // The window's top row is off the map; its centre is the agent.
+    e.assert_channel(0, 0, &["###", "...", ".#."]);
+    e.assert_channel(0, 3, &["...", "...", "#.."]); // the goal, projected
+    e.assert_channel(0, 4, &["...", "...", "..#"]); // up: from (2, 1) to (2, 0)
+    e.assert_channel(0, 5, &["...", "#..", "#.."]); // down: (0, 0) and (0, 1)
+    e.assert_channel(0, 6, &["...", ".##", "..."]); // left: A and (2, 0)
+    e.assert_channel(0, 7, &["...", "...", "..."]); // right: never closer
+    // On its goal, no move gets closer; an unreachable goal shows nothing.
+    let on_goal = encode(&g, lay, &cells(&g, &[(0, 2)]), &cells(&g, &[(0, 2)]), AgentIndex::Zeros);
+    let walled = Grid::from_ascii(&["..@.", "..@."]);
+    let apart = encode(&walled, lay, &cells(&walled, &[(0, 0)]), &cells(&walled, &[(3, 1)]), AgentIndex::Zeros);
+    for c in OBS_CHANNELS..OBS_CHANNELS + HEURISTIC_CHANNELS {
+        assert_eq!(on_goal.channel(0, c)[4], 0.0, "channel {c} at the goal");
+        apart.assert_channel(0, c, &["...", "...", "..."]);
+    }
+}
+
+#[test]
+fn following_the_heuristic_walks_a_shortest_path() {
+    use cpl_common::{Rng, WorldSpec};
+    for seed in 0..10 {
+        let spec = WorldSpec { width: 20, height: 20, density: 0.3, agents: 4 };
+        let w = spec.generate(&mut Rng::new(seed)).unwrap();
+        let lay = ObsLayout { heuristic_channels: true, ..ObsLayout::new(11, 4) };
+        let mut obs = Observer::new(&w.grid, lay).unwrap();
+        let (mut win, mut vec) = (vec![0.0; lay.window_len()], vec![0.0; lay.vector_len()]);
+        for (&start, &goal) in w.starts.iter().zip(&w.goals) {
+            let mut at = start;
+            let mut steps = 0;
+            while at != goal {
+                obs.encode(&[at], &[goal], &[false], AgentIndex::Zeros, &mut win, &mut vec).unwrap();
+                let centre = |a: usize| win[(OBS_CHANNELS + a) * 121 + 5 * 11 + 5];
+                let a = (0..HEURISTIC_CHANNELS).find(|&a| centre(a) == 1.0).expect("a move that gets closer");
+                at = w.grid.apply(at, Action::ALL[1 + a]).expect("onto a free cell");
+                steps += 1;
+                assert!(steps <= 400, "seed {seed}: no arrival");
+            }
+            assert_eq!(steps, w.grid.distances(goal)[start as usize], "seed {seed}");
+        }
+    }
 }
 
 // ---------------------------------------------------------------- channel 0, channel 1
@@ -99,7 +152,7 @@ const MAP5X4: [&str; 4] = ["..@..", "....@", "@....", "...@."];
 #[test]
 fn obstacles_and_off_map_cells_at_corners_and_edges() {
     let g = Grid::from_ascii(&MAP5X4);
-    let lay = ObsLayout { fov: 3, index_width: 8 };
+    let lay = ObsLayout::new(3, 8);
     let pos = cells(&g, &[(0, 0), (4, 0), (4, 3), (0, 3), (1, 0)]);
     let goals = cells(&g, &[(2, 2), (3, 2), (1, 1), (1, 2), (2, 3)]);
     let e = encode(&g, lay, &pos, &goals, AgentIndex::Zeros);
@@ -119,7 +172,7 @@ fn obstacles_and_off_map_cells_at_corners_and_edges() {
 #[test]
 fn obstacles_with_a_wide_window_at_a_corner() {
     let g = Grid::from_ascii(&MAP5X4);
-    let lay = ObsLayout { fov: 5, index_width: 1 };
+    let lay = ObsLayout::new(5, 1);
     let e = encode(&g, lay, &cells(&g, &[(0, 0)]), &cells(&g, &[(4, 3)]), AgentIndex::OneHot);
     e.assert_channel(0, 0, &["#####", "#####", "##..#", "##...", "###.."]);
     e.assert_channel(0, 1, &["....."; 5]);
@@ -131,7 +184,7 @@ fn obstacles_with_a_wide_window_at_a_corner() {
 #[test]
 fn window_larger_than_the_map() {
     let g = Grid::from_ascii(&[".."]);
-    let lay = ObsLayout { fov: 5, index_width: 2 };
+    let lay = ObsLayout::new(5, 2);
     let e = encode(&g, lay, &cells(&g, &[(0, 0), (1, 0)]), &cells(&g, &[(1, 0), (0, 0)]), AgentIndex::OneHot);
     e.assert_channel(0, 0, &["#####", "#####", "##..#", "#####", "#####"]);
     e.assert_channel(1, 0, &["#####", "#####", "#..##", "#####", "#####"]);
@@ -167,7 +220,7 @@ fn four_agents() -> (Grid, Vec<Cell>, Vec<Cell>) {
 #[test]
 fn every_channel_of_four_agents() {
     let (g, pos, goals) = four_agents();
-    let lay = ObsLayout { fov: 5, index_width: 4 };
+    let lay = ObsLayout::new(5, 4);
     let e = encode(&g, lay, &pos, &goals, AgentIndex::OneHot);
     let empty = ["....."; 5];
 
@@ -212,9 +265,9 @@ fn every_channel_of_four_agents() {
 fn zeros_index_leaves_the_index_empty_and_changes_nothing_else() {
     let (g, pos, goals) = four_agents();
     // Zeros allows more agents than the index width.
-    let lay = ObsLayout { fov: 5, index_width: 2 };
+    let lay = ObsLayout::new(5, 2);
     let z = encode(&g, lay, &pos, &goals, AgentIndex::Zeros);
-    let lay4 = ObsLayout { fov: 5, index_width: 4 };
+    let lay4 = ObsLayout::new(5, 4);
     let o = encode(&g, lay4, &pos, &goals, AgentIndex::OneHot);
     assert_eq!(z.windows, o.windows);
     for a in 0..4 {
@@ -228,7 +281,7 @@ fn goals_of_visible_agents_sharing_a_projection_cell() {
     // Two neighbours whose far goals project onto the same border cell,
     // and a third agent out of sight.
     let g = Grid::open(20, 20);
-    let lay = ObsLayout { fov: 3, index_width: 4 };
+    let lay = ObsLayout::new(3, 4);
     let pos = cells(&g, &[(5, 5), (6, 5), (5, 6), (15, 15)]);
     let goals = cells(&g, &[(0, 5), (15, 5), (14, 5), (5, 4)]);
     let e = encode(&g, lay, &pos, &goals, AgentIndex::OneHot);
@@ -247,7 +300,7 @@ fn goals_of_visible_agents_sharing_a_projection_cell() {
 #[test]
 fn fov_one_sees_only_its_own_cell() {
     let g = Grid::from_ascii(&["...", "..."]);
-    let lay = ObsLayout { fov: 1, index_width: 2 };
+    let lay = ObsLayout::new(1, 2);
     let e = encode(&g, lay, &cells(&g, &[(0, 0), (1, 0)]), &cells(&g, &[(2, 1), (0, 0)]), AgentIndex::OneHot);
     for a in 0..2 {
         assert_eq!(e.channel(a, 0), &[0.0]);
@@ -357,7 +410,7 @@ fn own_goal_projected_in_many_directions() {
     ];
     for &(dx, dy, r, (wx, wy)) in cases {
         let fov = 2 * r + 1;
-        let lay = ObsLayout { fov, index_width: 1 };
+        let lay = ObsLayout::new(fov, 1);
         let p = g.cell(ax as u32, ay as u32);
         let goal = g.cell((ax + dx) as u32, (ay + dy) as u32);
         let e = encode(&g, lay, &[p], &[goal], AgentIndex::Zeros);
@@ -378,7 +431,7 @@ fn vector_input_on_the_goal_is_zero() {
     // An agent standing on its goal: unit vector and distance zero, goal at
     // the window centre.
     let g = Grid::open(5, 5);
-    let lay = ObsLayout { fov: 3, index_width: 3 };
+    let lay = ObsLayout::new(3, 3);
     let p = cells(&g, &[(2, 2), (0, 0)]);
     let goals = cells(&g, &[(2, 2), (4, 0)]);
     let e = encode(&g, lay, &p, &goals, AgentIndex::OneHot);
@@ -393,7 +446,7 @@ fn the_arrived_flag_follows_the_caller_not_the_position() {
     // The flag is history: an agent back off its goal stays arrived, one
     // standing on it for the first time is whatever the caller says.
     let g = Grid::open(5, 5);
-    let lay = ObsLayout { fov: 3, index_width: 2 };
+    let lay = ObsLayout::new(3, 2);
     let p = cells(&g, &[(1, 2), (2, 2)]);
     let goals = cells(&g, &[(2, 2), (4, 4)]);
     let mut obs = Observer::new(&g, lay).unwrap();
@@ -416,7 +469,7 @@ fn global_state_channels() {
     let want =
         [pat(&["..#.", "#...", "...#"]), pat(&["#...", "...#", ".#.."]), pat(&[".#..", "...#", "..#."])].concat();
     for fov in [1, 3, 11] {
-        let obs = Observer::new(&g, ObsLayout { fov, index_width: 8 }).unwrap();
+        let obs = Observer::new(&g, ObsLayout::new(fov, 8)).unwrap();
         let mut out = vec![f32::NAN; STATE_CHANNELS * 12];
         obs.encode_state(&pos, &goals, &mut out).unwrap();
         assert_eq!(out, want, "fov {fov}");
@@ -429,20 +482,20 @@ fn global_state_channels() {
 fn invalid_window_sides_are_refused() {
     let g = Grid::open(3, 3);
     for fov in [0, 2, 4, 10, 256, 257, 1000] {
-        let err = Observer::new(&g, ObsLayout { fov, index_width: 1 }).unwrap_err();
+        let err = Observer::new(&g, ObsLayout::new(fov, 1)).unwrap_err();
         assert_eq!(err, ObsError::Fov(fov));
         let msg = err.to_string();
         assert!(msg.contains(&format!("side {fov} ")) && msg.contains("odd number from 1 to 255"), "{msg}");
     }
     for fov in [1, 3, 11, 255] {
-        assert!(Observer::new(&g, ObsLayout { fov, index_width: 1 }).is_ok(), "fov {fov}");
+        assert!(Observer::new(&g, ObsLayout::new(fov, 1)).is_ok(), "fov {fov}");
     }
 }
 
 #[test]
 fn buffer_size_and_index_width_errors() {
     let g = Grid::open(4, 4);
-    let lay = ObsLayout { fov: 3, index_width: 2 };
+    let lay = ObsLayout::new(3, 2);
     let mut obs = Observer::new(&g, lay).unwrap();
     let pos = cells(&g, &[(0, 0), (1, 1), (2, 2)]);
     let goals = cells(&g, &[(3, 3), (0, 3), (3, 0)]);
@@ -492,7 +545,7 @@ fn buffer_size_and_index_width_errors() {
 #[test]
 fn encode_is_pure_and_leaves_the_observer_clean() {
     let (g, pos, goals) = four_agents();
-    let lay = ObsLayout { fov: 5, index_width: 4 };
+    let lay = ObsLayout::new(5, 4);
     let mut obs = Observer::new(&g, lay).unwrap();
     let (wl, vl) = (4 * lay.window_len(), 4 * lay.vector_len());
 
@@ -530,7 +583,7 @@ fn encode_is_pure_and_leaves_the_observer_clean() {
     fresh_c.assert_channel(0, 2, &["....."; 5]);
 
     // A refused call leaves it clean too.
-    let small = ObsLayout { fov: 5, index_width: 2 };
+    let small = ObsLayout::new(5, 2);
     let mut obs2 = Observer::new(&g, small).unwrap();
     let mut w3 = vec![0.0; 4 * small.window_len()];
     let mut v3 = vec![0.0; 4 * small.vector_len()];
@@ -592,6 +645,26 @@ fn reference_encode(
         let (gx, gy) = xy(goals[i]);
         let (dx, dy) = (gx - x, gy - y);
         win[3 * area + at(project(dx, dy, r))] = 1.0;
+        if lay.heuristic_channels {
+            let dist = grid.distances(goals[i]);
+            for wy in 0..fov as i32 {
+                for wx in 0..fov as i32 {
+                    let (mx, my) = (x - r + wx, y - r + wy);
+                    if !grid.is_free_xy(mx as i64, my as i64) {
+                        continue;
+                    }
+                    let c = grid.cell(mx as u32, my as u32);
+                    for (a, &action) in Action::ALL[1..].iter().enumerate() {
+                        let closer = grid
+                            .apply(c, action)
+                            .is_some_and(|n| dist[c as usize] != UNREACHABLE && dist[n as usize] < dist[c as usize]);
+                        if closer {
+                            win[(OBS_CHANNELS + a) * area + wy as usize * fov + wx as usize] = 1.0;
+                        }
+                    }
+                }
+            }
+        }
         let v = &mut vectors[i * lay.vector_len()..(i + 1) * lay.vector_len()];
         let d = ((dx * dx + dy * dy) as f32).sqrt();
         if d > 0.0 {
@@ -616,29 +689,36 @@ fn encode_matches_a_naive_reference_on_random_worlds() {
     let specs = [(6, 5, 0.2, 3), (12, 9, 0.3, 20), (20, 20, 0.1, 150), (25, 18, 0.15, 260), (3, 30, 0.0, 40)];
     for (n, &(width, height, density, agents)) in specs.iter().enumerate() {
         let w = WorldSpec { width, height, density, agents }.generate(&mut Rng::derive(9, n as u64)).unwrap();
-        for fov in [1, 3, 5, 7, 11, 13] {
-            let lay = ObsLayout { fov, index_width: agents + rng.below(3) as usize };
+        for (fov, heuristic_channels) in [1, 3, 5, 7, 11, 13].into_iter().flat_map(|f| [(f, false), (f, true)]) {
+            let lay = ObsLayout { heuristic_channels, ..ObsLayout::new(fov, agents + rng.below(3) as usize) };
             let mut obs = Observer::new(&w.grid, lay).unwrap();
             for index in [AgentIndex::Zeros, AgentIndex::OneHot] {
                 // The starts, then the agents scattered over random free cells.
                 for round in 0..3 {
+                    let mut free: Vec<Cell> = (0..w.grid.num_cells() as Cell).filter(|&c| w.grid.is_free(c)).collect();
                     let pos: Vec<Cell> = if round == 0 {
                         w.starts.clone()
                     } else {
-                        let mut free: Vec<Cell> =
-                            (0..w.grid.num_cells() as Cell).filter(|&c| w.grid.is_free(c)).collect();
                         rng.shuffle(&mut free);
-                        free.truncate(agents);
-                        free
+                        free[..agents].to_vec()
+                    };
+                    // The same observer meets new goals (the heuristic's
+                    // cache) in the last round.
+                    let goals = if round == 2 {
+                        rng.shuffle(&mut free);
+                        free[..agents].to_vec()
+                    } else {
+                        w.goals.clone()
                     };
                     let arrived: Vec<bool> = pos.iter().map(|_| rng.below(2) == 1).collect();
-                    let (want_w, want_v) = reference_encode(&w.grid, lay, &pos, &w.goals, &arrived, index);
+                    let (want_w, want_v) = reference_encode(&w.grid, lay, &pos, &goals, &arrived, index);
                     let mut got_w = vec![f32::NAN; want_w.len()];
                     let mut got_v = vec![f32::NAN; want_v.len()];
-                    obs.encode(&pos, &w.goals, &arrived, index, &mut got_w, &mut got_v).unwrap();
-                    assert_eq!(got_w, want_w, "spec {n}, fov {fov}, {index:?}, round {round}");
+                    obs.encode(&pos, &goals, &arrived, index, &mut got_w, &mut got_v).unwrap();
+                    let what = format!("spec {n}, fov {fov}, heuristic {heuristic_channels}, {index:?}, round {round}");
+                    assert_eq!(got_w, want_w, "{what}");
                     for (g, e) in got_v.iter().zip(&want_v) {
-                        assert!((g - e).abs() < 1e-6, "spec {n}, fov {fov}: vector");
+                        assert!((g - e).abs() < 1e-6, "{what}: vector");
                     }
                 }
             }
@@ -651,7 +731,7 @@ fn agents_are_rendered_independently_of_the_batch_order() {
     // Reversing the batch reverses the windows; vectors follow, except for
     // the one-hot index, which names the slot.
     let (g, pos, goals) = four_agents();
-    let lay = ObsLayout { fov: 5, index_width: 4 };
+    let lay = ObsLayout::new(5, 4);
     let a = encode(&g, lay, &pos, &goals, AgentIndex::Zeros);
     let rp: Vec<Cell> = pos.iter().rev().copied().collect();
     let rg: Vec<Cell> = goals.iter().rev().copied().collect();

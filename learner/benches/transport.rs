@@ -470,7 +470,7 @@ fn ingest_section(rounds: usize, window: Duration) {
 
 /// The agent network of `model` as safetensors bytes.
 fn weights_bytes(model: &AgentNetConfig) -> Arc<Vec<u8>> {
-    let layout = ObsLayout { fov: 11, index_width: 8 };
+    let layout = ObsLayout::new(11, 8);
     let trainer = Trainer::new(model, &MixerConfig::default(), layout, (SIZE as usize, SIZE as usize), LearnConfig::default())
         .expect("trainer");
     Arc::new(trainer.agent_safetensors().expect("safetensors"))

@@ -37,11 +37,23 @@ pub struct EnvConfig {
     pub max_steps: u32,
     /// Side of the observation window, odd (paper: 11).
     pub fov: usize,
+    /// Four more window channels: per move, whether it gets closer to the
+    /// agent's goal by shortest path (not in the paper, after DHC; off: the
+    /// paper's four channels). See cpl_common::obs.
+    pub heuristic_channels: bool,
 }
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        EnvConfig { size: 20, density_min: 0.0, density_max: 0.3, agents: 8, max_steps: 256, fov: 11 }
+        EnvConfig {
+            size: 20,
+            density_min: 0.0,
+            density_max: 0.3,
+            agents: 8,
+            max_steps: 256,
+            fov: 11,
+            heuristic_channels: false,
+        }
     }
 }
 

@@ -474,7 +474,7 @@ mod tests {
             density_min: 0.0,
             density_max: 0.1,
             max_steps: 5,
-            layout: ObsLayout { fov: 5, index_width: 2 },
+            layout: ObsLayout::new(5, 2),
             model: AgentNetConfig::default(),
             stage1_linger: 0,
             stage1_density_min: 0.0,

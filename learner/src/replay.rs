@@ -99,7 +99,7 @@ pub struct Batch {
     pub b: usize,
     pub t: usize,
     pub k: usize,
-    /// `[b, t + 1, k, OBS_CHANNELS, fov, fov]`.
+    /// `[b, t + 1, k, layout.channels(), fov, fov]`.
     pub windows: Vec<f32>,
     /// `[b, t + 1, k, vector_len]`.
     pub vectors: Vec<f32>,

@@ -71,7 +71,7 @@ pub fn stage_snapshot_path(out_dir: &Path, stage: u8) -> PathBuf {
 }
 
 pub(crate) fn layout(cfg: &TrainConfig) -> ObsLayout {
-    ObsLayout { fov: cfg.env.fov, index_width: cfg.env.agents }
+    ObsLayout { fov: cfg.env.fov, index_width: cfg.env.agents, heuristic_channels: cfg.env.heuristic_channels }
 }
 
 fn epsilon(cfg: &TrainConfig, episodes: u64) -> f32 {
@@ -280,6 +280,7 @@ impl Run {
             stage,
             agents: self.cfg.env.agents,
             fov: self.cfg.env.fov,
+            heuristic_channels: self.cfg.env.heuristic_channels,
             model: self.cfg.model.clone(),
             learner: serde_json::to_value(&state).context("learner state to JSON")?,
             weights_crc32: None,

@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Result, Shape, Tensor, Var, WithDType};
 use candle_nn::VarMap;
 use cpl_common::ObsLayout;
 use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm, seeded};
-use cpl_common::obs::{OBS_CHANNELS, OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL, STATE_CHANNELS, VECTOR_BASE};
+use cpl_common::obs::{OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL, STATE_CHANNELS, VECTOR_BASE};
 
 use crate::config::LearnConfig;
 use crate::losses::{chosen, masked_td_loss, n_step_target, next_values, td_target};
@@ -104,8 +104,8 @@ fn zero_stage_two_inputs(vars: &VarMap, layout: ObsLayout) -> Result<()> {
     // Window channels 1 and 2 in the first convolution, [out, channel, k, k].
     let conv = get(format!("{AGENT}.conv1.weight"))?;
     let channels = conv.dim(1)?;
-    if channels != OBS_CHANNELS {
-        candle_core::bail!("agent net: conv1 reads {channels} channels, expected {OBS_CHANNELS}");
+    if channels != layout.channels() {
+        candle_core::bail!("agent net: conv1 reads {channels} channels, expected {}", layout.channels());
     }
     let others = [OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL];
     let keep = (0..channels).map(|c| if others.contains(&c) { 0.0 } else { 1.0 }).collect();
@@ -205,9 +205,9 @@ impl Trainer {
         let f = lay.fov;
         // Replay layout is [b, step, agent, ...]; the network wants one
         // sequence per (b, agent): [b, agent, step, ...].
-        let windows = tensor(&batch.windows, (b, t1, k, OBS_CHANNELS * f * f), dev)?
+        let windows = tensor(&batch.windows, (b, t1, k, lay.window_len()), dev)?
             .permute((0, 2, 1, 3))?
-            .reshape((b * k * t1, OBS_CHANNELS, f, f))?;
+            .reshape((b * k * t1, lay.channels(), f, f))?;
         let vectors = tensor(&batch.vectors, (b, t1, k, lay.vector_len()), dev)?
             .permute((0, 2, 1, 3))?
             .reshape((b * k * t1, lay.vector_len()))?;
@@ -373,12 +373,13 @@ impl Trainer {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use cpl_common::obs::OBS_CHANNELS;
 
     #[test]
     fn restoring_a_checkpoint_of_another_shape_names_the_tensor_and_the_likely_cause() {
         let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
         let trainer = |agents| {
-            let layout = ObsLayout { fov: 5, index_width: agents };
+            let layout = ObsLayout::new(5, agents);
             Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), LearnConfig::default()).unwrap()
         };
         let saved: HashMap<String, Tensor> = trainer(8).checkpoint_tensors().unwrap().into_iter().collect();
@@ -388,7 +389,7 @@ mod tests {
 
     #[test]
     fn a_fresh_network_ignores_the_inputs_stage_one_never_sets_unless_told_not_to() {
-        let layout = ObsLayout { fov: 5, index_width: 3 };
+        let layout = ObsLayout::new(5, 3);
         let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
         let fresh = |zero_unseen_inputs| {
             let learn = LearnConfig { zero_unseen_inputs, ..LearnConfig::default() };

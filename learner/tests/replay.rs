@@ -111,7 +111,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
 }
 
 fn spec(batch: usize, burn_in: usize, seq_len: usize) -> SampleSpec {
-    SampleSpec { batch, burn_in, seq_len, index: AgentIndex::OneHot, layout: ObsLayout { fov: 11, index_width: 8 } }
+    SampleSpec { batch, burn_in, seq_len, index: AgentIndex::OneHot, layout: ObsLayout::new(11, 8) }
 }
 
 /// One agent standing still for `steps` steps (a cut episode), tagged.
@@ -477,12 +477,12 @@ fn bad_sample_specs_are_refused() {
     let mut try_spec = |s: SampleSpec| replay.sample(&s, &mut rng, &mut out).map_err(|e| (e.to_string(), e));
     assert_eq!(try_spec(spec(0, 1, 1)).unwrap_err().1, ReplayError::NoRows);
     assert_eq!(try_spec(spec(1, 1, 0)).unwrap_err().1, ReplayError::NoSteps);
-    let narrow = SampleSpec { layout: ObsLayout { fov: 11, index_width: 2 }, ..spec(1, 1, 1) };
+    let narrow = SampleSpec { layout: ObsLayout::new(11, 2), ..spec(1, 1, 1) };
     let (msg, _) = try_spec(narrow).unwrap_err();
     assert!(msg.contains("3 agents") && msg.contains("width 2"), "{msg}");
     let zeros = SampleSpec { index: AgentIndex::Zeros, ..narrow };
     assert!(try_spec(zeros).is_ok(), "a zero index has no width limit");
-    let even = SampleSpec { layout: ObsLayout { fov: 10, index_width: 8 }, ..spec(1, 1, 1) };
+    let even = SampleSpec { layout: ObsLayout::new(10, 8), ..spec(1, 1, 1) };
     assert!(try_spec(even).unwrap_err().0.contains("10"));
     for huge in [spec(usize::MAX / 2, 1, 1), spec(1, usize::MAX, 1), spec(1 << 20, 1 << 20, 1)] {
         assert!(matches!(try_spec(huge).unwrap_err().1, ReplayError::TooLarge { .. }));

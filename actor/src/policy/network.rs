@@ -92,7 +92,7 @@ impl NetworkDriver {
         self.vectors.resize(k * lay.vector_len(), 0.0);
         let observer = self.observer.as_mut().expect("reset before q_values");
         observer.encode(env.positions(), env.goals(), env.arrived(), index, &mut self.windows, &mut self.vectors)?;
-        let w = Tensor::from_slice(&self.windows, (k, cpl_common::obs::OBS_CHANNELS, lay.fov, lay.fov), &self.device)?;
+        let w = Tensor::from_slice(&self.windows, (k, lay.channels(), lay.fov, lay.fov), &self.device)?;
         let v = Tensor::from_slice(&self.vectors, (k, lay.vector_len()), &self.device)?;
         let state = self.state.as_ref().expect("reset before q_values");
         let (q, next) = self.net.step(&w, &v, state)?;

@@ -20,7 +20,7 @@ use super::NetsError;
 use super::conv::ConvImpl;
 use super::stack::{ConvStack, Layer, Padding, output_shape};
 use crate::grid::Action;
-use crate::obs::{OBS_CHANNELS, ObsLayout};
+use crate::ObsLayout;
 
 /// Q-values per agent: one per [`Action`].
 pub const ACTIONS: usize = Action::COUNT;
@@ -81,7 +81,7 @@ impl AgentNetConfig {
         if self.lstm == 0 {
             return Err(NetsError::Zero { field: "lstm" });
         }
-        output_shape(&self.layers, layout.fov, layout.fov, OBS_CHANNELS).map(|_| ())
+        output_shape(&self.layers, layout.fov, layout.fov, layout.channels()).map(|_| ())
     }
 }
 
@@ -161,7 +161,7 @@ impl AgentNet {
     pub fn new(vb: VarBuilder, cfg: &AgentNetConfig, layout: ObsLayout) -> Result<Self> {
         layout.validate().map_err(candle_core::Error::wrap)?;
         cfg.validate(layout).map_err(candle_core::Error::wrap)?;
-        let trunk = ConvStack::new(vb.clone(), &cfg.layers, layout.fov, layout.fov, OBS_CHANNELS, cfg.conv)?;
+        let trunk = ConvStack::new(vb.clone(), &cfg.layers, layout.fov, layout.fov, layout.channels(), cfg.conv)?;
         let fc = candle_nn::linear(trunk.out_len() + layout.vector_len(), cfg.fc, vb.pp("fc"))?;
         let lstm = Lstm::new(vb.pp("lstm"), cfg.fc, cfg.lstm)?;
         let q = candle_nn::linear(cfg.lstm, ACTIONS, vb.pp("q"))?;
@@ -183,15 +183,13 @@ impl AgentNet {
         Ok(LstmState { c: h.clone(), h })
     }
 
-    /// The trunk and the linear layer: windows `[n, 4, fov, fov]` and
+    /// The trunk and the linear layer: windows `[n, channels, fov, fov]` and
     /// vectors `[n, vector_len]` -> `[n, fc]`.
     fn encode(&self, windows: &Tensor, vectors: &Tensor) -> Result<Tensor> {
-        let fov = self.layout.fov;
+        let (fov, channels) = (self.layout.fov, self.layout.channels());
         let (n, c, h, w) = windows.dims4()?;
-        if (c, h, w) != (OBS_CHANNELS, fov, fov) {
-            candle_core::bail!(
-                "agent net: windows are [{n}, {c}, {h}, {w}], expected [n, {OBS_CHANNELS}, {fov}, {fov}]"
-            );
+        if (c, h, w) != (channels, fov, fov) {
+            candle_core::bail!("agent net: windows are [{n}, {c}, {h}, {w}], expected [n, {channels}, {fov}, {fov}]");
         }
         let (vn, vl) = vectors.dims2()?;
         if (vn, vl) != (n, self.layout.vector_len()) {
@@ -290,7 +288,7 @@ mod tests {
     }
 
     fn inputs(rows: usize, layout: ObsLayout, dev: &Device) -> (Tensor, Tensor) {
-        let windows = Tensor::rand(0f32, 1.0, (rows, OBS_CHANNELS, layout.fov, layout.fov), dev).unwrap();
+        let windows = Tensor::rand(0f32, 1.0, (rows, layout.channels(), layout.fov, layout.fov), dev).unwrap();
         let vectors = Tensor::randn(0f32, 1.0, (rows, layout.vector_len()), dev).unwrap();
         (windows, vectors)
     }
@@ -326,7 +324,7 @@ mod tests {
     #[test]
     fn output_shapes_and_weight_names() {
         let dev = Device::Cpu;
-        let layout = ObsLayout { fov: 7, index_width: 4 };
+        let layout = ObsLayout::new(7, 4);
         let vm = VarMap::new();
         let net =
             AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &small_cfg(), layout).unwrap();
@@ -359,14 +357,14 @@ mod tests {
         assert_eq!(vm.data().lock().unwrap()["agent.fc.weight"].dims(), &[12, 28]);
         assert!(net.step(&w, &v, &net.initial_state(5, &dev).unwrap()).is_err(), "state for 5 agents, 6 windows");
         assert!(net.forward_seq(&w, &v, 2, 2, &net.initial_state(2, &dev).unwrap()).is_err(), "6 rows, 2 x 2");
-        let (w8, _) = inputs(6, ObsLayout { fov: 9, index_width: 4 }, &dev);
+        let (w8, _) = inputs(6, ObsLayout::new(9, 4), &dev);
         assert!(net.step(&w8, &v, &net.initial_state(6, &dev).unwrap()).is_err(), "9x9 windows, 7x7 net");
     }
 
     #[test]
     fn steps_match_the_sequence_forward() {
         let dev = Device::Cpu;
-        let layout = ObsLayout { fov: 7, index_width: 4 };
+        let layout = ObsLayout::new(7, 4);
         let vm = VarMap::new();
         let net = AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev), &small_cfg(), layout).unwrap();
         let (b, t) = (3, 4);
@@ -392,7 +390,7 @@ mod tests {
     #[test]
     fn every_parameter_gets_a_gradient() {
         let dev = Device::Cpu;
-        let layout = ObsLayout { fov: 7, index_width: 4 };
+        let layout = ObsLayout::new(7, 4);
         let vm = VarMap::new();
         let net =
             AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &small_cfg(), layout).unwrap();
