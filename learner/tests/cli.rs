@@ -112,18 +112,20 @@ fn a_tiny_run_checkpoints_and_resumes() {
     assert!(episodes_of() < episodes + 4, "counted from zero again, not from the longer run's {}", episodes + 4);
 }
 
-/// The heuristic channels reach the actors (which render them with the
-/// network's eight input channels), the replay and the trainer, and the
-/// kept networks say so in their sidecars.
+/// The heuristic channels and the dueling heads reach the actors (which
+/// render the channels for the network's eight input channels), the replay
+/// and the trainer, and the kept networks say so in their sidecars.
 #[test]
-fn a_tiny_run_with_heuristic_channels_plays_trains_and_keeps_the_switch() {
+fn a_tiny_run_with_heuristic_channels_and_dueling_heads_plays_trains_and_keeps_them() {
     let d = tmp("heuristic");
     let (cfg, out) = tiny_config(&d, "tiny.toml", "stage1_episodes = 6\nstage2_episodes = 4\nlast_stage = 2", "");
-    let o = learner(&["train", "--config", cfg.to_str().unwrap(), "--set", "env.heuristic_channels=true"]);
+    let switches = ["--set", "env.heuristic_channels=true", "--set", "model.dueling=true"];
+    let o = learner(&[&["train", "--config", cfg.to_str().unwrap()][..], &switches].concat());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for file in ["checkpoint.json", "stage1.json", "stage2.json"] {
         let sidecar: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join(file)).unwrap()).unwrap();
         assert_eq!(sidecar["heuristic_channels"], true, "{file}");
+        assert_eq!(sidecar["model"]["dueling"], true, "{file}");
     }
     assert!(progress(&out, "updates").as_u64().unwrap() > 0, "the trainer ran on the wider windows");
 }

@@ -9,6 +9,13 @@
 //! `weight_hh [4H, H]`, `bias_ih`, `bias_hh`, gates in PyTorch's order
 //! input, forget, cell, output) and `q` (`weight [5, H]`, `bias`).
 //!
+//! With [`AgentNetConfig::dueling`] (not the paper's; Wang et al. 2016) `q`
+//! is the advantage head and `v` (`weight [1, H]`, `bias`) a state-value
+//! head: `Q = V + A - mean(A)`. A lone agent's failures grow with its
+//! distance to the goal, where the moves' values differ by a fraction of a
+//! point on top of values that span tens (docs/learning.md); the advantage
+//! head learns those differences on their own scale.
+//!
 //! The flattened conv features are taken channels-last (`h, w, c` order),
 //! the layout of the trunk; a PyTorch port must permute before flattening.
 
@@ -41,6 +48,10 @@ pub struct AgentNetConfig {
     /// Convolution kernel: `"im2col"`, or `"candle"` for candle's own
     /// `conv2d` (about ten times slower; the benchmark baseline).
     pub conv: ConvImpl,
+    /// Dueling heads: a state value plus mean-centred advantages (off: the
+    /// paper's single Q head).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub dueling: bool,
 }
 
 impl Default for AgentNetConfig {
@@ -59,7 +70,7 @@ impl AgentNetConfig {
         layers.extend([Layer::conv3(256); 3]);
         layers.push(Layer::Pool);
         layers.push(Layer::Conv { out: 500, kernel: 2, padding: Padding::Valid });
-        AgentNetConfig { layers, fc: 512, lstm: 512, conv: ConvImpl::Im2col }
+        AgentNetConfig { layers, fc: 512, lstm: 512, conv: ConvImpl::Im2col, dueling: false }
     }
 
     /// Sized for training on two CPU cores: conv3x3 32, conv3x3 32, pool,
@@ -70,6 +81,7 @@ impl AgentNetConfig {
             fc: 128,
             lstm: 128,
             conv: ConvImpl::Im2col,
+            dueling: false,
         }
     }
 
@@ -154,6 +166,8 @@ pub struct AgentNet {
     fc: Linear,
     lstm: Lstm,
     q: Linear,
+    /// The state-value head of a dueling network.
+    value: Option<Linear>,
     layout: ObsLayout,
 }
 
@@ -165,7 +179,8 @@ impl AgentNet {
         let fc = candle_nn::linear(trunk.out_len() + layout.vector_len(), cfg.fc, vb.pp("fc"))?;
         let lstm = Lstm::new(vb.pp("lstm"), cfg.fc, cfg.lstm)?;
         let q = candle_nn::linear(cfg.lstm, ACTIONS, vb.pp("q"))?;
-        Ok(AgentNet { trunk, fc, lstm, q, layout })
+        let value = if cfg.dueling { Some(candle_nn::linear(cfg.lstm, 1, vb.pp("v"))?) } else { None };
+        Ok(AgentNet { trunk, fc, lstm, q, value, layout })
     }
 
     pub fn layout(&self) -> ObsLayout {
@@ -219,7 +234,7 @@ impl AgentNet {
         self.check_state(state, windows.dim(0)?)?;
         let projected = self.lstm.project(&self.encode(windows, vectors)?)?;
         let next = self.lstm.cell(&projected, state)?;
-        Ok((self.q.forward(&next.h)?, next))
+        Ok((self.head(&next.h)?, next))
     }
 
     /// A batch of `b` sequences of `t` steps: windows `[b*t, 4, fov, fov]`
@@ -262,8 +277,17 @@ impl AgentNet {
             hs.push(state.h.clone());
         }
         let hs = Tensor::stack(&hs, 1)?;
-        let q = self.q.forward(&hs.reshape((b * t, self.lstm.hidden))?)?.reshape((b, t, ACTIONS))?;
+        let q = self.head(&hs.reshape((b * t, self.lstm.hidden))?)?.reshape((b, t, ACTIONS))?;
         Ok((q, hs, state))
+    }
+
+    /// Q-values `[n, 5]` from LSTM outputs `[n, hidden]`.
+    fn head(&self, h: &Tensor) -> Result<Tensor> {
+        let q = self.q.forward(h)?;
+        match &self.value {
+            None => Ok(q),
+            Some(v) => v.forward(h)?.broadcast_add(&q.broadcast_sub(&q.mean_keepdim(1)?)?),
+        }
     }
 
     /// Greedy actions from Q-values `[.., 5]`.
@@ -284,6 +308,7 @@ mod tests {
             fc: 12,
             lstm: 10,
             conv: ConvImpl::Im2col,
+            dueling: false,
         }
     }
 
@@ -406,6 +431,40 @@ mod tests {
             let norm = g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
             assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm² {norm}");
         }
+    }
+
+    /// Q = V + A - mean(A): the actions' mean is the value head's output,
+    /// the differences the advantage head's, and both heads learn.
+    #[test]
+    fn dueling_heads_centre_the_advantages_and_both_learn() {
+        let dev = Device::Cpu;
+        let layout = ObsLayout { heuristic_channels: true, ..ObsLayout::new(7, 4) };
+        let vm = VarMap::new();
+        let cfg = AgentNetConfig { dueling: true, ..small_cfg() };
+        let net = AgentNet::new(VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent"), &cfg, layout).unwrap();
+        let (w, v) = inputs(6, layout, &dev);
+        let (q, next) = net.step(&w, &v, &random_state(6, 10, &dev)).unwrap();
+        let value = net.value.as_ref().unwrap().forward(&next.h).unwrap().squeeze(1).unwrap();
+        let advantage = net.q.forward(&next.h).unwrap();
+        let close = |a: Tensor, b: Tensor| {
+            let d = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
+            d.to_scalar::<f32>().unwrap() < 1e-5
+        };
+        assert!(close(q.mean(1).unwrap(), value));
+        let spread = |x: &Tensor| x.broadcast_sub(&x.mean_keepdim(1).unwrap()).unwrap();
+        assert!(close(spread(&q), spread(&advantage)));
+        let (b, t) = (2, 3);
+        let (w, v) = inputs(b * t, layout, &dev);
+        let (q, _) = net.forward_seq(&w, &v, b, t, &random_state(b, 10, &dev)).unwrap();
+        let grads = q.sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let data = vm.data().lock().unwrap();
+        for name in ["agent.v.weight", "agent.v.bias", "agent.q.weight", "agent.conv1.weight"] {
+            let norm = grads.get(&data[name]).unwrap().sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+            assert!(norm > 0.0 && norm.is_finite(), "{name}: gradient norm² {norm}");
+        }
+        assert_eq!(data["agent.conv1.weight"].dims(), &[6, 8, 3, 3], "the heuristic channels widen conv1");
+        // The paper's config writes no `dueling` key, so its JSON is as before.
+        assert!(!serde_json::to_string(&small_cfg()).unwrap().contains("dueling"));
     }
 
     #[test]
