@@ -161,25 +161,30 @@ mod tests {
     use super::*;
     use cpl_common::checkpoint::read_checkpoint;
 
+    fn shipped() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpl-8.safetensors")
+    }
+
     /// An actor on the shipped model's weights, as if sent for `stage`.
     fn actor(spec: RunSpec, stage: u8, agents: usize) -> Actor {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpl-8.safetensors");
-        let (_, bytes) = read_checkpoint(&path).unwrap();
+        let (_, bytes) = read_checkpoint(&shipped()).unwrap();
         let mut a = Actor::new(ActingConfig::from_spec(&spec, 3));
         let w = Weights { version: 1, stage, agents, epsilon: 0.0, safetensors: Arc::new(bytes) };
         a.set_weights(Arc::new(w)).unwrap();
         a
     }
 
+    /// A run of the shipped model's shapes.
     fn spec() -> RunSpec {
+        let sidecar = cpl_common::checkpoint::read_sidecar(&shipped()).unwrap();
         RunSpec {
             run: "acting-test".into(),
             size: 20,
             density_min: 0.0,
             density_max: 0.0,
             max_steps: 64,
-            layout: cpl_common::ObsLayout::new(11, 8),
-            model: Default::default(),
+            layout: sidecar.layout(),
+            model: sidecar.model,
             stage1_linger: 0,
             stage1_density_min: 0.3,
             stage1_density_max: 0.3,
