@@ -222,7 +222,7 @@ fn checker_self_tests_pass() {
 
 /// The shipped model still loads and acts as measured with today's code (a
 /// change to the observation or the network would break it): greedy on the
-/// 100 8-agent worlds at 0 % of the benchmark, where it solved 86 %
+/// 100 8-agent worlds at 0 % of the benchmark, where it solved 88 %
 /// (docs/learning.md). Greedy evaluation is deterministic: here it gives
 /// the recorded figure exactly.
 #[test]
@@ -241,13 +241,13 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     // all but at random, and random legal moves solve none of the 1,600
     // benchmark worlds (docs/baselines.md).
     assert!(sr >= 75.0 && ms <= 80.0, "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}, below the floor");
-    // The recorded figure is 86 % and MS 67.45, exactly, on this machine.
+    // The recorded figure is 88 % and MS 58.97, exactly, on this machine.
     // Another CPU's matrix kernels (other SIMD widths, FMA or not) round
     // differently, and a near-tie between two actions may then flip in a
     // few of the 100 episodes: the pin allows 2 episodes either way.
     assert!(
-        (sr - 86.0).abs() <= 2.0 && (ms - 67.45).abs() <= 2.5,
-        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 86 and 67.45"
+        (sr - 88.0).abs() <= 2.0 && (ms - 58.97).abs() <= 2.5,
+        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 88 and 58.97"
     );
 }
 
