@@ -60,7 +60,7 @@ struct Batch {
 
 fn batch(rows: usize, layout: ObsLayout, dev: &Device) -> candle_core::Result<Batch> {
     let windows =
-        Tensor::rand(0f32, 1.0, (rows, OBS_CHANNELS, layout.fov, layout.fov), dev)?.ge(0.8)?.to_dtype(DType::F32)?;
+        Tensor::rand(0f32, 1.0, (rows, layout.channels(), layout.fov, layout.fov), dev)?.ge(0.8)?.to_dtype(DType::F32)?;
     let vectors = Tensor::randn(0f32, 1.0, (rows, layout.vector_len()), dev)?;
     let actions = Tensor::rand(0f32, ACTIONS as f32, rows, dev)?.floor()?.to_dtype(DType::U32)?;
     let targets = Tensor::randn(0f32, 1.0, rows, dev)?;
@@ -137,6 +137,11 @@ fn main() -> candle_core::Result<()> {
     rows.push(time("(a0) train step, glibc malloc defaults", ROUNDS, || fast.train_step(&b))?);
     cpl_common::nets::keep_freed_memory();
     rows.push(time("(a) train step, cpu preset, im2col", ROUNDS, || fast.train_step(&b))?);
+    // The same step with the heuristic channels (conv1 reads 8, not 4).
+    let guided = ObsLayout { heuristic_channels: true, ..layout };
+    let guided_batch = batch(BATCH * SEQ, guided, &dev)?;
+    let mut wide = Learner::new(&cpu, guided, &dev)?;
+    rows.push(time("(a1) train step, heuristic channels", ROUNDS, || wide.train_step(&guided_batch))?);
     rows.push(time("    forward_seq + loss only", ROUNDS, || fast.loss(&b).map(|_| ()))?);
     rows.push(time("    forward + backward", ROUNDS, || fast.loss(&b)?.backward().map(|_| ()))?);
 
@@ -205,6 +210,9 @@ fn main() -> candle_core::Result<()> {
         |prefix: &str| rows.iter().find(|r| r.name.starts_with(prefix)).map(|r| r.times_ms[r.times_ms.len() / 2]);
     if let (Some(a0), Some(a)) = (median("(a0)"), median("(a)")) {
         println!("keep_freed_memory on the train step: {a0:.1} -> {a:.1} ms ({:.2}x)", a0 / a);
+    }
+    if let (Some(a), Some(a1)) = (median("(a)"), median("(a1)")) {
+        println!("heuristic channels on the train step: {a:.1} -> {a1:.1} ms ({:.2}x)", a1 / a);
     }
     if let (Some(a), Some(c)) = (median("(a)"), median("(c)")) {
         println!("speedup of im2col over candle conv2d on the train step: {:.1}x", c / a);
