@@ -53,7 +53,7 @@
 
 use std::collections::{HashMap, VecDeque};
 
-use crate::grid::{Cell, Grid, UNREACHABLE};
+use crate::grid::{Action, Cell, Grid, UNREACHABLE};
 
 /// Channels of the agent window as the paper has it.
 pub const OBS_CHANNELS: usize = 4;
@@ -193,9 +193,11 @@ pub struct Observer {
     guide_slot: HashMap<Cell, u32>,
     /// Each agent's slot during an `encode` call.
     agent_guides: Vec<u32>,
-    /// Breadth-first scratch, in padded cells.
+    /// The current grid, for the heuristic's distance tables.
+    grid: Grid,
+    /// Breadth-first scratch: the distance table and its queue.
     distance: Vec<u32>,
-    queue: VecDeque<u32>,
+    queue: VecDeque<Cell>,
 }
 
 impl Observer {
@@ -222,6 +224,7 @@ impl Observer {
             guides: Vec::new(),
             guide_slot: HashMap::new(),
             agent_guides: Vec::new(),
+            grid: grid.clone(),
             distance: Vec::new(),
             queue: VecDeque::new(),
         };
@@ -255,6 +258,7 @@ impl Observer {
                 self.projected.push(window_index(dx, dy, r) as u16);
             }
         }
+        self.grid.clone_from(grid);
         self.guide_slot.clear();
     }
 
@@ -263,59 +267,32 @@ impl Observer {
         self.obstacles.len()
     }
 
-    /// The slot of `goal`'s heuristic planes, rendered on first use: a
-    /// breadth-first search from the goal over the padded obstacles, then
-    /// per free cell and move whether that move gets strictly closer.
+    /// The slot of `goal`'s heuristic planes, rendered on first use from
+    /// the grid's distance table to the goal: per free cell and move,
+    /// whether that move gets strictly closer.
     fn guide(&mut self, goal: Cell) -> u32 {
         if let Some(&slot) = self.guide_slot.get(&goal) {
             return slot;
         }
-        let (r, pw) = (self.layout.fov / 2, self.padded_width);
-        let plane = self.plane_len();
         let slot = self.guide_slot.len();
         self.guide_slot.insert(goal, slot as u32);
-        let source = (goal as usize / self.width + r) * pw + goal as usize % self.width + r;
-        let dist = &mut self.distance;
-        dist.clear();
-        dist.resize(plane, UNREACHABLE);
-        self.queue.clear();
-        if self.obstacles[source] == 0.0 {
-            dist[source] = 0;
-            self.queue.push_back(source as u32);
-        }
-        // Up, down, left, right: the moves of Action::ALL[1..]. The padding
-        // is blocked, but a window of side 1 has none.
-        let ph = plane / pw;
-        let neighbour = |c: usize, a: usize| {
-            let (x, y) = (c % pw, c / pw);
-            match a {
-                0 => (y > 0).then(|| c - pw),
-                1 => (y + 1 < ph).then(|| c + pw),
-                2 => (x > 0).then(|| c - 1),
-                _ => (x + 1 < pw).then(|| c + 1),
-            }
-        };
-        while let Some(c) = self.queue.pop_front() {
-            let d = dist[c as usize] + 1;
-            for n in (0..HEURISTIC_CHANNELS).filter_map(|a| neighbour(c as usize, a)) {
-                if self.obstacles[n] == 0.0 && dist[n] == UNREACHABLE {
-                    dist[n] = d;
-                    self.queue.push_back(n as u32);
-                }
-            }
-        }
+        self.grid.distances_into(goal, &mut self.distance, &mut self.queue);
+        let (r, pw, w) = (self.layout.fov / 2, self.padded_width, self.width);
+        let plane = self.plane_len();
         let end = (slot + 1) * HEURISTIC_CHANNELS * plane;
         if self.guides.len() < end {
             self.guides.resize(end, 0.0);
         }
         let planes = &mut self.guides[slot * HEURISTIC_CHANNELS * plane..end];
-        for (a, out) in planes.chunks_exact_mut(plane).enumerate() {
-            out.fill(0.0);
-            for y in r..r + self.height {
-                for c in y * pw + r..y * pw + r + self.width {
-                    let d = dist[c];
-                    let closer = d != UNREACHABLE && neighbour(c, a).is_some_and(|n| dist[n] < d);
-                    out[c] = if closer { 1.0 } else { 0.0 };
+        planes.fill(0.0);
+        for (c, &d) in self.distance.iter().enumerate() {
+            if d == UNREACHABLE {
+                continue;
+            }
+            let padded = (c / w + r) * pw + c % w + r;
+            for (a, &action) in Action::ALL[1..].iter().enumerate() {
+                if self.grid.apply(c as Cell, action).is_some_and(|n| self.distance[n as usize] < d) {
+                    planes[a * plane + padded] = 1.0;
                 }
             }
         }
