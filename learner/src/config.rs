@@ -131,6 +131,15 @@ pub struct LearnConfig {
     /// sampled rows, cut at the episode's end and at the row's end; they
     /// carry the arrival bonus back n steps per update instead of one.
     pub n_step: usize,
+    /// Adds this much to an agent's individual reward for every step it
+    /// gets closer to its goal by shortest path, and takes it for every step
+    /// farther (0: Table I alone, as in the paper). Applied where replay
+    /// rows are cut, so episodes keep Table I's rewards; stage 3's team
+    /// reward is left as it is (its individual TD term gets it). Not
+    /// potential-based: the pay comes at the move, so the gap between a move
+    /// along the path and one away from it does not shrink with the
+    /// distance, as the discounted arrival bonus's does.
+    pub progress_reward: f64,
     /// Exploration epsilon of the actors once annealed (paper: 0.05).
     pub epsilon: f64,
     /// Epsilon at the start of training; equal to `epsilon` for no anneal.
@@ -179,6 +188,7 @@ impl Default for LearnConfig {
             grad_clip: 10.0,
             huber: 0.0,
             n_step: 1,
+            progress_reward: 0.0,
             mixer_warmup_updates: 0,
             keep_agent_moments: false,
             stage3_agent_lr_scale: 1.0,
@@ -562,6 +572,9 @@ impl TrainConfig {
         if !(t.individual_td_weight >= 0.0 && t.individual_td_weight.is_finite()) {
             return bad(format!("train.individual_td_weight = {}: expected 0 or more", t.individual_td_weight));
         }
+        if !(t.progress_reward >= 0.0 && t.progress_reward.is_finite()) {
+            return bad(format!("train.progress_reward = {}: expected 0 or more", t.progress_reward));
+        }
         let counted = r.seq_len - r.burn_in;
         if !(1..=counted).contains(&t.n_step) {
             return bad(format!(
@@ -729,6 +742,8 @@ mod tests {
         assert!(err(&["env.agents.x=1"]).contains("is not section.key"));
         // Validation sees the result: n_step above the counted steps.
         assert!(err(&["train.n_step=99"]).contains("train.n_step = 99: expected 1 to 8"));
+        assert!(err(&["train.progress_reward=-0.1"]).contains("train.progress_reward = -0.1: expected 0 or more"));
+        assert!(err(&["train.progress_reward=nan"]).contains("train.progress_reward = NaN: expected 0 or more"));
         std::fs::write(&file, "[env]\nagnets = 4\n").unwrap();
         let e = err(&["train.n_step=3"]);
         assert!(e.contains("c.toml") && e.contains("agnets"), "a bad file is the file's error: {e}");

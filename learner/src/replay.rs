@@ -48,6 +48,7 @@
 use std::collections::VecDeque;
 
 use cpl_common::episode::{Episode, EpisodeError};
+use cpl_common::grid::UNREACHABLE;
 use cpl_common::obs::{ObsError, STATE_CHANNELS};
 use cpl_common::{Action, AgentIndex, Cell, ObsLayout, Observer, Rng};
 
@@ -66,7 +67,7 @@ impl Shape {
 }
 
 /// How to cut a batch.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SampleSpec {
     /// Rows (sequences) per batch.
     pub batch: usize,
@@ -77,6 +78,10 @@ pub struct SampleSpec {
     /// One-hot agent index (stages 2 and 3) or zeros (stage 1).
     pub index: AgentIndex,
     pub layout: ObsLayout,
+    /// Added to each agent's individual reward per step: this times the
+    /// shortest-path distance to its goal before the step minus after it
+    /// (`train.progress_reward`; 0 leaves the recorded Table I rewards).
+    pub progress_reward: f32,
 }
 
 /// Where a batch row came from.
@@ -383,6 +388,11 @@ impl Replay {
         let mut observer = Observer::new(&oldest.grid, lay)?;
         // Which agents have stood on their goal by the timestep rendered.
         let mut arrived = vec![false; k];
+        // Each agent's shortest-path distances to its goal, for the progress
+        // reward; a row's k tables are filled from its episode's grid.
+        let shaping = spec.progress_reward != 0.0;
+        let mut distances = vec![Vec::new(); if shaping { k } else { 0 }];
+        let mut queue = VecDeque::new();
         let mark = |arrived: &mut [bool], positions: &[Cell], goals: &[Cell]| {
             for ((done, p), g) in arrived.iter_mut().zip(positions).zip(goals) {
                 *done |= p == g;
@@ -403,6 +413,9 @@ impl Replay {
                 start: a,
             });
             let len = episode.len();
+            for (d, &goal) in distances.iter_mut().zip(&episode.goals) {
+                episode.grid.distances_into(goal, d, &mut queue);
+            }
             arrived.fill(false);
             for time in 0..a {
                 mark(&mut arrived, episode.positions_at(time), &episode.goals);
@@ -452,6 +465,12 @@ impl Replay {
                         *dst = action.index() as u32;
                     }
                     out.rewards[agents.clone()].copy_from_slice(episode.rewards_at(step));
+                    if shaping {
+                        let moves = episode.positions_at(step).iter().zip(episode.positions_at(step + 1));
+                        for ((r, d), (&from, &to)) in out.rewards[agents.clone()].iter_mut().zip(&distances).zip(moves) {
+                            *r += spec.progress_reward * progress(d, from, to);
+                        }
+                    }
                     let next = episode.positions_at(step + 1).iter().zip(&episode.goals);
                     for (dst, (p, g)) in out.on_goal[agents].iter_mut().zip(next) {
                         *dst = if p == g { 1.0 } else { 0.0 };
@@ -485,6 +504,16 @@ fn check_spec(spec: &SampleSpec) -> Result<(), ReplayError> {
         return Err(ReplayError::NoSteps);
     }
     Ok(())
+}
+
+/// Steps gained toward the goal by moving `from -> to` under the distance
+/// table `d`: 1 closer, -1 farther, 0 for a stay or where either end cannot
+/// reach the goal.
+fn progress(d: &[u32], from: Cell, to: Cell) -> f32 {
+    match (d[from as usize], d[to as usize]) {
+        (UNREACHABLE, _) | (_, UNREACHABLE) => 0.0,
+        (a, b) => a as f32 - b as f32,
+    }
 }
 
 /// Resizes `v` to `len`, `None` if the memory cannot be had.

@@ -235,6 +235,7 @@ impl Run {
             seq_len: self.cfg.replay.seq_len,
             index: if stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot },
             layout: layout(&self.cfg),
+            progress_reward: self.cfg.train.progress_reward as f32,
         };
         // Drawn from the update count alone, so a resumed run samples as the
         // uninterrupted one would have.

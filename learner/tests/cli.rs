@@ -114,12 +114,14 @@ fn a_tiny_run_checkpoints_and_resumes() {
 
 /// The heuristic channels and the dueling heads reach the actors (which
 /// render the channels for the network's eight input channels), the replay
-/// and the trainer, and the kept networks say so in their sidecars.
+/// and the trainer, and the kept networks say so in their sidecars; the
+/// progress reward is kept in the checkpoint's config.
 #[test]
 fn a_tiny_run_with_heuristic_channels_and_dueling_heads_plays_trains_and_keeps_them() {
     let d = tmp("heuristic");
     let (cfg, out) = tiny_config(&d, "tiny.toml", "stage1_episodes = 6\nstage2_episodes = 4\nlast_stage = 2", "");
-    let switches = ["--set", "env.heuristic_channels=true", "--set", "model.dueling=true"];
+    let switches =
+        ["--set", "env.heuristic_channels=true", "--set", "model.dueling=true", "--set", "train.progress_reward=0.3"];
     let o = learner(&[&["train", "--config", cfg.to_str().unwrap()][..], &switches].concat());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for file in ["checkpoint.json", "stage1.json", "stage2.json"] {
@@ -127,6 +129,9 @@ fn a_tiny_run_with_heuristic_channels_and_dueling_heads_plays_trains_and_keeps_t
         assert_eq!(sidecar["heuristic_channels"], true, "{file}");
         assert_eq!(sidecar["model"]["dueling"], true, "{file}");
     }
+    let checkpoint: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
+    assert!(checkpoint["learner"]["config"].as_str().unwrap().contains("progress_reward = 0.3"), "{checkpoint}");
     assert!(progress(&out, "updates").as_u64().unwrap() > 0, "the trainer ran on the wider windows");
 }
 

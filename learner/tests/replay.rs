@@ -111,7 +111,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
 }
 
 fn spec(batch: usize, burn_in: usize, seq_len: usize) -> SampleSpec {
-    SampleSpec { batch, burn_in, seq_len, index: AgentIndex::OneHot, layout: ObsLayout::new(11, 8) }
+    SampleSpec { batch, burn_in, seq_len, index: AgentIndex::OneHot, layout: ObsLayout::new(11, 8), progress_reward: 0.0 }
 }
 
 /// One agent standing still for `steps` steps (a cut episode), tagged.
@@ -199,6 +199,60 @@ fn sampled_rows_are_what_the_actor_saw() {
         }
     }
     assert!(from_zero > 0 && padded > 0 && terminal > 0 && burned > 0, "{from_zero} {padded} {terminal} {burned}");
+}
+
+/// `train.progress_reward`: the same draws as without it, every tensor the
+/// same but the individual rewards, which gain `c` per step closer to the
+/// own goal and lose it per step farther, by the grid's shortest paths.
+#[test]
+fn the_progress_reward_pays_steps_along_the_shortest_path() {
+    let plain = spec(16, 3, 6);
+    let shaped = SampleSpec { progress_reward: 0.25, ..plain };
+    let mut replay = Replay::new(100);
+    let mut tables = HashMap::new();
+    for seed in 0..8u64 {
+        let world = WorldSpec { width: 12, height: 12, density: 0.25, agents: 3 };
+        let instance = world.generate(&mut Rng::derive(5, seed)).unwrap();
+        let dist: Vec<Vec<u32>> = instance.goals.iter().map(|&g| instance.grid.distances(g)).collect();
+        replay.push(play(&instance, 40, 0.6, seed, &plain).episode).unwrap();
+        tables.insert(seed, dist);
+    }
+    let (mut a, mut b) = (Batch::default(), Batch::default());
+    let (mut closer, mut farther, mut level) = (0, 0, 0);
+    for round in 0..10 {
+        replay.sample(&plain, &mut Rng::new(round), &mut a).unwrap();
+        replay.sample(&shaped, &mut Rng::new(round), &mut b).unwrap();
+        assert_eq!(a.origins, b.origins, "the same draws");
+        assert_eq!((&a.windows, &a.states, &a.actions), (&b.windows, &b.states, &b.actions));
+        assert_eq!((&a.team_rewards, &a.terminal, &a.loss_mask), (&b.team_rewards, &b.terminal, &b.loss_mask));
+        let (t, k) = (a.t, a.k);
+        for (row, origin) in a.origins.iter().enumerate() {
+            let episode = replay_episode(&replay, origin.weights_version);
+            let dist = &tables[&origin.weights_version];
+            for j in 0..t {
+                let (step, at) = (origin.start + j, (row * t + j) * k);
+                for i in 0..k {
+                    let gained = if step < origin.len {
+                        let (from, to) = (episode.positions_at(step)[i], episode.positions_at(step + 1)[i]);
+                        dist[i][from as usize] as f32 - dist[i][to as usize] as f32
+                    } else {
+                        0.0
+                    };
+                    assert!([-1.0, 0.0, 1.0].contains(&gained));
+                    closer += (gained > 0.0) as usize;
+                    farther += (gained < 0.0) as usize;
+                    level += (gained == 0.0 && step < origin.len) as usize;
+                    assert_eq!(b.rewards[at + i], a.rewards[at + i] + 0.25 * gained, "row {row} step {step} agent {i}");
+                }
+            }
+        }
+    }
+    assert!(closer > 0 && farther > 0 && level > 0, "{closer} {farther} {level}");
+}
+
+/// The stored episode an origin came from, found by its tag.
+fn replay_episode(replay: &Replay, version: u64) -> &Episode {
+    replay.iter().find(|e| e.weights_version == version).unwrap()
 }
 
 /// A corridor `.....`: the agent walks from x = 0 to its goal at x = 3
