@@ -140,6 +140,12 @@ pub struct LearnConfig {
     /// along the path and one away from it does not shrink with the
     /// distance, as the discounted arrival bonus's does.
     pub progress_reward: f64,
+    /// Stage 3: the team reward also carries the agents' progress terms
+    /// (their sum), so that with `team_reward_arrivals` the team return is
+    /// the sum of the shaped individual returns the agent values were
+    /// trained on. Off: the team reward is left unshaped, which collapsed
+    /// stage 3 after a shaped stage 2 in one full run (docs/learning.md).
+    pub progress_in_team_reward: bool,
     /// Exploration epsilon of the actors once annealed (paper: 0.05).
     pub epsilon: f64,
     /// Epsilon at the start of training; equal to `epsilon` for no anneal.
@@ -189,6 +195,7 @@ impl Default for LearnConfig {
             huber: 0.0,
             n_step: 1,
             progress_reward: 0.0,
+            progress_in_team_reward: false,
             mixer_warmup_updates: 0,
             keep_agent_moments: false,
             stage3_agent_lr_scale: 1.0,

@@ -82,6 +82,8 @@ pub struct SampleSpec {
     /// shortest-path distance to its goal before the step minus after it
     /// (`train.progress_reward`; 0 leaves the recorded Table I rewards).
     pub progress_reward: f32,
+    /// The team reward gains the sum of the agents' progress terms too.
+    pub progress_in_team_reward: bool,
 }
 
 /// Where a batch row came from.
@@ -114,8 +116,11 @@ pub struct Batch {
     pub states: Vec<f32>,
     /// `[b, t, k]`, action indices.
     pub actions: Vec<u32>,
-    /// `[b, t, k]` individual rewards.
+    /// `[b, t, k]` individual rewards, the progress reward included.
     pub rewards: Vec<f32>,
+    /// `[b, t, k]` the progress reward's part of `rewards` (0 where it is
+    /// off), so Table I's own terms can be read back.
+    pub progress: Vec<f32>,
     /// `[b, t]`.
     pub team_rewards: Vec<f32>,
     /// `[b, t]`: 1.0 where the step ends the episode with success (no
@@ -370,6 +375,7 @@ impl Replay {
         grow(&mut out.states, slots * state, 0.0).ok_or_else(too_large)?;
         grow(&mut out.actions, b * t * k, 0).ok_or_else(too_large)?;
         grow(&mut out.rewards, b * t * k, 0.0).ok_or_else(too_large)?;
+        grow(&mut out.progress, b * t * k, 0.0).ok_or_else(too_large)?;
         grow(&mut out.team_rewards, b * t, 0.0).ok_or_else(too_large)?;
         grow(&mut out.terminal, b * t, 0.0).ok_or_else(too_large)?;
         grow(&mut out.loss_mask, b * t, 0.0).ok_or_else(too_large)?;
@@ -465,10 +471,15 @@ impl Replay {
                         *dst = action.index() as u32;
                     }
                     out.rewards[agents.clone()].copy_from_slice(episode.rewards_at(step));
+                    let mut team_progress = 0.0;
+                    out.progress[agents.clone()].fill(0.0);
                     if shaping {
                         let moves = episode.positions_at(step).iter().zip(episode.positions_at(step + 1));
-                        for ((r, d), (&from, &to)) in out.rewards[agents.clone()].iter_mut().zip(&distances).zip(moves) {
-                            *r += spec.progress_reward * progress(d, from, to);
+                        let shaped = out.rewards[agents.clone()].iter_mut().zip(&mut out.progress[agents.clone()]);
+                        for (((r, p), d), (&from, &to)) in shaped.zip(&distances).zip(moves) {
+                            *p = spec.progress_reward * progress(d, from, to);
+                            *r += *p;
+                            team_progress += *p;
                         }
                     }
                     let next = episode.positions_at(step + 1).iter().zip(&episode.goals);
@@ -476,6 +487,9 @@ impl Replay {
                         *dst = if p == g { 1.0 } else { 0.0 };
                     }
                     out.team_rewards[at] = episode.team_rewards[step];
+                    if spec.progress_in_team_reward {
+                        out.team_rewards[at] += team_progress;
+                    }
                     let ends_solved = step + 1 == len && episode.success && {
                         // A lingering episode may end with an agent off its goal.
                         episode.positions_at(len).iter().zip(&episode.goals).all(|(p, g)| p == g)
@@ -485,6 +499,7 @@ impl Replay {
                 } else {
                     out.actions[agents.clone()].fill(Action::Stay.index() as u32);
                     out.rewards[agents.clone()].fill(0.0);
+                    out.progress[agents.clone()].fill(0.0);
                     out.on_goal[agents].fill(0.0);
                     out.team_rewards[at] = 0.0;
                     out.terminal[at] = 0.0;

@@ -212,6 +212,7 @@ fn is_stage_three_key(key: &str) -> bool {
             "train.stage3_agent_lr_scale",
             "train.individual_td_weight",
             "train.team_reward_arrivals",
+            "train.progress_in_team_reward",
             "train.mixer_warmup_updates",
         ]
         .contains(&key)

@@ -236,6 +236,7 @@ impl Run {
             index: if stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot },
             layout: layout(&self.cfg),
             progress_reward: self.cfg.train.progress_reward as f32,
+            progress_in_team_reward: self.cfg.train.progress_in_team_reward,
         };
         // Drawn from the update count alone, so a resumed run samples as the
         // uninterrupted one would have.

@@ -253,9 +253,11 @@ impl Trainer {
             let next_tot = self.target_mixer.net.forward(&by_step(&next)?, &s_next)?.detach();
             let mut team = tensor(&batch.team_rewards, (b * t,), dev)?;
             if self.learn.team_reward_arrivals {
-                // Each agent's arrival bonus: its positive individual rewards.
+                // Each agent's arrival bonus: its positive Table I rewards
+                // (the progress reward taken out).
                 let rewards = tensor(&batch.rewards, (b * t, k), dev)?;
-                team = (team + rewards.relu()?.sum(1)?)?;
+                let progress = tensor(&batch.progress, (b * t, k), dev)?;
+                team = (team + (rewards - progress)?.relu()?.sum(1)?)?;
             }
             let rows = |x: &Tensor| x.reshape((b, t));
             let y = self.target(&rows(&team)?, &terminal, &rows(&next_tot)?, &loss_mask)?.reshape((b * t,))?;

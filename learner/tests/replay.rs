@@ -111,7 +111,7 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
 }
 
 fn spec(batch: usize, burn_in: usize, seq_len: usize) -> SampleSpec {
-    SampleSpec { batch, burn_in, seq_len, index: AgentIndex::OneHot, layout: ObsLayout::new(11, 8), progress_reward: 0.0 }
+    SampleSpec { batch, burn_in, seq_len, index: AgentIndex::OneHot, layout: ObsLayout::new(11, 8), progress_reward: 0.0, progress_in_team_reward: false }
 }
 
 /// One agent standing still for `steps` steps (a cut episode), tagged.
@@ -203,11 +203,13 @@ fn sampled_rows_are_what_the_actor_saw() {
 
 /// `train.progress_reward`: the same draws as without it, every tensor the
 /// same but the individual rewards, which gain `c` per step closer to the
-/// own goal and lose it per step farther, by the grid's shortest paths.
+/// own goal and lose it per step farther, by the grid's shortest paths;
+/// with `progress_in_team_reward` the team reward gains their sum.
 #[test]
 fn the_progress_reward_pays_steps_along_the_shortest_path() {
     let plain = spec(16, 3, 6);
     let shaped = SampleSpec { progress_reward: 0.25, ..plain };
+    let team = SampleSpec { progress_in_team_reward: true, ..shaped };
     let mut replay = Replay::new(100);
     let mut tables = HashMap::new();
     for seed in 0..8u64 {
@@ -217,11 +219,13 @@ fn the_progress_reward_pays_steps_along_the_shortest_path() {
         replay.push(play(&instance, 40, 0.6, seed, &plain).episode).unwrap();
         tables.insert(seed, dist);
     }
-    let (mut a, mut b) = (Batch::default(), Batch::default());
+    let (mut a, mut b, mut c) = (Batch::default(), Batch::default(), Batch::default());
     let (mut closer, mut farther, mut level) = (0, 0, 0);
     for round in 0..10 {
         replay.sample(&plain, &mut Rng::new(round), &mut a).unwrap();
         replay.sample(&shaped, &mut Rng::new(round), &mut b).unwrap();
+        replay.sample(&team, &mut Rng::new(round), &mut c).unwrap();
+        assert_eq!((&b.rewards, &b.windows), (&c.rewards, &c.windows), "the team switch moves only the team reward");
         assert_eq!(a.origins, b.origins, "the same draws");
         assert_eq!((&a.windows, &a.states, &a.actions), (&b.windows, &b.states, &b.actions));
         assert_eq!((&a.team_rewards, &a.terminal, &a.loss_mask), (&b.team_rewards, &b.terminal, &b.loss_mask));
@@ -231,6 +235,7 @@ fn the_progress_reward_pays_steps_along_the_shortest_path() {
             let dist = &tables[&origin.weights_version];
             for j in 0..t {
                 let (step, at) = (origin.start + j, (row * t + j) * k);
+                let mut team_gain = 0.0;
                 for i in 0..k {
                     let gained = if step < origin.len {
                         let (from, to) = (episode.positions_at(step)[i], episode.positions_at(step + 1)[i]);
@@ -243,7 +248,11 @@ fn the_progress_reward_pays_steps_along_the_shortest_path() {
                     farther += (gained < 0.0) as usize;
                     level += (gained == 0.0 && step < origin.len) as usize;
                     assert_eq!(b.rewards[at + i], a.rewards[at + i] + 0.25 * gained, "row {row} step {step} agent {i}");
+                    assert_eq!((a.progress[at + i], b.progress[at + i]), (0.0, 0.25 * gained), "the part kept apart");
+                    team_gain += 0.25 * gained;
                 }
+                let team_at = row * t + j;
+                assert!((c.team_rewards[team_at] - (a.team_rewards[team_at] + team_gain)).abs() < 1e-5, "row {row} step {step}");
             }
         }
     }
