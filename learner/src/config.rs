@@ -135,7 +135,8 @@ pub struct LearnConfig {
     /// gets closer to its goal by shortest path, and takes it for every step
     /// farther (0: Table I alone, as in the paper). Applied where replay
     /// rows are cut, so episodes keep Table I's rewards; stage 3's team
-    /// reward is left as it is (its individual TD term gets it). Not
+    /// reward gets it only with `progress_in_team_reward` (its individual
+    /// TD term always does). Not
     /// potential-based: the pay comes at the move, so the gap between a move
     /// along the path and one away from it does not shrink with the
     /// distance, as the discounted arrival bonus's does.

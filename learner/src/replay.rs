@@ -471,7 +471,6 @@ impl Replay {
                         *dst = action.index() as u32;
                     }
                     out.rewards[agents.clone()].copy_from_slice(episode.rewards_at(step));
-                    let mut team_progress = 0.0;
                     out.progress[agents.clone()].fill(0.0);
                     if shaping {
                         let moves = episode.positions_at(step).iter().zip(episode.positions_at(step + 1));
@@ -479,16 +478,15 @@ impl Replay {
                         for (((r, p), d), (&from, &to)) in shaped.zip(&distances).zip(moves) {
                             *p = spec.progress_reward * progress(d, from, to);
                             *r += *p;
-                            team_progress += *p;
                         }
                     }
                     let next = episode.positions_at(step + 1).iter().zip(&episode.goals);
-                    for (dst, (p, g)) in out.on_goal[agents].iter_mut().zip(next) {
+                    for (dst, (p, g)) in out.on_goal[agents.clone()].iter_mut().zip(next) {
                         *dst = if p == g { 1.0 } else { 0.0 };
                     }
                     out.team_rewards[at] = episode.team_rewards[step];
                     if spec.progress_in_team_reward {
-                        out.team_rewards[at] += team_progress;
+                        out.team_rewards[at] += out.progress[agents].iter().sum::<f32>();
                     }
                     let ends_solved = step + 1 == len && episode.success && {
                         // A lingering episode may end with an agent off its goal.
