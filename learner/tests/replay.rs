@@ -236,10 +236,11 @@ fn the_progress_reward_pays_steps_along_the_shortest_path() {
             for j in 0..t {
                 let (step, at) = (origin.start + j, (row * t + j) * k);
                 let mut team_gain = 0.0;
-                for i in 0..k {
+                assert_eq!(dist.len(), k);
+                for (i, d) in dist.iter().enumerate() {
                     let gained = if step < origin.len {
                         let (from, to) = (episode.positions_at(step)[i], episode.positions_at(step + 1)[i]);
-                        dist[i][from as usize] as f32 - dist[i][to as usize] as f32
+                        d[from as usize] as f32 - d[to as usize] as f32
                     } else {
                         0.0
                     };
