@@ -783,6 +783,34 @@ mod tests {
         assert_eq!(ablation, cpl);
     }
 
+    /// The shipped model was made with the committed config: the run's own
+    /// config in its sidecar is configs/cpl-8.toml but for the run's folder
+    /// and its seed. Its stage-2 network is the same run's, snapshotted
+    /// before the run was resumed with a longer time limit.
+    #[test]
+    fn the_shipped_model_was_trained_with_configs_cpl_8() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let committed = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
+        let made_with = |model: &str| {
+            let path = root.join(model);
+            let sidecar = cpl_common::checkpoint::read_sidecar(&path).unwrap();
+            let state = crate::run_dir::LearnerState::of(&sidecar, &path).unwrap();
+            let mut cfg: TrainConfig = toml::from_str(&state.config).unwrap();
+            assert_eq!(cfg.train.seed, 1, "{model}");
+            cfg.train.seed = committed.train.seed;
+            cfg.run.out_dir = committed.run.out_dir.clone();
+            (sidecar.stage, cfg)
+        };
+        let (stage, shipped) = made_with("models/cpl-8.safetensors");
+        assert_eq!(stage, 3);
+        assert_eq!(shipped, committed);
+        let (stage, mut stage_two) = made_with("models/cpl-8-stage2.safetensors");
+        assert_eq!(stage, 2);
+        assert_eq!(stage_two.run.time_limit_secs, 6000);
+        stage_two.run.time_limit_secs = committed.run.time_limit_secs;
+        assert_eq!(stage_two, committed);
+    }
+
     #[test]
     fn defaults_are_valid_and_round_trip() {
         let cfg = TrainConfig::default();
