@@ -57,6 +57,11 @@ pub enum Command {
         /// whether the network leans on longer memory).
         #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
         lstm_reset: Option<u32>,
+        /// A checkpoint: policy's agent that another agent has stopped N steps running takes one
+        /// random legal action (not the paper's: it breaks the deadlocks greedy agents can fall
+        /// into; docs/learning.md measures it).
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        unstick: Option<u32>,
         /// Directory of {agents}_{density}_{id}.map/.scen pairs.
         #[arg(long)]
         instances: PathBuf,

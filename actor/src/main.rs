@@ -46,6 +46,7 @@ fn run(cli: Cli) -> Result<()> {
             policy,
             epsilon,
             lstm_reset,
+            unstick,
             instances,
             agents,
             densities,
@@ -83,7 +84,10 @@ fn run(cli: Cli) -> Result<()> {
             if lstm_reset.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
                 bail!("--lstm-reset applies only to checkpoint: policies (a learned network); {policy} has no memory");
             }
-            let learned = LearnedOptions { epsilon, lstm_reset };
+            if unstick.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
+                bail!("--unstick applies only to checkpoint: policies (a learned network); {policy} has its own rules");
+            }
+            let learned = LearnedOptions { epsilon, lstm_reset, unstick };
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet };
             let started = std::time::Instant::now();
             let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;

@@ -6,7 +6,7 @@
 mod benchmarks;
 mod support;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use benchmarks::shared_benchmarks;
@@ -251,29 +251,53 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     );
 }
 
+/// Evaluates the shipped model on `worlds` into a fresh `tmp(name)` with
+/// `extra` flags; returns each result file without its timing line, and
+/// the folder.
+fn shipped_episodes(worlds: &Path, name: &str, extra: &[&str]) -> (Vec<String>, PathBuf) {
+    let policy = format!("checkpoint:{}", s(&repo().join("models/cpl-8.safetensors")));
+    let out = tmp(name);
+    let mut args = vec!["eval", "--policy", &policy, "--instances", s(worlds), "--out", s(&out), "--quiet"];
+    args.extend_from_slice(extra);
+    ok(&args);
+    let episodes = names_in(&out)
+        .iter()
+        .filter(|n| n.ends_with(".txt"))
+        .map(|n| std::fs::read_to_string(out.join(n)).unwrap().lines().filter(|l| !l.starts_with("comp_time=")).collect::<Vec<_>>().join("\n"))
+        .collect();
+    (episodes, out)
+}
+
 /// `--lstm-reset N` starts the LSTM states afresh every N steps: past the
 /// step cap it changes nothing, every step it changes the episodes.
 #[test]
 fn lstm_reset_changes_only_what_it_reaches() {
     let worlds = tmp("lstm-worlds");
     ok(&["generate", "--size", "20", "--density", "0.1", "--agents", "8", "--count", "12", "--seed", "5", "--out", s(&worlds)]);
-    let policy = format!("checkpoint:{}", s(&repo().join("models/cpl-8.safetensors")));
-    let run = |name: &str, extra: &[&str]| {
-        let out = tmp(name);
-        let mut args = vec!["eval", "--policy", &policy, "--instances", s(&worlds), "--out", s(&out), "--quiet"];
-        args.extend_from_slice(extra);
-        ok(&args);
-        names_in(&out)
-            .iter()
-            .filter(|n| n.ends_with(".txt"))
-            .map(|n| std::fs::read_to_string(out.join(n)).unwrap().lines().filter(|l| !l.starts_with("comp_time=")).collect::<Vec<_>>().join("\n"))
-            .collect::<Vec<_>>()
-    };
+    let run = |name: &str, extra: &[&str]| shipped_episodes(&worlds, name, extra).0;
     let plain = run("lstm-plain", &[]);
     assert_eq!(plain.len(), 12);
     assert_eq!(run("lstm-never", &["--lstm-reset", "256"]), plain, "a reset at the cap never happens");
     let every = run("lstm-every", &["--lstm-reset", "1"]);
     assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "no memory at all changes episodes");
+}
+
+/// `--unstick N`: an agent that another agent has stopped N steps running
+/// takes one random legal action. Past the step cap it never fires; on
+/// crowded worlds, where agents stop each other often, it changes the
+/// episodes (11 of these 12 here), and what it writes still passes the
+/// independent checker.
+#[test]
+fn unstick_fires_only_on_agents_kept_blocked() {
+    let worlds = tmp("unstick-worlds");
+    ok(&["generate", "--size", "8", "--density", "0", "--agents", "8", "--count", "12", "--seed", "5", "--out", s(&worlds)]);
+    let run = |name: &str, extra: &[&str]| shipped_episodes(&worlds, name, &[&["--max-steps", "64"], extra].concat());
+    let (plain, _) = run("unstick-plain", &[]);
+    assert_eq!(plain.len(), 12);
+    assert_eq!(run("unstick-never", &["--unstick", "64"]).0, plain, "an agent cannot be stopped 64 steps running in 64 steps");
+    let (every, out) = run("unstick-every", &["--unstick", "1"]);
+    assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "agents stopped once acted as before");
+    assert_eq!(check(&worlds, &out, &["--max-steps", "64"]), "checked 12 files: 0 violations");
 }
 
 /// The files in `dir`, sorted.
@@ -395,6 +419,10 @@ fn eval_and_generate_flags_are_checked() {
     assert!(e.contains("--lstm-reset applies only to checkpoint: policies"), "{e}");
     let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--lstm-reset", "0"]);
     assert!(e.contains("invalid value '0' for '--lstm-reset <N>'"), "{e}");
+    let e = eval(&["--policy", "greedy", "--unstick", "4"]);
+    assert!(e.contains("--unstick applies only to checkpoint: policies"), "{e}");
+    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--unstick", "0"]);
+    assert!(e.contains("invalid value '0' for '--unstick <N>'"), "{e}");
     let e = eval(&["--policy", "pibt", "--threads", "0"]);
     assert!(e.contains("invalid value '0' for '--threads <THREADS>'") && e.contains("1.."), "{e}");
     let e = eval(&["--policy", "pibt", "--agents", "-3"]);

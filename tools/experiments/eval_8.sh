@@ -6,8 +6,8 @@
 #   tools/experiments/eval_8.sh ROOT LABEL NET SET_NAME SET_DIR [MODE ...]
 #
 # MODE is greedy, eps (epsilon 0.05, the paper's acting epsilon), r24
-# (greedy, LSTM states afresh every 24 steps) or eps-r24; the default is
-# greedy and eps. The validation sets are made with `cpl-actor generate
+# (greedy, LSTM states afresh every 24 steps), eps-r24, unN (greedy with
+# --unstick N) or eps-unN; the default is greedy and eps. The validation sets are made with `cpl-actor generate
 # --agents 8 --seed 4242 --density D` (D = 0, 0.1, 0.2, 0.3; 100 worlds
 # each); the PICO set (../shared/benchmarks/pico-20x20, --agents 8) is for
 # the final table only. Result files stay in ROOT/LABEL-SET_NAME-MODE.
@@ -25,7 +25,9 @@ for mode in "${modes[@]}"; do
         eps) args=(--epsilon 0.05) ;;
         r24) args=(--lstm-reset 24) ;;
         eps-r24) args=(--epsilon 0.05 --lstm-reset 24) ;;
-        *) echo "eval_8.sh: unknown mode '$mode' (greedy, eps, r24, eps-r24)" >&2; exit 2 ;;
+        eps-un*) args=(--epsilon 0.05 --unstick "${mode#eps-un}") ;;
+        un*) args=(--unstick "${mode#un}") ;;
+        *) echo "eval_8.sh: unknown mode '$mode' (greedy, eps, r24, eps-r24, unN, eps-unN)" >&2; exit 2 ;;
     esac
     out="$root/$label-$set_name-$mode"
     cpl-actor eval --policy "checkpoint:$net" --instances "$set_dir" --agents 8 "${args[@]}" \

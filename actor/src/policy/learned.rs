@@ -1,10 +1,11 @@
 //! The learned policy: the shared agent network, each agent acting on its
 //! own observation only (decentralised execution), greedy over its legal
-//! actions, or epsilon-greedy when asked.
+//! actions, or epsilon-greedy when asked, and with the unsticking rule of
+//! [`LearnedOptions::unstick`] when asked.
 
 use std::path::Path;
 
-use cpl_common::{Action, AgentIndex, Env, Rng};
+use cpl_common::{Action, AgentIndex, Env, Outcome, Rng};
 
 use super::{LearnedOptions, Policy};
 use super::network::{NetworkDriver, greedy_legal};
@@ -15,6 +16,8 @@ pub struct Learned {
     index: AgentIndex,
     opts: LearnedOptions,
     rng: Rng,
+    /// Per agent: how many steps running another agent has stopped it.
+    blocked: Vec<u32>,
 }
 
 #[derive(Debug, thiserror::Error)]
@@ -32,7 +35,7 @@ impl Learned {
             .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
         driver.set_lstm_reset(opts.lstm_reset);
         let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
-        Ok(Learned { driver, index, opts, rng: Rng::new(0) })
+        Ok(Learned { driver, index, opts, rng: Rng::new(0), blocked: Vec::new() })
     }
 
 }
@@ -40,6 +43,7 @@ impl Learned {
 impl Policy for Learned {
     fn reset(&mut self, env: &Env, seed: u64) {
         self.rng = Rng::new(seed);
+        self.blocked = vec![0; env.num_agents()];
         // The harness checks team sizes before running (see `eval`), so a
         // failure here is a bug, not bad input.
         self.driver.reset(env).expect("observer for a validated instance");
@@ -50,7 +54,13 @@ impl Policy for Learned {
         let q = self.driver.q_values(env, self.index).expect("network step on validated shapes");
         for (i, a) in actions.iter_mut().enumerate() {
             let legal = env.legal_actions(i);
-            *a = if epsilon > 0.0 && self.rng.unit_f64() < epsilon {
+            // Before the first step every outcome is `Stayed`.
+            self.blocked[i] = if env.outcomes()[i] == Outcome::Blocked { self.blocked[i] + 1 } else { 0 };
+            let unstick = self.opts.unstick.is_some_and(|n| self.blocked[i] >= n);
+            *a = if unstick || (epsilon > 0.0 && self.rng.unit_f64() < epsilon) {
+                if unstick {
+                    self.blocked[i] = 0;
+                }
                 let choices: Vec<Action> = Action::ALL.into_iter().filter(|a| legal[a.index()]).collect();
                 choices[self.rng.below(choices.len() as u32) as usize]
             } else {

@@ -74,6 +74,13 @@ pub struct LearnedOptions {
     /// `replay.seq_len` steps; this measures whether the network relies on
     /// memory longer than that.
     pub lstm_reset: Option<u32>,
+    /// An agent that another agent has stopped in each of its last N steps
+    /// takes one uniformly random legal action, then counts afresh (None:
+    /// never). Not the paper's: a decentralised way out of the symmetric
+    /// deadlocks greedy agents fall into (two agents asking for the same
+    /// cell at every step), which the 5 % random actions of epsilon-greedy
+    /// acting break by chance. Each agent needs only its own last outcome.
+    pub unstick: Option<u32>,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
