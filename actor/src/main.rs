@@ -72,6 +72,12 @@ fn run(cli: Cli) -> Result<()> {
                 Some(e) if !(0.0..=1.0).contains(&e) => bail!("--epsilon {e}: expected a number in [0, 1]"),
                 Some(e) => e,
             };
+            if lstm_reset.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
+                bail!("--lstm-reset applies only to checkpoint: policies (a learned network); {policy} has no memory");
+            }
+            if unstick.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
+                bail!("--unstick applies only to checkpoint: policies (a learned network); {policy} has its own rules");
+            }
             if let Some(n) = threads {
                 rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting worker threads")?;
             }
@@ -81,12 +87,6 @@ fn run(cli: Cli) -> Result<()> {
                 tracing::warn!("skipping an invalid instance: {e}");
             }
             tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
-            if lstm_reset.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
-                bail!("--lstm-reset applies only to checkpoint: policies (a learned network); {policy} has no memory");
-            }
-            if unstick.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
-                bail!("--unstick applies only to checkpoint: policies (a learned network); {policy} has its own rules");
-            }
             let learned = LearnedOptions { epsilon, lstm_reset, unstick };
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet };
             let started = std::time::Instant::now();

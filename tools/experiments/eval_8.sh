@@ -7,10 +7,11 @@
 #
 # MODE is greedy, eps (epsilon 0.05, the paper's acting epsilon), r24
 # (greedy, LSTM states afresh every 24 steps), eps-r24, unN (greedy with
-# --unstick N) or eps-unN; the default is greedy and eps. The validation sets are made with `cpl-actor generate
-# --agents 8 --seed 4242 --density D` (D = 0, 0.1, 0.2, 0.3; 100 worlds
-# each); the PICO set (../shared/benchmarks/pico-20x20, --agents 8) is for
-# the final table only. Result files stay in ROOT/LABEL-SET_NAME-MODE.
+# --unstick N) or eps-unN; the default is greedy and eps. The validation
+# sets are made with `cpl-actor generate --agents 8 --seed 4242 --density
+# D` (D = 0, 0.1, 0.2, 0.3; 100 worlds each); the PICO set
+# (../shared/benchmarks/pico-20x20, --agents 8) is for the final table
+# only. Result files stay in ROOT/LABEL-SET_NAME-MODE.
 # Needs cpl-actor on PATH.
 set -euo pipefail
 root=$1 label=$2 net=$3 set_name=$4 set_dir=$5

@@ -21,20 +21,19 @@ import os
 import re
 import sys
 
+from detours import field
+
 POS = re.compile(r"\((\d+),(\d+)\)")
 WINDOW = 50
 
 
 def load(path):
-    header, steps = {}, []
-    for line in open(path).read().splitlines():
-        if re.match(r"^\d+:", line):
-            steps.append([tuple(map(int, p)) for p in POS.findall(line.split(":", 1)[1])])
-        elif "=" in line:
-            key, value = line.split("=", 1)
-            header[key] = value
-    goals = [tuple(map(int, p)) for p in POS.findall(header["goals"])]
-    return header["solved"] == "1", goals, steps
+    text = open(path).read()
+    goals = [tuple(map(int, p)) for p in POS.findall(field(text, "goals", path))]
+    steps = [[tuple(map(int, p)) for p in POS.findall(s)] for s in re.findall(r"^\d+:(.*)$", text, re.M)]
+    if not steps or any(len(s) != len(goals) for s in steps):
+        sys.exit(f"{path}: expected timestep lines `t:(x,y),...` with one cell per goal ({len(goals)})")
+    return field(text, "solved", path) == "1", goals, steps
 
 
 def classify(files):

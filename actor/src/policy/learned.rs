@@ -57,10 +57,10 @@ impl Policy for Learned {
             // Before the first step every outcome is `Stayed`.
             self.blocked[i] = if env.outcomes()[i] == Outcome::Blocked { self.blocked[i] + 1 } else { 0 };
             let unstick = self.opts.unstick.is_some_and(|n| self.blocked[i] >= n);
+            if unstick {
+                self.blocked[i] = 0;
+            }
             *a = if unstick || (epsilon > 0.0 && self.rng.unit_f64() < epsilon) {
-                if unstick {
-                    self.blocked[i] = 0;
-                }
                 let choices: Vec<Action> = Action::ALL.into_iter().filter(|a| legal[a.index()]).collect();
                 choices[self.rng.below(choices.len() as u32) as usize]
             } else {
