@@ -171,3 +171,40 @@ fn stage_two_beats_stage_one_seed_1() {
 fn stage_two_beats_stage_one_seed_3() {
     stage_two_beats_stage_one(3);
 }
+
+/// Stage 3 must beat the network it starts from, stage 2's, on the same
+/// fresh worlds: greedy SR by 10 points, and no worse at epsilon 0.05.
+/// `configs/small-3.toml` with dueling heads and the shipped config's
+/// stage-3 levers (`team_reward_arrivals`, `individual_td_weight = 1`), 300
+/// stage-3 episodes after 600 of stage 2. What it guards is that QMIX over
+/// the team reward builds on stage 2 instead of undoing it (as the paper's
+/// sparse team reward did here). It does not show that QMIX beats stage 2
+/// trained on for as long: on this proxy that does as well
+/// (docs/learning.md, "Learning tests").
+fn stage_three_beats_stage_two(seed: u64) {
+    let name = format!("stage3-seed{seed}");
+    let mut cfg = small_stages_one_and_two(&name, seed);
+    cfg.model.dueling = true;
+    cfg.train.team_reward_arrivals = true;
+    cfg.train.individual_td_weight = 1.0;
+    cfg.curriculum.last_stage = 3;
+    let (out, max_steps) = (cfg.run.out_dir.clone(), cfg.env.max_steps);
+    let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
+    assert_eq!(summary.stage, 3, "{summary:?}");
+    let worlds = fresh_worlds(&format!("{name}-worlds"), 3);
+    for eps in [0.0, 0.05] {
+        let [sr2, sr3] = [(2, stage_snapshot_path(&out, 2)), (3, summary.checkpoint.clone())].map(|(stage, ckpt)| {
+            let m = evaluate_on(&ckpt, &worlds, &dir(&format!("{name}-eval-{stage}-{eps}")), max_steps, eps);
+            let (sr, ms, ca) = (m.sr, m.ms, m.ca);
+            eprintln!("seed {seed}, 100 fresh worlds, stage {stage}, epsilon {eps}: SR {sr:.0} %, MS {ms:.1}, CA {ca:.1}");
+            sr
+        });
+        let margin = if eps == 0.0 { 10.0 } else { 0.0 };
+        assert!(sr3 >= sr2 + margin, "epsilon {eps}: stage 2's network {sr2:.0} %, after stage 3 {sr3:.0} %");
+    }
+}
+
+#[test]
+fn stage_three_beats_stage_two_seed_2() {
+    stage_three_beats_stage_two(2);
+}
