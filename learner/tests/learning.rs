@@ -179,8 +179,10 @@ fn stage_two_beats_stage_one_seed_3() {
 /// stage-3 episodes after 600 of stage 2. What it guards is that QMIX over
 /// the team reward builds on stage 2 instead of undoing it (as the paper's
 /// sparse team reward did here). It does not show that QMIX beats stage 2
-/// trained on for as long: on this proxy that does as well
-/// (docs/learning.md, "Learning tests").
+/// trained on for as long: on this proxy that does as well. Nor does it
+/// hold on every seed: on train seed 3, whose stage 2 ends at 71 % greedy,
+/// stage 3 holds it (70 %) and misses the bar; seed 2's stage 2 ends at 49
+/// % (docs/learning.md, "Learning tests").
 fn stage_three_beats_stage_two(seed: u64) {
     let name = format!("stage3-seed{seed}");
     let mut cfg = small_stages_one_and_two(&name, seed);
