@@ -120,6 +120,15 @@ fn stage_one_learns_the_same_through_two_actor_processes_over_shm() {
     });
 }
 
+/// `evaluate_on` for the seeded learning tests, printing the figures that
+/// docs/learning.md quotes.
+fn evaluate_logged(name: &str, seed: u64, label: &str, ckpt: &Path, worlds: &Path, max_steps: u32, eps: f64) -> MetricMeans {
+    let m = evaluate_on(ckpt, worlds, &dir(&format!("{name}-eval-{label}-{eps}")), max_steps, eps);
+    let (sr, ms, ca) = (m.sr, m.ms, m.ca);
+    eprintln!("seed {seed}, 100 fresh worlds, {label}, epsilon {eps}: SR {sr:.0} %, MS {ms:.1}, CA {ca:.1}");
+    m
+}
+
 /// configs/small-3.toml, the curriculum on 3 agents and 10x10 worlds (the
 /// file the stage-3 proxy of docs/learning.md runs), with train seed
 /// `seed`, ending after stage 2, in lock-step so the run repeats.
@@ -145,12 +154,7 @@ fn stage_two_beats_stage_one(seed: u64) {
     let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
     assert_eq!(summary.stage, 2, "{summary:?}");
     let worlds = fresh_worlds(&format!("{name}-worlds"), 3);
-    let eval = |label: &str, ckpt: &Path, eps: f64| {
-        let m = evaluate_on(ckpt, &worlds, &dir(&format!("{name}-eval-{label}-{eps}")), max_steps, eps);
-        let (sr, ms, ca) = (m.sr, m.ms, m.ca);
-        eprintln!("seed {seed}, 100 fresh worlds, {label}, epsilon {eps}: SR {sr:.0} %, MS {ms:.1}, CA {ca:.1}");
-        m
-    };
+    let eval = |label: &str, ckpt: &Path, eps: f64| evaluate_logged(&name, seed, label, ckpt, &worlds, max_steps, eps);
     let [(greedy1, greedy2), _] = [0.0, 0.05].map(|eps| {
         let stage1 = eval("stage 1", &stage_snapshot_path(&out, 1), eps);
         let stage2 = eval("stage 2", &summary.checkpoint, eps);
@@ -195,12 +199,8 @@ fn stage_three_beats_stage_two(seed: u64) {
     assert_eq!(summary.stage, 3, "{summary:?}");
     let worlds = fresh_worlds(&format!("{name}-worlds"), 3);
     for eps in [0.0, 0.05] {
-        let [sr2, sr3] = [(2, stage_snapshot_path(&out, 2)), (3, summary.checkpoint.clone())].map(|(stage, ckpt)| {
-            let m = evaluate_on(&ckpt, &worlds, &dir(&format!("{name}-eval-{stage}-{eps}")), max_steps, eps);
-            let (sr, ms, ca) = (m.sr, m.ms, m.ca);
-            eprintln!("seed {seed}, 100 fresh worlds, stage {stage}, epsilon {eps}: SR {sr:.0} %, MS {ms:.1}, CA {ca:.1}");
-            sr
-        });
+        let [sr2, sr3] = [("stage 2", stage_snapshot_path(&out, 2)), ("stage 3", summary.checkpoint.clone())]
+            .map(|(label, ckpt)| evaluate_logged(&name, seed, label, &ckpt, &worlds, max_steps, eps).sr);
         let margin = if eps == 0.0 { 10.0 } else { 0.0 };
         assert!(sr3 >= sr2 + margin, "epsilon {eps}: stage 2's network {sr2:.0} %, after stage 3 {sr3:.0} %");
     }
