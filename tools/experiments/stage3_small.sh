@@ -25,21 +25,22 @@
 # --set curriculum.stage2_episodes=900`, later --set wins) is the control:
 # its stage-2 network, trained on, is what gets evaluated.
 #
-# CONFIG=FILE runs another proxy world (default configs/small-3.toml); the
-# validation worlds then have that file's agent count, VAL_AGENTS (default
-# 3). SETS="KEY=VALUE ..." adds settings to every run of ROOT, base and
-# variants alike (say, train.progress_reward, which a run cannot change once
-# begun). Keep one ROOT per config and SETS: the base and the worlds are made
-# once.
+# SETS="KEY=VALUE ..." adds settings to every run of ROOT, base and
+# variants alike: another proxy world (env.agents=8), or a setting a run
+# cannot change once begun (train.progress_reward). The validation worlds
+# take SETS' env.agents (small-3's 3 without it). Keep one ROOT per SETS: the
+# base and the worlds are made once.
 set -euo pipefail
 root=$1 name=$2 seed=$3
 shift 3
-config=${CONFIG:-configs/small-3.toml}
-sets=()
-for kv in ${SETS:-}; do sets+=(--set "$kv"); done
+sets=() agents=3
+for kv in ${SETS:-}; do
+    sets+=(--set "$kv")
+    if [[ $kv == env.agents=* ]]; then agents=${kv#env.agents=}; fi
+done
 mkdir -p "$root"
 if [ ! -d "$root/val" ]; then
-    cpl-actor generate --size 10 --density 0.1 --agents "${VAL_AGENTS:-3}" --count 200 --seed 31337 --out "$root/val"
+    cpl-actor generate --size 10 --density 0.1 --agents "$agents" --count 200 --seed 31337 --out "$root/val"
 fi
 # eval NAME NET_FILE NET_LABEL: one results line per epsilon.
 eval_net() {
@@ -57,14 +58,14 @@ base="$root/${BASE:-base}-s$seed"
 if [ ! -e "$base/stage2.json" ]; then
     resume=()
     [ -e "$base/checkpoint.json" ] && resume=(--resume)
-    cpl-learner train --config "$config" --out "$base" --seed "$seed" "${resume[@]}" "${sets[@]}" \
+    cpl-learner train --config configs/small-3.toml --out "$base" --seed "$seed" "${resume[@]}" "${sets[@]}" \
         --set curriculum.last_stage=2
     eval_net base "$base/stage1.safetensors" stage1
     eval_net base "$base/stage2.safetensors" stage2
 fi
 run="$root/$name-s$seed"
 [ -d "$run" ] || cp -r "$base" "$run"
-cpl-learner train --config "$config" --out "$run" --seed "$seed" --resume "${sets[@]}" \
+cpl-learner train --config configs/small-3.toml --out "$run" --seed "$seed" --resume "${sets[@]}" \
     --set curriculum.last_stage=3 "$@"
 if [ -e "$run/stage3.safetensors" ]; then
     eval_net "$name" "$run/stage3.safetensors" stage3
