@@ -14,7 +14,9 @@ use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use cpl_common::nets::{ACTIONS, Adam, AdamConfig, AgentNet, AgentNetConfig, Conv2d, ConvImpl, clip_grad_norm};
+use cpl_common::nets::{
+    ACTIONS, Adam, AdamConfig, AgentNet, AgentNetConfig, Conv2d, ConvImpl, Recurrence, clip_grad_norm,
+};
 use cpl_common::obs::{OBS_CHANNELS, ObsLayout};
 
 const BATCH: usize = 32;
@@ -142,6 +144,9 @@ fn main() -> candle_core::Result<()> {
     let guided_batch = batch(BATCH * SEQ, guided, &dev)?;
     let mut wide = Learner::new(&cpu, guided, &dev)?;
     rows.push(time("(a1) train step, heuristic channels", ROUNDS, || wide.train_step(&guided_batch))?);
+    // The same step with the LSTM as candle ops, a step at a time.
+    let mut stepwise = Learner::new(&AgentNetConfig { recurrence: Recurrence::Candle, ..cpu.clone() }, layout, &dev)?;
+    rows.push(time("(a2) train step, candle-op LSTM", ROUNDS, || stepwise.train_step(&b))?);
     rows.push(time("    forward_seq + loss only", ROUNDS, || fast.loss(&b).map(|_| ()))?);
     rows.push(time("    forward + backward", ROUNDS, || fast.loss(&b)?.backward().map(|_| ()))?);
 
@@ -210,6 +215,9 @@ fn main() -> candle_core::Result<()> {
         |prefix: &str| rows.iter().find(|r| r.name.starts_with(prefix)).map(|r| r.times_ms[r.times_ms.len() / 2]);
     if let (Some(a0), Some(a)) = (median("(a0)"), median("(a)")) {
         println!("keep_freed_memory on the train step: {a0:.1} -> {a:.1} ms ({:.2}x)", a0 / a);
+    }
+    if let (Some(a2), Some(a)) = (median("(a2)"), median("(a)")) {
+        println!("fused LSTM on the train step: {a2:.1} -> {a:.1} ms ({:.2}x)", a2 / a);
     }
     if let (Some(a), Some(a1)) = (median("(a)"), median("(a1)")) {
         println!("heuristic channels on the train step: {a:.1} -> {a1:.1} ms ({:.2}x)", a1 / a);

@@ -25,6 +25,7 @@ use serde::{Deserialize, Serialize};
 
 use super::NetsError;
 use super::conv::ConvImpl;
+use super::lstm::lstm_sequence;
 use super::stack::{ConvStack, Layer, Padding, output_shape};
 use crate::grid::Action;
 use crate::ObsLayout;
@@ -52,6 +53,27 @@ pub struct AgentNetConfig {
     /// paper's single Q head).
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub dueling: bool,
+    /// How a sequence batch runs the LSTM: `"fused"`, one op with its own
+    /// backward pass ([`super::lstm`]), or `"candle"`, a step at a time
+    /// with candle's ops (the benchmark baseline and an independent check).
+    /// The same function either way.
+    #[serde(skip_serializing_if = "Recurrence::is_fused")]
+    pub recurrence: Recurrence,
+}
+
+/// The LSTM implementation of [`AgentNetConfig::recurrence`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Recurrence {
+    #[default]
+    Fused,
+    Candle,
+}
+
+impl Recurrence {
+    fn is_fused(&self) -> bool {
+        *self == Recurrence::Fused
+    }
 }
 
 impl Default for AgentNetConfig {
@@ -70,7 +92,7 @@ impl AgentNetConfig {
         layers.extend([Layer::conv3(256); 3]);
         layers.push(Layer::Pool);
         layers.push(Layer::Conv { out: 500, kernel: 2, padding: Padding::Valid });
-        AgentNetConfig { layers, fc: 512, lstm: 512, conv: ConvImpl::Im2col, dueling: false }
+        AgentNetConfig { layers, fc: 512, lstm: 512, conv: ConvImpl::Im2col, dueling: false, recurrence: Recurrence::Fused }
     }
 
     /// Sized for training on two CPU cores: conv3x3 32, conv3x3 32, pool,
@@ -82,6 +104,7 @@ impl AgentNetConfig {
             lstm: 128,
             conv: ConvImpl::Im2col,
             dueling: false,
+            recurrence: Recurrence::Fused,
         }
     }
 
@@ -169,6 +192,7 @@ pub struct AgentNet {
     /// The state-value head of a dueling network.
     value: Option<Linear>,
     layout: ObsLayout,
+    recurrence: Recurrence,
 }
 
 impl AgentNet {
@@ -180,7 +204,7 @@ impl AgentNet {
         let lstm = Lstm::new(vb.pp("lstm"), cfg.fc, cfg.lstm)?;
         let q = candle_nn::linear(cfg.lstm, ACTIONS, vb.pp("q"))?;
         let value = if cfg.dueling { Some(candle_nn::linear(cfg.lstm, 1, vb.pp("v"))?) } else { None };
-        Ok(AgentNet { trunk, fc, lstm, q, value, layout })
+        Ok(AgentNet { trunk, fc, lstm, q, value, layout, recurrence: cfg.recurrence })
     }
 
     pub fn layout(&self) -> ObsLayout {
@@ -270,13 +294,21 @@ impl AgentNet {
         }
         self.check_state(state, b)?;
         let projected = self.lstm.project(&self.encode(windows, vectors)?)?.reshape((b, t, 4 * self.lstm.hidden))?;
-        let mut state = state.clone();
-        let mut hs = Vec::with_capacity(t);
-        for s in 0..t {
-            state = self.lstm.cell(&projected.narrow(1, s, 1)?.squeeze(1)?, &state)?;
-            hs.push(state.h.clone());
-        }
-        let hs = Tensor::stack(&hs, 1)?;
+        let (hs, state) = match self.recurrence {
+            Recurrence::Fused if projected.device().is_cpu() => {
+                let (hs, h, c) = lstm_sequence(&projected, &self.lstm.w_hh, &state.h, &state.c)?;
+                (hs, LstmState { h, c })
+            }
+            _ => {
+                let mut state = state.clone();
+                let mut hs = Vec::with_capacity(t);
+                for s in 0..t {
+                    state = self.lstm.cell(&projected.narrow(1, s, 1)?.squeeze(1)?, &state)?;
+                    hs.push(state.h.clone());
+                }
+                (Tensor::stack(&hs, 1)?, state)
+            }
+        };
         let q = self.head(&hs.reshape((b * t, self.lstm.hidden))?)?.reshape((b, t, ACTIONS))?;
         Ok((q, hs, state))
     }
@@ -309,6 +341,7 @@ mod tests {
             lstm: 10,
             conv: ConvImpl::Im2col,
             dueling: false,
+            recurrence: Recurrence::Fused,
         }
     }
 
@@ -482,5 +515,52 @@ mod tests {
         let (b, _) = slow.step(&w, &v, &state).unwrap();
         let diff = (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap();
         assert!(diff.to_scalar::<f32>().unwrap() < 1e-4);
+    }
+
+    /// The fused recurrence and candle's step-at-a-time ops: the same Q,
+    /// final state and gradients, for every weight and for the initial
+    /// state, with a loss that also reads the final `h` and `c` (so the
+    /// gradients enter the recurrence at its end as well as at every step).
+    /// More sequences than one group of the fused op, to cross a group edge.
+    #[test]
+    fn fused_and_candle_lstm_agree_in_values_and_gradients() {
+        let dev = Device::Cpu;
+        let layout = ObsLayout::new(7, 4);
+        let vm = VarMap::new();
+        let vb = VarBuilder::from_varmap(&vm, DType::F32, &dev).pp("agent");
+        let fused = AgentNet::new(vb.clone(), &small_cfg(), layout).unwrap();
+        let candle = AgentNet::new(vb, &AgentNetConfig { recurrence: Recurrence::Candle, ..small_cfg() }, layout).unwrap();
+        let (b, t) = (11, 5);
+        let (w, v) = inputs(b * t, layout, &dev);
+        let h0 = candle_core::Var::randn(0f32, 0.5, (b, 10), &dev).unwrap();
+        let c0 = candle_core::Var::randn(0f32, 0.5, (b, 10), &dev).unwrap();
+        let start = LstmState { h: h0.as_tensor().clone(), c: c0.as_tensor().clone() };
+        let weights = Tensor::randn(0f32, 1.0, (b, t, ACTIONS), &dev).unwrap();
+        let run = |net: &AgentNet| {
+            let (q, last) = net.forward_seq(&w, &v, b, t, &start).unwrap();
+            let loss = ((&q * &weights).unwrap().sum_all().unwrap()
+                + (last.h.sqr().unwrap().sum_all().unwrap() + last.c.sum_all().unwrap()).unwrap())
+            .unwrap();
+            (q, last, loss.backward().unwrap())
+        };
+        let (qa, la, ga) = run(&fused);
+        let (qb, lb, gb) = run(&candle);
+        let max_diff = |x: &Tensor, y: &Tensor| {
+            let d = (x - y).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            let scale = y.abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+            d / scale.max(1e-3)
+        };
+        assert!(max_diff(&qa, &qb) < 1e-5, "q: {}", max_diff(&qa, &qb));
+        assert!(max_diff(&la.h, &lb.h) < 1e-5 && max_diff(&la.c, &lb.c) < 1e-5, "final state");
+        let data = vm.data().lock().unwrap();
+        let mut checked: Vec<(String, &candle_core::Var)> = data.iter().map(|(n, v)| (n.clone(), v)).collect();
+        checked.push(("h0".into(), &h0));
+        checked.push(("c0".into(), &c0));
+        for (name, var) in checked {
+            let (a, b) = (ga.get(var).unwrap_or_else(|| panic!("{name}: no fused gradient")), gb.get(var).unwrap());
+            assert!(max_diff(a, b) < 1e-4, "{name}: relative difference {}", max_diff(a, b));
+        }
+        // The default writes no `recurrence` key, so its JSON is as before.
+        assert!(!serde_json::to_string(&small_cfg()).unwrap().contains("recurrence"));
     }
 }

@@ -32,7 +32,7 @@ use candle_nn::{Init, VarBuilder};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::contiguous_f32;
+use super::{contiguous_f32, gemm_f32};
 
 /// Which convolution kernel a network uses.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -239,33 +239,8 @@ fn im2col(images: &[f32], g: &Geometry, cols: &mut [f32]) {
 /// `lhs_t` reads `lhs` stored as `[k, m]`; single-threaded.
 #[allow(clippy::too_many_arguments)]
 fn matmul(m: usize, n: usize, k: usize, out: &mut [f32], accumulate: bool, lhs: &[f32], lhs_t: bool, rhs: &[f32]) {
-    debug_assert!(out.len() >= m * n && lhs.len() >= m * k && rhs.len() >= k * n);
-    let (lhs_cs, lhs_rs) = if lhs_t { (m as isize, 1) } else { (1, k as isize) };
-    // SAFETY: the slices are at least as long as the strided matrices
-    // described (checked above), and `out` does not alias the inputs.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.as_ptr(),
-            lhs_cs,
-            lhs_rs,
-            rhs.as_ptr(),
-            1,
-            n as isize,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        )
-    }
+    let lhs = if lhs_t { (lhs, 1, m) } else { (lhs, k, 1) };
+    gemm_f32(m, n, k, out, n, accumulate, lhs, (rhs, n, 1));
 }
 
 /// Floats of im2col buffer per forward tile: 64 KiB-256 KiB measured

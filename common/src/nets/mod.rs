@@ -9,6 +9,8 @@
 //!   sides.
 //! - [`stack`]: [`ConvStack`], convolution and pooling layers described by
 //!   a list of [`Layer`]s in config.
+//! - [`lstm`]: an LSTM's recurrence over a batch of sequences as one op
+//!   with its own backward pass.
 //! - [`agent`]: [`AgentNet`], PRIMAL's network: conv trunk, a linear layer
 //!   over the flattened features and the vector input, an LSTM, Q-values.
 //! - [`mixer`]: [`Mixer`], QMIX's monotonic mixing network with
@@ -26,12 +28,13 @@
 pub mod agent;
 pub mod conv;
 pub mod init;
+pub mod lstm;
 pub mod mixer;
 pub mod optim;
 pub mod pool;
 pub mod stack;
 
-pub use agent::{ACTIONS, AgentNet, AgentNetConfig, LstmState};
+pub use agent::{ACTIONS, AgentNet, AgentNetConfig, LstmState, Recurrence};
 pub use conv::{Conv2d, ConvImpl};
 pub use init::seeded;
 pub use mixer::{Mixer, MixerConfig, Readout, Trunks};
@@ -85,6 +88,55 @@ pub enum NetsError {
     Layer { index: usize, reason: String },
     #[error("{field} must be at least 1, got 0")]
     Zero { field: &'static str },
+}
+
+/// `dst [m, n] (+)= lhs [m, k] @ rhs [k, n]`, single-threaded, each matrix
+/// given as (data, row stride, column stride) and `dst` with column stride
+/// 1. Panics if a matrix does not fit its slice (the callers' shapes are
+/// checked before).
+#[allow(clippy::too_many_arguments)]
+fn gemm_f32(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: &mut [f32],
+    dst_rs: usize,
+    accumulate: bool,
+    lhs: (&[f32], usize, usize),
+    rhs: (&[f32], usize, usize),
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let fits = |len: usize, rows: usize, cols: usize, rs: usize, cs: usize| {
+        rows == 0 || cols == 0 || (rows - 1) * rs + (cols - 1) * cs < len
+    };
+    assert!(fits(dst.len(), m, n, dst_rs, 1) && fits(lhs.0.len(), m, k, lhs.1, lhs.2) && fits(rhs.0.len(), k, n, rhs.1, rhs.2));
+    // SAFETY: every index gemm reads or writes is inside its slice (checked
+    // above), and `dst` is a unique borrow, so it aliases neither input.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            dst_rs as isize,
+            accumulate,
+            lhs.0.as_ptr(),
+            lhs.2 as isize,
+            lhs.1 as isize,
+            rhs.0.as_ptr(),
+            rhs.2 as isize,
+            rhs.1 as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        )
+    }
 }
 
 /// The f32 data of a contiguous tensor's storage, or an error naming `op`.
