@@ -51,6 +51,36 @@ fn time(name: &str, rounds: usize, mut f: impl FnMut() -> candle_core::Result<()
     Ok(Some(Row { name: name.to_string(), times_ms }))
 }
 
+/// Times `a` and `b` in alternation, one round each in turn, so that both
+/// see the same machine: on a shared machine the speed drifts by tens of
+/// percent within a minute, more than many differences worth measuring.
+fn time_pair(
+    names: [&str; 2],
+    rounds: usize,
+    mut a: impl FnMut() -> candle_core::Result<()>,
+    mut b: impl FnMut() -> candle_core::Result<()>,
+) -> candle_core::Result<[Option<Row>; 2]> {
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--"));
+    if filter.is_some_and(|f| !names.iter().any(|n| n.contains(&f))) {
+        return Ok([None, None]);
+    }
+    let mut times = [Vec::with_capacity(rounds), Vec::with_capacity(rounds)];
+    for round in 0..WARMUP + rounds {
+        for (side, f) in [&mut a as &mut dyn FnMut() -> candle_core::Result<()>, &mut b].into_iter().enumerate() {
+            let start = Instant::now();
+            f()?;
+            if round >= WARMUP {
+                times[side].push(start.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    let [ta, tb] = times.map(|mut t| {
+        t.sort_by(f64::total_cmp);
+        t
+    });
+    Ok([Some(Row { name: names[0].into(), times_ms: ta }), Some(Row { name: names[1].into(), times_ms: tb })])
+}
+
 /// Inputs of a training step: binary windows like the observation's,
 /// vectors, chosen actions and TD targets.
 struct Batch {
@@ -147,6 +177,8 @@ fn main() -> candle_core::Result<()> {
     // The same step with the LSTM as candle ops, a step at a time.
     let mut stepwise = Learner::new(&AgentNetConfig { recurrence: Recurrence::Candle, ..cpu.clone() }, layout, &dev)?;
     rows.push(time("(a2) train step, candle-op LSTM", ROUNDS, || stepwise.train_step(&b))?);
+    let names = ["(a3) candle-op LSTM, alternating with (a4)", "(a4) fused LSTM, alternating with (a3)"];
+    rows.extend(time_pair(names, 3 * ROUNDS, || stepwise.train_step(&b), || fast.train_step(&b))?);
     rows.push(time("    forward_seq + loss only", ROUNDS, || fast.loss(&b).map(|_| ()))?);
     rows.push(time("    forward + backward", ROUNDS, || fast.loss(&b)?.backward().map(|_| ()))?);
 
@@ -218,6 +250,9 @@ fn main() -> candle_core::Result<()> {
     }
     if let (Some(a2), Some(a)) = (median("(a2)"), median("(a)")) {
         println!("fused LSTM on the train step: {a2:.1} -> {a:.1} ms ({:.2}x)", a2 / a);
+    }
+    if let (Some(a3), Some(a4)) = (median("(a3)"), median("(a4)")) {
+        println!("fused LSTM, alternating rounds: {a3:.1} -> {a4:.1} ms ({:.2}x)", a3 / a4);
     }
     if let (Some(a), Some(a1)) = (median("(a)"), median("(a1)")) {
         println!("heuristic channels on the train step: {a:.1} -> {a1:.1} ms ({:.2}x)", a1 / a);
