@@ -240,3 +240,90 @@ fn backward(x: &[f32], w: &[f32], s0: &[f32], out: &[f32], grad: &[f32], d: Dims
     }
     (dx, dw, ds0)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Against PyTorch 2.5.1, computed in f64 by this snippet: `nn.LSTM`
+    /// with an identity input weight and no biases has the gate
+    /// pre-activations `x + h W_hhᵀ`, the op's with `x` as the projected
+    /// input.
+    ///
+    /// ```python
+    /// import math, torch
+    /// torch.set_default_dtype(torch.float64)
+    /// B, T, H = 2, 3, 2
+    /// x = torch.tensor([[[math.sin(1.0 + 0.7 * (q * T * 4 * H + s * 4 * H + g)) for g in range(4 * H)]
+    ///                    for s in range(T)] for q in range(B)], requires_grad=True)
+    /// w = torch.tensor([[0.5 * math.cos(0.3 * (r * H + j) + 0.2) for j in range(H)] for r in range(4 * H)])
+    /// h0 = torch.tensor([[0.3 * math.sin(2.0 + q * H + j) for j in range(H)] for q in range(B)], requires_grad=True)
+    /// c0 = torch.tensor([[0.4 * math.cos(1.5 + q * H + j) for j in range(H)] for q in range(B)], requires_grad=True)
+    /// lstm = torch.nn.LSTM(4 * H, H, batch_first=True, bias=False)
+    /// with torch.no_grad():
+    ///     lstm.weight_ih_l0.copy_(torch.eye(4 * H)); lstm.weight_hh_l0.copy_(w)
+    /// out, (hT, cT) = lstm(x, (h0.unsqueeze(0), c0.unsqueeze(0)))
+    /// coef = torch.tensor([[[0.1 * (1 + q + 2 * s + 3 * j) for j in range(H)] for s in range(T)] for q in range(B)])
+    /// ((out * coef).sum() + (cT ** 2).sum()).backward()
+    /// # printed: out, cT, x.grad, lstm.weight_hh_l0.grad, h0.grad, c0.grad
+    /// ```
+    #[test]
+    fn matches_pytorch_values_and_gradients() {
+        let dev = Device::Cpu;
+        let (b, t, h) = (2, 3, 2);
+        let x: Vec<f32> = (0..b * t * 4 * h).map(|i| (1.0 + 0.7 * i as f64).sin() as f32).collect();
+        let w: Vec<f32> = (0..4 * h * h).map(|i| (0.5 * (0.3 * i as f64 + 0.2).cos()) as f32).collect();
+        let h0: Vec<f32> = (0..b * h).map(|i| (0.3 * (2.0 + i as f64).sin()) as f32).collect();
+        let c0: Vec<f32> = (0..b * h).map(|i| (0.4 * (1.5 + i as f64).cos()) as f32).collect();
+        let x = Var::from_vec(x, (b, t, 4 * h), &dev).unwrap();
+        let w = Var::from_vec(w, (4 * h, h), &dev).unwrap();
+        let h0 = Var::from_vec(h0, (b, h), &dev).unwrap();
+        let c0 = Var::from_vec(c0, (b, h), &dev).unwrap();
+        let (hs, _, c_last) = lstm_sequence(&x, &w, &h0, &c0).unwrap();
+        let coef: Vec<f32> = (0..b)
+            .flat_map(|q| (0..t).flat_map(move |s| (0..h).map(move |j| 0.1 * (1 + q + 2 * s + 3 * j) as f32)))
+            .collect();
+        let coef = Tensor::from_vec(coef, (b, t, h), &dev).unwrap();
+        let loss = ((&hs * &coef).unwrap().sum_all().unwrap() + c_last.sqr().unwrap().sum_all().unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        let check = |what: &str, got: &Tensor, want: &[f32]| {
+            let got = got.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert_eq!(got.len(), want.len(), "{what}");
+            for (i, (g, w)) in got.iter().zip(want).enumerate() {
+                assert!((g - w).abs() < 2e-6, "{what}[{i}]: {g}, PyTorch {w}");
+            }
+        };
+        #[rustfmt::skip]
+        check("hs", &hs, &[
+            -0.1119277, -0.2563632, -0.06429762, -0.1996789, 0.03407959, -0.1327551,
+            -0.005429568, 0.07202668, 0.1192485, 0.1633229, 0.1014449, 0.1996002,
+        ]);
+        check("c_T", &c_last, &[0.09373488, -0.5281811, 0.1443814, 0.320593]);
+        #[rustfmt::skip]
+        check("d x", grads.get(&x).unwrap(), &[
+            -0.0420834, 0.04031594, 0.002112292, 0.02117955, 0.146536, -0.06744835, -0.01566808, -0.06783724,
+            0.01948099, 0.04910848, -0.035212, 0.08879245, 0.2074909, -0.2996018, -0.02289034, -0.1068248,
+            0.05652259, -0.02899261, -0.01689328, 0.1371805, 0.0814678, -0.4926966, 0.01082643, -0.077073,
+            0.03819157, 0.0932416, -0.02212429, -0.009200042, 0.01783193, 0.1055364, -0.0004354983, 0.02159211,
+            0.04906641, 0.107284, -0.0008697266, 0.03489561, 0.05207154, 0.09392633, 0.009781013, 0.04129206,
+            0.03933038, 0.1510417, 0.02755092, 0.09639911, 0.2455114, 0.1998626, 0.01780399, 0.063991,
+        ]);
+        #[rustfmt::skip]
+        check("d w_hh", grads.get(&w).unwrap(), &[
+            -0.02154199, -0.01909142, 0.003624657, 0.0004788207, 0.01391685, 0.02329143, 0.0004135967, -0.02835427,
+            0.03645685, -0.02453833, 0.04617603, 0.1813794, -0.0002392678, 0.006780682, 0.0009113397, 0.04711761,
+        ]);
+        check("d h0", grads.get(&h0).unwrap(), &[-0.02330056, -0.0511496, -0.01223373, -0.01568544]);
+        check("d c0", grads.get(&c0).unwrap(), &[0.2243727, -0.1302759, 0.1422576, 0.4089019]);
+    }
+
+    #[test]
+    fn refuses_mismatched_shapes() {
+        let dev = Device::Cpu;
+        let zeros = |shape: &[usize]| Tensor::zeros(shape, candle_core::DType::F32, &dev).unwrap();
+        let err = lstm_sequence(&zeros(&[2, 3, 12]), &zeros(&[8, 2]), &zeros(&[2, 2]), &zeros(&[2, 2]));
+        let err = err.unwrap_err().to_string();
+        assert!(err.contains("[2, 3, 12]") && err.contains("expected [b, t >= 1, 4H]"), "{err}");
+    }
+}
