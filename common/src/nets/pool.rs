@@ -133,6 +133,19 @@ mod tests {
         assert_eq!(dx, vec![0., 0., 0., 3., 0., 0., 0., 0., 0.]);
     }
 
+    /// After a ReLU most windows are all zeros: a tie goes to the first
+    /// maximum in the order top-left, top-right, bottom-left, bottom-right.
+    #[test]
+    fn ties_go_to_the_first_maximum() {
+        let dev = Device::Cpu;
+        // One 2x2 image, three channels: all equal; 1 4 / 4 2; 0 0 / 0 7.
+        let x = vec![0f32, 1., 0., 0., 4., 0., 0., 4., 0., 0., 2., 7.];
+        let x = Var::from_vec(x, (1, 2, 2, 3), &dev).unwrap();
+        let g = max_pool_2x2(x.as_tensor()).unwrap().sum_all().unwrap().backward().unwrap();
+        let dx = g.get(&x).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(dx, vec![1., 0., 0., 0., 1., 0., 0., 0., 0., 0., 0., 1.]);
+    }
+
     #[test]
     fn every_output_sends_its_gradient_to_one_input() {
         let dev = Device::Cpu;
