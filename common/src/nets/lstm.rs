@@ -42,6 +42,15 @@ fn sigmoid(x: f32) -> f32 {
     1.0 / (1.0 + (-x).exp())
 }
 
+/// A row of gate pre-activations `[4H]` (i, f, g, o) to the gates, in
+/// place: the forward pass and the backward's recomputation share it.
+fn activate(gates: &mut [f32], h: usize) {
+    let (ifg, o) = gates.split_at_mut(3 * h);
+    let (i_f, g) = ifg.split_at_mut(2 * h);
+    i_f.iter_mut().chain(o.iter_mut()).for_each(|v| *v = sigmoid(*v));
+    g.iter_mut().for_each(|v| *v = v.tanh());
+}
+
 /// Output `[b, t, 2H]`: for every step, its hidden state then its cell
 /// state.
 struct LstmSeq;
@@ -143,10 +152,11 @@ fn forward(x: &[f32], w: &[f32], s0: &[f32], d: Dims) -> Vec<f32> {
             // gates += h @ w_hhᵀ
             gemm_f32(nb, 4 * h, h, &mut gates, 4 * h, true, (&hs, h, 1), (w, 1, h));
             for q in 0..nb {
-                let g = &gates[q * 4 * h..][..4 * h];
+                let g = &mut gates[q * 4 * h..][..4 * h];
+                activate(g, h);
                 let (hq, cq) = (&mut hs[q * h..][..h], &mut cs[q * h..][..h]);
                 for j in 0..h {
-                    let (i, f, gg, o) = (sigmoid(g[j]), sigmoid(g[h + j]), g[2 * h + j].tanh(), sigmoid(g[3 * h + j]));
+                    let (i, f, gg, o) = (g[j], g[h + j], g[2 * h + j], g[3 * h + j]);
                     cq[j] = f * cq[j] + i * gg;
                     hq[j] = o * cq[j].tanh();
                 }
@@ -193,12 +203,7 @@ fn backward(x: &[f32], w: &[f32], s0: &[f32], out: &[f32], grad: &[f32], d: Dims
             // holds them until each row is overwritten by its gradient.
             dx.copy_from_slice(&x[q0 * t * 4 * h..][..rows * 4 * h]);
             gemm_f32(rows, 4 * h, h, dx, 4 * h, true, (&h_prev, h, 1), (w, 1, h));
-            for g in dx.chunks_exact_mut(4 * h) {
-                let (ifg, o) = g.split_at_mut(3 * h);
-                let (i_f, gg) = ifg.split_at_mut(2 * h);
-                i_f.iter_mut().chain(o.iter_mut()).for_each(|v| *v = sigmoid(*v));
-                gg.iter_mut().for_each(|v| *v = v.tanh());
-            }
+            dx.chunks_exact_mut(4 * h).for_each(|g| activate(g, h));
             let (mut dh, mut dc) = (vec![0f32; nb * h], vec![0f32; nb * h]);
             for step in (0..t).rev() {
                 for q in 0..nb {

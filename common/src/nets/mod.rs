@@ -91,9 +91,9 @@ pub enum NetsError {
 }
 
 /// `dst [m, n] (+)= lhs [m, k] @ rhs [k, n]`, single-threaded, each matrix
-/// given as (data, row stride, column stride) and `dst` with column stride
-/// 1. Panics if a matrix does not fit its slice (the callers' shapes are
-/// checked before).
+/// given as (data, row stride, column stride) and `dst` with a column
+/// stride of one. Panics if a matrix does not fit its slice (the callers'
+/// shapes are checked before).
 #[allow(clippy::too_many_arguments)]
 fn gemm_f32(
     m: usize,
