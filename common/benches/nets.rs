@@ -30,11 +30,15 @@ struct Row {
     times_ms: Vec<f64>,
 }
 
-/// Times `f` unless the command line names a filter that `name` does not
-/// contain (`cargo bench --bench nets -- "(a)"`).
+/// Whether a row named `name` runs: yes unless the command line names a
+/// filter that it does not contain (`cargo bench --bench nets -- "(a)"`).
+fn selected(name: &str) -> bool {
+    std::env::args().skip(1).find(|a| !a.starts_with("--")).is_none_or(|f| name.contains(&f))
+}
+
+/// Times `f` if [`selected`].
 fn time(name: &str, rounds: usize, mut f: impl FnMut() -> candle_core::Result<()>) -> candle_core::Result<Option<Row>> {
-    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--"));
-    if filter.is_some_and(|f| !name.contains(&f)) {
+    if !selected(name) {
         return Ok(None);
     }
     for _ in 0..WARMUP {
@@ -60,8 +64,7 @@ fn time_pair(
     mut a: impl FnMut() -> candle_core::Result<()>,
     mut b: impl FnMut() -> candle_core::Result<()>,
 ) -> candle_core::Result<[Option<Row>; 2]> {
-    let filter = std::env::args().skip(1).find(|a| !a.starts_with("--"));
-    if filter.is_some_and(|f| !names.iter().any(|n| n.contains(&f))) {
+    if !names.iter().any(|n| selected(n)) {
         return Ok([None, None]);
     }
     let mut times = [Vec::with_capacity(rounds), Vec::with_capacity(rounds)];
@@ -174,9 +177,10 @@ fn main() -> candle_core::Result<()> {
     let guided_batch = batch(BATCH * SEQ, guided, &dev)?;
     let mut wide = Learner::new(&cpu, guided, &dev)?;
     rows.push(time("(a1) train step, heuristic channels", ROUNDS, || wide.train_step(&guided_batch))?);
-    // The same step with the LSTM as candle ops, a step at a time.
+    // The same step with the LSTM as candle ops, a step at a time, in
+    // alternating rounds with the fused one (back-to-back rows of the two
+    // disagreed by 30 % between runs on this shared machine).
     let mut stepwise = Learner::new(&AgentNetConfig { recurrence: Recurrence::Candle, ..cpu.clone() }, layout, &dev)?;
-    rows.push(time("(a2) train step, candle-op LSTM", ROUNDS, || stepwise.train_step(&b))?);
     let names = ["(a3) candle-op LSTM, alternating with (a4)", "(a4) fused LSTM, alternating with (a3)"];
     rows.extend(time_pair(names, 3 * ROUNDS, || stepwise.train_step(&b), || fast.train_step(&b))?);
     rows.push(time("    forward_seq + loss only", ROUNDS, || fast.loss(&b).map(|_| ()))?);
@@ -247,9 +251,6 @@ fn main() -> candle_core::Result<()> {
         |prefix: &str| rows.iter().find(|r| r.name.starts_with(prefix)).map(|r| r.times_ms[r.times_ms.len() / 2]);
     if let (Some(a0), Some(a)) = (median("(a0)"), median("(a)")) {
         println!("keep_freed_memory on the train step: {a0:.1} -> {a:.1} ms ({:.2}x)", a0 / a);
-    }
-    if let (Some(a2), Some(a)) = (median("(a2)"), median("(a)")) {
-        println!("fused LSTM on the train step: {a2:.1} -> {a:.1} ms ({:.2}x)", a2 / a);
     }
     if let (Some(a3), Some(a4)) = (median("(a3)"), median("(a4)")) {
         println!("fused LSTM, alternating rounds: {a3:.1} -> {a4:.1} ms ({:.2}x)", a3 / a4);
