@@ -31,6 +31,10 @@ pub struct Sidecar {
     /// checkpoints of the paper's windows).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub heuristic_channels: bool,
+    /// Whether the vector input carries the heuristic at the agent's own
+    /// cell (absent where it does not).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub heuristic_vector: bool,
     pub model: AgentNetConfig,
     /// The learner's own state (counters, curriculum, the config as TOML).
     pub learner: serde_json::Value,
@@ -43,7 +47,12 @@ pub struct Sidecar {
 
 impl Sidecar {
     pub fn layout(&self) -> ObsLayout {
-        ObsLayout { fov: self.fov, index_width: self.agents, heuristic_channels: self.heuristic_channels }
+        ObsLayout {
+            fov: self.fov,
+            index_width: self.agents,
+            heuristic_channels: self.heuristic_channels,
+            heuristic_vector: self.heuristic_vector,
+        }
     }
 }
 
@@ -180,6 +189,7 @@ mod tests {
             agents: 1,
             fov: 3,
             heuristic_channels: name.contains("heuristic"),
+            heuristic_vector: name.contains("vector"),
             model: AgentNetConfig::cpu(),
             learner: serde_json::Value::Null,
             weights_crc32: None,
@@ -192,10 +202,14 @@ mod tests {
     #[test]
     fn the_window_layout_reads_back_and_old_sidecars_mean_the_papers() {
         let path = checkpoint("heuristic", &[1.0]);
-        assert!(read_sidecar(&path).unwrap().layout().heuristic_channels);
+        let layout = read_sidecar(&path).unwrap().layout();
+        assert!(layout.heuristic_channels && !layout.heuristic_vector);
+        let path = checkpoint("heuristic-vector", &[1.0]);
+        let layout = read_sidecar(&path).unwrap().layout();
+        assert!(layout.heuristic_channels && layout.heuristic_vector);
         let path = checkpoint("paper", &[1.0]);
         let text = std::fs::read_to_string(sidecar_path(&path)).unwrap();
-        assert!(!text.contains("heuristic_channels"), "the paper's sidecars stay as they were: {text}");
+        assert!(!text.contains("heuristic"), "the paper's sidecars stay as they were: {text}");
         let sidecar = read_sidecar(&path).unwrap();
         assert_eq!(sidecar.layout(), ObsLayout::new(3, 1));
     }

@@ -40,6 +40,15 @@
 //! this episode ([`crate::Env::arrived`]), and a one-hot agent index of width
 //! `index_width` (all zeros in single-agent training).
 //!
+//! With [`ObsLayout::heuristic_vector`] on (not in the paper either) four
+//! entries come after `dist`, before `arrived`: the heuristic channels' values
+//! at the agent's own cell, in action order (up, down, left, right): 1.0 for
+//! each move that gets strictly closer to the goal by shortest path. The
+//! window shows them too, at its centre, but only through the convolutions
+//! and max-pools, which mix the centre with its neighbours; a lone agent that
+//! fails oscillates between two cells, so at least one of its moves goes
+//! against its own cell's channels (docs/learning.md).
+//!
 //! The `arrived` entry is not in the paper's list. Table I pays +20 only for
 //! the *first* arrival, so without it an agent next to its goal cannot tell
 //! a +20 step from a -0.3 one: its value is not a function of what it sees.
@@ -63,14 +72,15 @@ pub const HEURISTIC_CHANNELS: usize = 4;
 /// the vector entries). Actor and learner must render alike, so an actor
 /// process of another encoding is refused at join; bump it with any change
 /// to [`Observer`]'s output.
-pub const ENCODING_VERSION: u32 = 2;
+pub const ENCODING_VERSION: u32 = 3;
 /// Window channel of the other agents.
 pub const OTHER_AGENTS_CHANNEL: usize = 1;
 /// Window channel of the other agents' goals.
 pub const OTHER_GOALS_CHANNEL: usize = 2;
 /// Channels of the global state.
 pub const STATE_CHANNELS: usize = 3;
-/// Entries of the vector input before the one-hot index.
+/// Entries of the vector input before the one-hot index, in the paper's
+/// layout ([`ObsLayout::vector_base`] in general).
 pub const VECTOR_BASE: usize = 4;
 
 /// Shapes of the agent observation.
@@ -85,6 +95,10 @@ pub struct ObsLayout {
     /// (not in the paper; see the module docs).
     #[serde(default)]
     pub heuristic_channels: bool,
+    /// Whether the vector input carries the heuristic's four values at the
+    /// agent's own cell (not in the paper; see the module docs).
+    #[serde(default)]
+    pub heuristic_vector: bool,
 }
 
 impl Default for ObsLayout {
@@ -96,7 +110,7 @@ impl Default for ObsLayout {
 impl ObsLayout {
     /// The paper's window (no heuristic channels).
     pub fn new(fov: usize, index_width: usize) -> ObsLayout {
-        ObsLayout { fov, index_width, heuristic_channels: false }
+        ObsLayout { fov, index_width, heuristic_channels: false, heuristic_vector: false }
     }
 
     /// Channels of an agent window.
@@ -109,9 +123,20 @@ impl ObsLayout {
         self.channels() * self.fov * self.fov
     }
 
+    /// Entries of the vector input before the one-hot index; `arrived` is
+    /// the last of them.
+    pub fn vector_base(&self) -> usize {
+        VECTOR_BASE + if self.heuristic_vector { HEURISTIC_CHANNELS } else { 0 }
+    }
+
     /// Floats per agent vector input.
     pub fn vector_len(&self) -> usize {
-        VECTOR_BASE + self.index_width
+        self.vector_base() + self.index_width
+    }
+
+    /// Whether observations need the shortest-path distance tables.
+    fn guided(&self) -> bool {
+        self.heuristic_channels || self.heuristic_vector
     }
 
     pub fn validate(&self) -> Result<(), ObsError> {
@@ -364,7 +389,7 @@ impl Observer {
             self.occupant[padded] = i as u32;
             self.agent_map[padded] = 1.0;
         }
-        if lay.heuristic_channels {
+        if lay.guided() {
             // Bound the cache when one grid sees many goals without a reset.
             if self.guide_slot.len() > 4 * k + 64 {
                 self.guide_slot.clear();
@@ -470,8 +495,16 @@ impl Observer {
             v[0] = ux;
             v[1] = uy;
             v[2] = dist;
-            v[3] = if arrived[i] { 1.0 } else { 0.0 };
-            let onehot = &mut v[VECTOR_BASE..];
+            if lay.heuristic_vector {
+                let first = self.agent_guides[i] as usize * HEURISTIC_CHANNELS * plane;
+                let own = (y + r) * pw + x + r;
+                for a in 0..HEURISTIC_CHANNELS {
+                    v[3 + a] = self.guides[first + a * plane + own];
+                }
+            }
+            let base = lay.vector_base();
+            v[base - 1] = if arrived[i] { 1.0 } else { 0.0 };
+            let onehot = &mut v[base..];
             onehot.fill(0.0);
             if index == AgentIndex::OneHot {
                 onehot[i] = 1.0;

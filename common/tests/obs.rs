@@ -121,6 +121,29 @@ fn heuristic_channels_by_hand() {
 }
 
 #[test]
+fn the_heuristic_vector_is_the_window_centre_of_the_heuristic_channels() {
+    // The world of `heuristic_channels_by_hand`: from A only left gets closer.
+    let g = Grid::from_ascii(&["...", ".@.", ".@."]);
+    let lay = ObsLayout { heuristic_vector: true, ..ObsLayout::new(3, 2) };
+    assert_eq!((lay.window_len(), lay.vector_base(), lay.vector_len()), (OBS_CHANNELS * 9, VECTOR_BASE + 4, 10));
+    let (a, goal) = (cells(&g, &[(1, 0)]), cells(&g, &[(0, 2)]));
+    let mut obs = Observer::new(&g, lay).unwrap();
+    let (mut w, mut v) = (vec![0.0; lay.window_len()], vec![f32::NAN; lay.vector_len()]);
+    obs.encode(&a, &goal, &[true], AgentIndex::OneHot, &mut w, &mut v).unwrap();
+    // [ux, uy, dist, up, down, left, right, arrived, index...]
+    let d = 5f32.sqrt();
+    assert_eq!(v, [-1.0 / d, 2.0 / d, d, 0.0, 0.0, 1.0, 0.0, 1.0, 1.0, 0.0]);
+    // On the goal, and where the goal cannot be reached, no move gets closer.
+    obs.encode(&goal, &goal, &[false], AgentIndex::Zeros, &mut w, &mut v).unwrap();
+    assert_eq!(&v[3..], &[0.0; 7]);
+    let walled = Grid::from_ascii(&["..@.", "..@."]);
+    let mut obs = Observer::new(&walled, lay).unwrap();
+    obs.encode(&cells(&walled, &[(0, 0)]), &cells(&walled, &[(3, 1)]), &[false], AgentIndex::Zeros, &mut w, &mut v)
+        .unwrap();
+    assert_eq!(&v[3..7], &[0.0; 4]);
+}
+
+#[test]
 fn following_the_heuristic_walks_a_shortest_path() {
     use cpl_common::{Rng, WorldSpec};
     for seed in 0..10 {
@@ -672,9 +695,20 @@ fn reference_encode(
             v[1] = dy as f32 / d;
         }
         v[2] = d;
-        v[3] = if arrived[i] { 1.0 } else { 0.0 };
+        let mut base = VECTOR_BASE;
+        if lay.heuristic_vector {
+            let dist = grid.distances(goals[i]);
+            for (a, &action) in Action::ALL[1..].iter().enumerate() {
+                let closer = grid
+                    .apply(pos[i], action)
+                    .is_some_and(|n| dist[pos[i] as usize] != UNREACHABLE && dist[n as usize] < dist[pos[i] as usize]);
+                v[3 + a] = if closer { 1.0 } else { 0.0 };
+            }
+            base += HEURISTIC_CHANNELS;
+        }
+        v[base - 1] = if arrived[i] { 1.0 } else { 0.0 };
         if index == AgentIndex::OneHot {
-            v[VECTOR_BASE + i] = 1.0;
+            v[base + i] = 1.0;
         }
     }
     (windows, vectors)
@@ -689,8 +723,12 @@ fn encode_matches_a_naive_reference_on_random_worlds() {
     let specs = [(6, 5, 0.2, 3), (12, 9, 0.3, 20), (20, 20, 0.1, 150), (25, 18, 0.15, 260), (3, 30, 0.0, 40)];
     for (n, &(width, height, density, agents)) in specs.iter().enumerate() {
         let w = WorldSpec { width, height, density, agents }.generate(&mut Rng::derive(9, n as u64)).unwrap();
-        for (fov, heuristic_channels) in [1, 3, 5, 7, 11, 13].into_iter().flat_map(|f| [(f, false), (f, true)]) {
-            let lay = ObsLayout { heuristic_channels, ..ObsLayout::new(fov, agents + rng.below(3) as usize) };
+        let heuristics = [(false, false), (true, false), (false, true), (true, true)];
+        for (fov, (heuristic_channels, heuristic_vector)) in
+            [1, 3, 5, 7, 11, 13].into_iter().flat_map(|f| heuristics.map(|h| (f, h)))
+        {
+            let index_width = agents + rng.below(3) as usize;
+            let lay = ObsLayout { heuristic_channels, heuristic_vector, ..ObsLayout::new(fov, index_width) };
             let mut obs = Observer::new(&w.grid, lay).unwrap();
             for index in [AgentIndex::Zeros, AgentIndex::OneHot] {
                 // The starts, then the agents scattered over random free cells.
@@ -715,7 +753,9 @@ fn encode_matches_a_naive_reference_on_random_worlds() {
                     let mut got_w = vec![f32::NAN; want_w.len()];
                     let mut got_v = vec![f32::NAN; want_v.len()];
                     obs.encode(&pos, &goals, &arrived, index, &mut got_w, &mut got_v).unwrap();
-                    let what = format!("spec {n}, fov {fov}, heuristic {heuristic_channels}, {index:?}, round {round}");
+                    let what = format!(
+                        "spec {n}, fov {fov}, heuristic {heuristic_channels}/{heuristic_vector}, {index:?}, round {round}"
+                    );
                     assert_eq!(got_w, want_w, "{what}");
                     for (g, e) in got_v.iter().zip(&want_v) {
                         assert!((g - e).abs() < 1e-6, "{what}: vector");

@@ -41,6 +41,10 @@ pub struct EnvConfig {
     /// agent's goal by shortest path (not in the paper, after DHC; off: the
     /// paper's four channels). See cpl_common::obs.
     pub heuristic_channels: bool,
+    /// Four more vector entries: the same per-move values at the agent's own
+    /// cell, read by the network past its convolutions (not in the paper;
+    /// off: the paper's vector). See cpl_common::obs.
+    pub heuristic_vector: bool,
 }
 
 impl Default for EnvConfig {
@@ -53,6 +57,7 @@ impl Default for EnvConfig {
             max_steps: 256,
             fov: 11,
             heuristic_channels: false,
+            heuristic_vector: false,
         }
     }
 }

@@ -71,7 +71,13 @@ pub fn stage_snapshot_path(out_dir: &Path, stage: u8) -> PathBuf {
 }
 
 pub(crate) fn layout(cfg: &TrainConfig) -> ObsLayout {
-    ObsLayout { fov: cfg.env.fov, index_width: cfg.env.agents, heuristic_channels: cfg.env.heuristic_channels }
+    let env = &cfg.env;
+    ObsLayout {
+        fov: env.fov,
+        index_width: env.agents,
+        heuristic_channels: env.heuristic_channels,
+        heuristic_vector: env.heuristic_vector,
+    }
 }
 
 fn epsilon(cfg: &TrainConfig, episodes: u64) -> f32 {
@@ -283,6 +289,7 @@ impl Run {
             agents: self.cfg.env.agents,
             fov: self.cfg.env.fov,
             heuristic_channels: self.cfg.env.heuristic_channels,
+            heuristic_vector: self.cfg.env.heuristic_vector,
             model: self.cfg.model.clone(),
             learner: serde_json::to_value(&state).context("learner state to JSON")?,
             weights_crc32: None,

@@ -11,7 +11,7 @@ use candle_core::{DType, Device, Result, Shape, Tensor, Var, WithDType};
 use candle_nn::VarMap;
 use cpl_common::ObsLayout;
 use cpl_common::nets::{Adam, AdamConfig, AgentNet, AgentNetConfig, Mixer, MixerConfig, clip_grad_norm, seeded};
-use cpl_common::obs::{OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL, STATE_CHANNELS, VECTOR_BASE};
+use cpl_common::obs::{OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL, STATE_CHANNELS};
 
 use crate::config::LearnConfig;
 use crate::losses::{chosen, masked_td_loss, n_step_target, next_values, td_target};
@@ -96,10 +96,10 @@ fn zero_stage_two_inputs(vars: &VarMap, layout: ObsLayout) -> Result<()> {
         let keep = Tensor::from_vec(keep, shape, w.device())?;
         w.set(&w.as_tensor().broadcast_mul(&keep)?)
     };
-    // The vector input comes last: [features..., ux, uy, dist, arrived, index...].
+    // The vector input comes last: [features..., ux, uy, dist, (heuristic...), arrived, index...].
     let fc = get(format!("{AGENT}.fc.weight"))?;
     let (_, inputs) = fc.dims2()?;
-    let first = inputs - layout.vector_len() + VECTOR_BASE - 1;
+    let first = inputs - layout.vector_len() + layout.vector_base() - 1;
     keep_where(fc, (0..inputs).map(|i| if i < first { 1.0 } else { 0.0 }).collect(), &[1, inputs])?;
     // Window channels 1 and 2 in the first convolution, [out, channel, k, k].
     let conv = get(format!("{AGENT}.conv1.weight"))?;
@@ -391,7 +391,13 @@ mod tests {
 
     #[test]
     fn a_fresh_network_ignores_the_inputs_stage_one_never_sets_unless_told_not_to() {
-        let layout = ObsLayout::new(5, 3);
+        // The paper's vector, and one with the heuristic entries before `arrived`.
+        for layout in [ObsLayout::new(5, 3), ObsLayout { heuristic_vector: true, ..ObsLayout::new(5, 3) }] {
+            fresh_network_ignores_unseen_inputs(layout);
+        }
+    }
+
+    fn fresh_network_ignores_unseen_inputs(layout: ObsLayout) {
         let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
         let fresh = |zero_unseen_inputs| {
             let learn = LearnConfig { zero_unseen_inputs, ..LearnConfig::default() };
@@ -401,6 +407,7 @@ mod tests {
         let dev = Device::Cpu;
         let n = 4;
         let area = layout.fov * layout.fov;
+        let (base_len, len) = (layout.vector_base(), layout.vector_len());
         // Obstacles and own goal only, as in stage 1; `others` adds agents
         // and their goals to channels 1 and 2.
         let window = |others: bool| {
@@ -414,18 +421,25 @@ mod tests {
             Tensor::from_vec(w, (n, OBS_CHANNELS, 5, 5), &dev).unwrap()
         };
         let windows = window(false);
-        let q_of = |trainer: &Trainer, windows: &Tensor, arrived: f32, index: bool| {
-            let mut v = vec![0.0f32; n * layout.vector_len()];
-            for (a, v) in v.chunks_mut(layout.vector_len()).enumerate() {
+        // `moved` adds 9 to that vector entry.
+        let q_moved = |trainer: &Trainer, windows: &Tensor, arrived: f32, index: bool, moved: Option<usize>| {
+            let mut v = vec![0.0f32; n * len];
+            for (a, v) in v.chunks_mut(len).enumerate() {
                 v[..3].copy_from_slice(&[0.6, -0.8, 3.0 + a as f32]);
-                v[VECTOR_BASE - 1] = arrived;
+                v[base_len - 1] = arrived;
                 if index {
-                    v[VECTOR_BASE + a % 3] = 1.0;
+                    v[base_len + a % 3] = 1.0;
+                }
+                if let Some(entry) = moved {
+                    v[entry] += 9.0;
                 }
             }
-            let v = Tensor::from_vec(v, (n, layout.vector_len()), &dev).unwrap();
+            let v = Tensor::from_vec(v, (n, len), &dev).unwrap();
             let state = trainer.agent.net.initial_state(n, &dev).unwrap();
             trainer.agent.net.step(windows, &v, &state).unwrap().0.to_vec2::<f32>().unwrap()
+        };
+        let q_of = |trainer: &Trainer, windows: &Tensor, arrived: f32, index: bool| {
+            q_moved(trainer, windows, arrived, index, None)
         };
         let q_with = |windows: &Tensor, arrived, index| q_of(&trainer, windows, arrived, index);
         let q = |arrived, index| q_with(&windows, arrived, index);
@@ -433,12 +447,12 @@ mod tests {
         assert_eq!(q(1.0, false), base, "the arrived flag starts without effect");
         assert_eq!(q(1.0, true), base, "so does the one-hot index");
         assert_eq!(q_with(&window(true), 1.0, true), base, "and so do other agents and their goals in view");
-        // The other inputs do matter (the test would pass on a dead network otherwise).
-        let mut moved = vec![0.0f32; n * layout.vector_len()];
-        moved.chunks_mut(layout.vector_len()).for_each(|v| v[2] = 9.0);
-        let moved = Tensor::from_vec(moved, (n, layout.vector_len()), &dev).unwrap();
-        let state = trainer.agent.net.initial_state(n, &dev).unwrap();
-        assert_ne!(trainer.agent.net.step(&windows, &moved, &state).unwrap().0.to_vec2::<f32>().unwrap(), base);
+        // The inputs stage 1 sets do matter (the test would pass on a dead
+        // network otherwise): the distance, and the heuristic entries.
+        for entry in 2..base_len - 1 {
+            let moved = q_moved(&trainer, &windows, 0.0, false, Some(entry));
+            assert_ne!(moved, base, "vector entry {entry} is one stage 1 sets");
+        }
         // With `zero_unseen_inputs` off, each of those inputs moves the output.
         let base = q_of(&random, &windows, 0.0, false);
         assert_ne!(q_of(&random, &windows, 1.0, false), base, "random weights for the arrived flag");

@@ -112,21 +112,28 @@ fn a_tiny_run_checkpoints_and_resumes() {
     assert!(episodes_of() < episodes + 4, "counted from zero again, not from the longer run's {}", episodes + 4);
 }
 
-/// The heuristic channels and the dueling heads reach the actors (which
-/// render the channels for the network's eight input channels), the replay
-/// and the trainer, and the kept networks say so in their sidecars; the
-/// progress reward is kept in the checkpoint's config.
+/// The heuristic channels and vector entries and the dueling heads reach the
+/// actors (which render the channels for the network's eight input channels
+/// and its longer vector), the replay and the trainer, and the kept networks
+/// say so in their sidecars; the progress reward is kept in the checkpoint's
+/// config.
 #[test]
 fn a_tiny_run_with_heuristic_channels_and_dueling_heads_plays_trains_and_keeps_them() {
     let d = tmp("heuristic");
     let (cfg, out) = tiny_config(&d, "tiny.toml", "stage1_episodes = 6\nstage2_episodes = 4\nlast_stage = 2", "");
-    let switches =
-        ["--set", "env.heuristic_channels=true", "--set", "model.dueling=true", "--set", "train.progress_reward=0.3"];
+    let switches = [
+        ["--set", "env.heuristic_channels=true"],
+        ["--set", "env.heuristic_vector=true"],
+        ["--set", "model.dueling=true"],
+        ["--set", "train.progress_reward=0.3"],
+    ]
+    .concat();
     let o = learner(&[&["train", "--config", cfg.to_str().unwrap()][..], &switches].concat());
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     for file in ["checkpoint.json", "stage1.json", "stage2.json"] {
         let sidecar: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join(file)).unwrap()).unwrap();
         assert_eq!(sidecar["heuristic_channels"], true, "{file}");
+        assert_eq!(sidecar["heuristic_vector"], true, "{file}");
         assert_eq!(sidecar["model"]["dueling"], true, "{file}");
     }
     let checkpoint: serde_json::Value =

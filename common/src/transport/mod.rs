@@ -47,7 +47,7 @@ pub use shutdown::Shutdown;
 
 /// Bumped when what actor and learner exchange changes meaning; an actor
 /// of another version is refused at join.
-pub const PROTOCOL_VERSION: u32 = 3;
+pub const PROTOCOL_VERSION: u32 = 4;
 
 /// The shared secret actors present: the first line of `file`, or else
 /// the `CPL_TOKEN` environment variable; `None` if neither is set.
