@@ -668,8 +668,12 @@ fn reference_encode(
         let (gx, gy) = xy(goals[i]);
         let (dx, dy) = (gx - x, gy - y);
         win[3 * area + at(project(dx, dy, r))] = 1.0;
+        // Whether `action` from free cell `c` gets strictly closer to the goal.
+        let dist = if lay.heuristic_channels || lay.heuristic_vector { grid.distances(goals[i]) } else { Vec::new() };
+        let closer = |c: Cell, action: Action| {
+            grid.apply(c, action).is_some_and(|n| dist[c as usize] != UNREACHABLE && dist[n as usize] < dist[c as usize])
+        };
         if lay.heuristic_channels {
-            let dist = grid.distances(goals[i]);
             for wy in 0..fov as i32 {
                 for wx in 0..fov as i32 {
                     let (mx, my) = (x - r + wx, y - r + wy);
@@ -678,10 +682,7 @@ fn reference_encode(
                     }
                     let c = grid.cell(mx as u32, my as u32);
                     for (a, &action) in Action::ALL[1..].iter().enumerate() {
-                        let closer = grid
-                            .apply(c, action)
-                            .is_some_and(|n| dist[c as usize] != UNREACHABLE && dist[n as usize] < dist[c as usize]);
-                        if closer {
+                        if closer(c, action) {
                             win[(OBS_CHANNELS + a) * area + wy as usize * fov + wx as usize] = 1.0;
                         }
                     }
@@ -697,12 +698,8 @@ fn reference_encode(
         v[2] = d;
         let mut base = VECTOR_BASE;
         if lay.heuristic_vector {
-            let dist = grid.distances(goals[i]);
             for (a, &action) in Action::ALL[1..].iter().enumerate() {
-                let closer = grid
-                    .apply(pos[i], action)
-                    .is_some_and(|n| dist[pos[i] as usize] != UNREACHABLE && dist[n as usize] < dist[pos[i] as usize]);
-                v[3 + a] = if closer { 1.0 } else { 0.0 };
+                v[3 + a] = if closer(pos[i], action) { 1.0 } else { 0.0 };
             }
             base += HEURISTIC_CHANNELS;
         }
