@@ -790,8 +790,8 @@ mod tests {
 
     /// The shipped model was made with the committed config: the run's own
     /// config in its sidecar is configs/cpl-8.toml but for the run's folder
-    /// and its seed. Its stage-2 network is the same run's, snapshotted
-    /// before the run was resumed with a longer time limit.
+    /// and its seed. Its stage-2 network is the same run's, saved at the
+    /// end of stage 2.
     #[test]
     fn the_shipped_model_was_trained_with_configs_cpl_8() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -809,10 +809,8 @@ mod tests {
         let (stage, shipped) = made_with("models/cpl-8.safetensors");
         assert_eq!(stage, 3);
         assert_eq!(shipped, committed);
-        let (stage, mut stage_two) = made_with("models/cpl-8-stage2.safetensors");
+        let (stage, stage_two) = made_with("models/cpl-8-stage2.safetensors");
         assert_eq!(stage, 2);
-        assert_eq!(stage_two.run.time_limit_secs, 6000);
-        stage_two.run.time_limit_secs = committed.run.time_limit_secs;
         assert_eq!(stage_two, committed);
     }
 
