@@ -12,6 +12,11 @@
 # NAME-r24, the same network with its LSTM reset every 24 steps). The validation worlds
 # are made once in ROOT/val/ with `cpl-actor generate --agents 1 --seed 777`
 # (200 per density). Needs the release binaries on PATH.
+#
+# Since 139759e configs/cpl-8.toml holds the eighteenth session's `hdvp`
+# settings, so the proxy's plain run is `hdvp` now. Its earlier baseline
+# (`hd`) is `--set env.heuristic_vector=false --set train.progress_reward=0
+# --set train.progress_in_team_reward=false`.
 set -euo pipefail
 root=$1 name=$2 seed=$3
 shift 3
