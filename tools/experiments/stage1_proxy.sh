@@ -15,7 +15,7 @@
 #
 # Since 139759e configs/cpl-8.toml holds the eighteenth session's `hdvp`
 # settings, so the proxy's plain run is `hdvp` now. Its earlier baseline
-# (`hd`) is `--set env.heuristic_vector=false --set train.progress_reward=0
+# (`hd`) is `--set env.heuristic_vector=false --set train.progress_reward=0.0
 # --set train.progress_in_team_reward=false`.
 set -euo pipefail
 root=$1 name=$2 seed=$3
