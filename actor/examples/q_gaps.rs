@@ -96,7 +96,10 @@ fn main() -> anyhow::Result<()> {
     let layout = sidecar.layout();
     let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
     let mut carried = NetworkDriver::from_safetensors(&bytes, &sidecar.model, layout)?;
+    // The driver's own LSTM reset, at every step: each step's Q-values come
+    // from a fresh state, with the episode's observer kept.
     let mut fresh = NetworkDriver::from_safetensors(&bytes, &sidecar.model, layout)?;
+    fresh.set_lstm_reset(Some(1));
     let filter = Filter { agents: vec![1], densities: Vec::new() };
     let selection = select(&PathBuf::from(dir), &filter, false)?;
 
@@ -108,6 +111,7 @@ fn main() -> anyhow::Result<()> {
         let goal = env.goals()[0];
         let dist = env.grid().distances(goal);
         carried.reset(&env)?;
+        fresh.reset(&env)?;
         let mut steps = Vec::new();
         while !env.is_done() {
             let here = env.positions()[0];
@@ -117,21 +121,22 @@ fn main() -> anyhow::Result<()> {
                 closer[a.index()] = env.grid().apply(here, a).is_some_and(|c| dist[c as usize] < dist[here as usize]);
             }
             let q = carried.q_values(&env, index)?.to_vec();
-            fresh.reset(&env)?;
             let q_fresh = fresh.q_values(&env, index)?;
             let chosen = greedy_legal(&q, &legal);
             let fresh_choice = greedy_legal(q_fresh, &legal);
             let best = best_closer(&q, &legal, &closer);
+            // Off the goal, with a legal move that gets closer.
+            let can_close = here != goal && best.is_some();
             let legal_q = || (0..Action::COUNT).filter(|&a| legal[a]).map(|a| q[a]);
             steps.push(StepView {
                 t: env.t(),
                 dist: dist[here as usize],
                 chosen,
-                wrong: here != goal && best.is_some() && !closer[chosen.index()],
+                wrong: can_close && !closer[chosen.index()],
                 gap: best.map_or(0.0, |b| q[chosen.index()] - b),
                 spread: legal_q().fold(f32::MIN, f32::max) - legal_q().fold(f32::MAX, f32::min),
                 q_chosen: q[chosen.index()],
-                fresh_wrong: here != goal && best.is_some() && !closer[fresh_choice.index()],
+                fresh_wrong: can_close && !closer[fresh_choice.index()],
                 fresh_gap: best_closer(q_fresh, &legal, &closer).map_or(0.0, |b| q_fresh[fresh_choice.index()] - b),
             });
             env.step(&[chosen]);
