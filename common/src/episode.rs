@@ -22,8 +22,8 @@
 //! boundary check, and the learner's replay runs it on every push.
 
 use crate::env::Env;
-use crate::grid::{Action, Cell, Grid};
-use crate::world::MAX_SIDE;
+use crate::grid::{Action, Cell, Grid, UNREACHABLE};
+use crate::world::{Instance, MAX_SIDE};
 
 /// One finished (or cut) episode, as the actor played it.
 #[derive(Clone, Debug, PartialEq)]
@@ -162,6 +162,47 @@ impl Episode {
                 moves.filter(|(a, (p, q))| p == q && self.grid.apply(**p, **a).is_some_and(|to| to != **p)).count()
             })
             .sum()
+    }
+
+    /// Hindsight relabelling (Andrychowicz et al. 2017) of a one-agent
+    /// episode that did not succeed: the same start and the same actions,
+    /// with the goal moved to the cell the agent reached that lies farthest
+    /// from its start by shortest path (the first such), cut at the step
+    /// that first reaches it, and the rewards [`Env`] gives for that goal.
+    /// The result is an episode the agent solved, valid as any recorded
+    /// one. `None` for a solved episode, one of several agents (moving one
+    /// agent's goal changes what the others see and earn), or one whose
+    /// agent never left its start.
+    pub fn hindsight(&self) -> Option<Episode> {
+        if self.num_agents() != 1 || self.success || self.is_empty() {
+            return None;
+        }
+        let start = self.positions[0];
+        let from_start = self.grid.distances(start);
+        let mut goal_at = 0;
+        for t in 1..=self.len() {
+            let d = from_start[self.positions[t] as usize];
+            if d != UNREACHABLE && d > from_start[self.positions[goal_at] as usize] {
+                goal_at = t;
+            }
+        }
+        if goal_at == 0 {
+            return None;
+        }
+        let goal = self.positions[goal_at];
+        let instance = Instance { grid: self.grid.clone(), starts: vec![start], goals: vec![goal] };
+        let mut env = Env::new(&instance, goal_at as u32);
+        let mut recorder = EpisodeRecorder::new(&env, self.weights_version, self.stage);
+        for t in 0..goal_at {
+            let step = env.step(self.actions_at(t));
+            recorder.record(self.actions_at(t), &env, step.team_reward);
+            // One agent, the same actions: the same cells (no other agent
+            // can stop it), or the record was not what the environment does.
+            if env.positions() != self.positions_at(t + 1) {
+                return None;
+            }
+        }
+        Some(recorder.finish(&env))
     }
 
     /// Memory held: the struct itself plus its heap buffers (by capacity).

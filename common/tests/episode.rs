@@ -349,3 +349,81 @@ fn a_lingering_stage_one_episode_is_valid_and_nothing_else_lingers() {
     bad.lingered = false;
     assert!(matches!(refused(&bad, &["timestep 1"]), EpisodeError::EarlyEnd { step: 1, steps: 3 }));
 }
+
+/// One agent on `instance`, the given actions, cut at their number of steps
+/// (or solved before).
+fn one_agent_episode(instance: &Instance, actions: &[Action]) -> Episode {
+    let mut env = Env::new(instance, actions.len() as u32);
+    let mut rec = EpisodeRecorder::new(&env, 5, 1);
+    for &a in actions {
+        if env.is_done() {
+            break;
+        }
+        let step = env.step(&[a]);
+        rec.record(&[a], &env, step.team_reward);
+    }
+    rec.finish(&env)
+}
+
+#[test]
+fn hindsight_episode_moves_the_goal_to_the_farthest_cell_reached() {
+    use Action::{Left, Right, Stay};
+    let grid = Grid::open(3, 3);
+    let instance = Instance::from_xy(grid.clone(), &[(0, 0)], &[(2, 2)]);
+    let cut = one_agent_episode(&instance, &[Right, Right, Stay, Left]);
+    assert!(!cut.success && cut.len() == 4);
+    let copy = cut.hindsight().expect("a failed one-agent episode that moved");
+    copy.validate().unwrap();
+    // (2, 0) is 2 steps from the start, the farthest cell reached (at
+    // timestep 2); the copy ends there.
+    assert_eq!(copy.goals, [grid.cell(2, 0)]);
+    assert_eq!(copy.positions, cut.positions[..3]);
+    assert_eq!(copy.actions, [Right, Right]);
+    // Table I: a move, then the first arrival; the team reward leaves the
+    // arrival out and pays the team bonus, 20 for one agent.
+    assert_eq!(copy.rewards, [-0.3, 20.0]);
+    assert_eq!(copy.team_rewards, [-0.3, 20.0]);
+    assert!(copy.success && !copy.lingered);
+    assert_eq!((copy.weights_version, copy.stage), (5, 1));
+}
+
+#[test]
+fn hindsight_leaves_solved_multi_agent_and_unmoved_episodes_alone() {
+    use Action::{Right, Stay};
+    let grid = Grid::open(3, 3);
+    let solved = one_agent_episode(&Instance::from_xy(grid.clone(), &[(0, 0)], &[(1, 0)]), &[Right]);
+    assert!(solved.success && solved.hindsight().is_none());
+    let unmoved = one_agent_episode(&Instance::from_xy(grid.clone(), &[(0, 0)], &[(2, 2)]), &[Stay, Stay]);
+    assert!(!unmoved.success && unmoved.hindsight().is_none());
+    let two = Instance::from_xy(grid, &[(0, 0), (1, 2)], &[(2, 2), (0, 2)]);
+    let mut env = Env::new(&two, 1);
+    let mut rec = EpisodeRecorder::new(&env, 0, 2);
+    let step = env.step(&[Right, Stay]);
+    rec.record(&[Right, Stay], &env, step.team_reward);
+    let cut = rec.finish(&env);
+    assert!(!cut.success && cut.hindsight().is_none());
+}
+
+#[test]
+fn hindsight_episodes_of_random_rollouts_are_valid_and_solved() {
+    let mut rng = Rng::new(41);
+    let mut checked = 0;
+    while checked < 50 {
+        let spec = WorldSpec { width: 10, height: 10, density: 0.25, agents: 1 };
+        let instance = spec.generate(&mut rng).unwrap();
+        let (cut, _) = rollout(&instance, 30, 0.2, rng.next_u64());
+        let Some(copy) = cut.hindsight() else {
+            assert!(cut.success || cut.positions.iter().all(|&p| p == cut.positions[0]));
+            continue;
+        };
+        checked += 1;
+        copy.validate().unwrap();
+        assert!(copy.success && copy.len() <= cut.len());
+        assert_eq!(copy.positions, cut.positions[..=copy.len()]);
+        assert_eq!(copy.actions, cut.actions[..copy.len()]);
+        let from_start = instance.grid.distances(instance.starts[0]);
+        let farthest = cut.positions.iter().map(|&p| from_start[p as usize]).max().unwrap();
+        assert_eq!(from_start[copy.goals[0] as usize], farthest);
+        assert_eq!(copy.rewards.last(), Some(&20.0), "the copy ends on its first arrival");
+    }
+}

@@ -152,6 +152,15 @@ pub struct LearnConfig {
     /// trained on. Off: the team reward is left unshaped, which collapsed
     /// stage 3 after a shaped stage 2 in one full run (docs/learning.md).
     pub progress_in_team_reward: bool,
+    /// Hindsight experience replay (Andrychowicz et al. 2017; not the
+    /// paper's): each one-agent episode the agent did not solve (stage 1)
+    /// also goes into the replay relabelled, its goal moved to the cell it
+    /// reached farthest from its start and cut where it first got there
+    /// (`Episode::hindsight`), so the replay holds arrivals from wherever
+    /// the agent went. The copies train, and count toward
+    /// `replay.warmup_steps`, but are no collected episode or step: the
+    /// curriculum and the update-to-data ratio see only the actors' own.
+    pub hindsight: bool,
     /// Exploration epsilon of the actors once annealed (paper: 0.05).
     pub epsilon: f64,
     /// Epsilon at the start of training; equal to `epsilon` for no anneal.
@@ -202,6 +211,7 @@ impl Default for LearnConfig {
             n_step: 1,
             progress_reward: 0.0,
             progress_in_team_reward: false,
+            hindsight: false,
             mixer_warmup_updates: 0,
             keep_agent_moments: false,
             stage3_agent_lr_scale: 1.0,

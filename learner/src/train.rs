@@ -161,7 +161,11 @@ impl Run {
             self.recent.pop_front();
         }
         let (ep_stage, success) = (ep.stage, ep.success);
+        let relabelled = if self.cfg.train.hindsight { ep.hindsight() } else { None };
         self.replay.push(ep)?;
+        if let Some(copy) = relabelled {
+            self.replay.push(copy)?;
+        }
         if self.progress.episodes.is_multiple_of(50) {
             self.log_curve();
         }
@@ -835,6 +839,25 @@ mod tests {
         let individual = l1 - l0;
         assert!(individual > 1e-4, "the individual term adds a positive loss: {l0} -> {l1}");
         assert!(((l2 - l0) - 2.0 * individual).abs() < 1e-3 * l2.abs().max(1.0), "{l0} {l1} {l2}");
+    }
+
+    #[test]
+    fn hindsight_stores_a_relabelled_copy_of_each_failed_one_agent_episode() {
+        let failed = (1..).map(|seed| episode(1, 1, seed)).find(|e| e.hindsight().is_some()).unwrap();
+        let solved = (1..).map(|seed| episode(1, 1, seed)).find(|e| e.success && !e.is_empty()).unwrap();
+        for on in [false, true] {
+            let mut cfg = config(&format!("hindsight-{on}"));
+            cfg.train.hindsight = on;
+            cfg.curriculum.stage1_episodes = 10;
+            let mut run = Run::open(cfg, Start::New).unwrap();
+            run.accept(failed.clone()).unwrap();
+            assert_eq!(run.replay.len(), if on { 2 } else { 1 }, "hindsight {on}");
+            let copy = failed.hindsight().unwrap();
+            assert_eq!(run.replay.steps(), failed.len() + if on { copy.len() } else { 0 });
+            run.accept(solved.clone()).unwrap();
+            assert_eq!(run.replay.len(), if on { 3 } else { 2 }, "a solved episode has no copy");
+            assert_eq!((run.progress.episodes, run.progress.env_steps), (2, (failed.len() + solved.len()) as u64));
+        }
     }
 
     #[test]
