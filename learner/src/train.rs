@@ -163,8 +163,12 @@ impl Run {
         let (ep_stage, success) = (ep.stage, ep.success);
         let relabelled = if self.cfg.train.hindsight { ep.hindsight() } else { None };
         self.replay.push(ep)?;
-        if let Some(copy) = relabelled {
-            self.replay.push(copy)?;
+        // A copy is derived data: one the replay refuses (it cannot, if
+        // `Episode::hindsight` is right) costs the copy, not the run.
+        if let Some(copy) = relabelled
+            && let Err(e) = self.replay.push(copy)
+        {
+            tracing::warn!(error = %e, "dropping a hindsight copy the replay refused");
         }
         if self.progress.episodes.is_multiple_of(50) {
             self.log_curve();
