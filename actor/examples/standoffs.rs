@@ -1,10 +1,12 @@
 //! Why greedy learned agents deadlock: their Q-values while another agent
 //! keeps stopping them.
 //!
-//!     cargo run --release -p cpl-actor --example standoffs -- CHECKPOINT INSTANCES_DIR [AGENTS] [STREAK]
+//!     cargo run --release -p cpl-actor --example standoffs -- CHECKPOINT INSTANCES_DIR [AGENTS] [STREAK] [RULE]
 //!
 //! Runs the checkpoint greedily (as `cpl-actor eval` does, carried LSTM
-//! state) on every instance of AGENTS agents (default 8) in INSTANCES_DIR.
+//! state) on every instance of AGENTS agents (default 8) in INSTANCES_DIR,
+//! with vertex conflicts settled by RULE (stop-all, the default, or
+//! lowest-index: `cpl-actor eval --vertex-rule`).
 //! A *standoff step* is a step at which an agent off its goal has been
 //! stopped by another agent (`Outcome::Blocked`) on each of the last STREAK
 //! steps (default 3). At each one it records:
@@ -30,7 +32,7 @@ use anyhow::{Context, bail};
 use cpl_actor::instances::{Filter, select};
 use cpl_actor::policy::network::{NetworkDriver, greedy_legal};
 use cpl_common::checkpoint::read_checkpoint;
-use cpl_common::{Action, AgentIndex, Env, Outcome};
+use cpl_common::{Action, AgentIndex, Env, Outcome, VertexRule};
 
 /// One agent at one standoff step.
 struct Standoff {
@@ -68,10 +70,14 @@ fn parse_arg(rest: &[String], i: usize, default: usize, what: &str) -> anyhow::R
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let [checkpoint, dir, rest @ ..] = args.as_slice() else {
-        bail!("usage: standoffs CHECKPOINT INSTANCES_DIR [AGENTS] [STREAK]");
+        bail!("usage: standoffs CHECKPOINT INSTANCES_DIR [AGENTS] [STREAK] [RULE]");
     };
     let agents = parse_arg(rest, 0, 8, "AGENTS")?;
     let streak = parse_arg(rest, 1, 3, "STREAK")? as u32;
+    let rule: VertexRule = match rest.get(2) {
+        Some(s) => s.parse().map_err(|e: String| anyhow::anyhow!("RULE: {e}"))?,
+        None => VertexRule::default(),
+    };
     let (sidecar, bytes) = read_checkpoint(&PathBuf::from(checkpoint))?;
     let layout = sidecar.layout();
     let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
@@ -87,7 +93,7 @@ fn main() -> anyhow::Result<()> {
     let mut tallies: BTreeMap<u64, Tally> = BTreeMap::new();
     println!("instance,density,t,agent,margin,into_agent,blocker_home,closer,free_sidestep,fresh_same");
     for loaded in &selection.instances {
-        let mut env = Env::new(&loaded.instance, cpl_common::env::DEFAULT_MAX_STEPS);
+        let mut env = Env::new(&loaded.instance, cpl_common::env::DEFAULT_MAX_STEPS).with_vertex_rule(rule);
         let k = env.num_agents();
         let dists: Vec<Vec<u32>> = env.goals().iter().map(|&g| env.grid().distances(g)).collect();
         carried.reset(&env)?;

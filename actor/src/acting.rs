@@ -123,7 +123,7 @@ impl Actor {
         let density = lo + (hi - lo) * self.rng.unit_f64();
         let world = WorldSpec { width: run.size, height: run.size, density, agents: w.agents };
         let instance = world.generate(&mut self.rng)?;
-        let mut env = Env::new(&instance, run.max_steps);
+        let mut env = Env::new(&instance, run.max_steps).with_vertex_rule(run.vertex_rule);
         let net_err = |source| ActingError::Network { version: w.version, source };
         driver.reset(&env).map_err(net_err)?;
         let index = if w.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
@@ -191,6 +191,7 @@ mod tests {
             lstm_reset: 0,
             seed: 1,
             max_policy_lag: 10,
+            vertex_rule: Default::default(),
         }
     }
 

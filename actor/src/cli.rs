@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use clap::builder::RangedU64ValueParser;
 use clap::{Parser, Subcommand};
 
-use cpl_common::DEFAULT_MAX_STEPS;
+use cpl_common::{DEFAULT_MAX_STEPS, VertexRule};
 
 use crate::render::RenderArgs;
 use crate::serve::RunArgs;
@@ -87,6 +87,11 @@ pub enum Command {
         /// Step cap per episode.
         #[arg(long, default_value_t = DEFAULT_MAX_STEPS)]
         max_steps: u32,
+        /// How the environment settles agents asking for one cell: stop-all (all of them stay)
+        /// or lowest-index (the lowest-indexed one may enter; not the paper's, which does not
+        /// say; docs/learning.md measures it). Result files made with lowest-index say so.
+        #[arg(long, default_value_t = VertexRule::StopAll)]
+        vertex_rule: VertexRule,
         /// Base seed of the policy's randomness (tie-breaking).
         #[arg(long, default_value_t = 0)]
         seed: u64,

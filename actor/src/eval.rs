@@ -5,7 +5,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use cpl_common::EpisodeMetrics;
+use cpl_common::{EpisodeMetrics, VertexRule};
 use indicatif::{ProgressBar, ProgressStyle};
 use rayon::prelude::*;
 
@@ -28,6 +28,9 @@ pub struct EvalOptions {
     pub learned: LearnedOptions,
     /// Show a progress bar on standard error.
     pub progress: bool,
+    /// How the environment settles vertex conflicts (the default: all
+    /// claimants stay).
+    pub vertex_rule: VertexRule,
 }
 
 /// One evaluated instance.
@@ -170,10 +173,10 @@ fn run(instances: &[LoadedInstance], opts: &EvalOptions, out: &Path) -> Result<V
                 let policy = policy.as_mut().map_err(|e| policy_err(opts, e))?;
                 let seed = instance_seed(opts.seed, &file.name);
                 let started = Instant::now();
-                let r = rollout(instance, policy.as_mut(), opts.max_steps, seed);
+                let r = rollout(instance, policy.as_mut(), opts.max_steps, seed, opts.vertex_rule);
                 let comp_time_ms = started.elapsed().as_secs_f64() * 1e3;
                 let map_file = file.map.file_name().and_then(|n| n.to_str()).unwrap_or("");
-                let header = ResultHeader { map_file, solver: &solver, comp_time_ms, seed };
+                let header = ResultHeader { map_file, solver: &solver, comp_time_ms, seed, vertex_rule: opts.vertex_rule };
                 let path = out.join(format!("{}.txt", file.name));
                 std::fs::write(&path, result_text(&instance.grid, &header, &r))
                     .map_err(|source| EvalError::Write { path: path.clone(), source })?;

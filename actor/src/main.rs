@@ -55,6 +55,7 @@ fn run(cli: Cli) -> Result<()> {
             skip_invalid,
             reference,
             max_steps,
+            vertex_rule,
             seed,
             threads,
             quiet,
@@ -88,7 +89,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
             let learned = LearnedOptions { epsilon, lstm_reset, unstick };
-            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet };
+            let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet, vertex_rule };
             let started = std::time::Instant::now();
             let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;
             if let Some(n) = render {

@@ -27,7 +27,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result, bail};
 use cpl_common::env::Outcome;
 use cpl_common::movingai::{self, FormatError};
-use cpl_common::{Action, Cell, Env, Instance};
+use cpl_common::{Action, Cell, Env, Instance, VertexRule};
 
 use crate::instances::parse_name;
 use crate::policy::PolicySpec;
@@ -218,8 +218,12 @@ impl Episode {
             let agents = self.agents();
             return Err(fail(format!("{solver} drives teams of at most {max} agents; the episode has {agents}")));
         }
+        let rule: VertexRule = match self.get("vertex_rule") {
+            None => VertexRule::default(),
+            Some(text) => text.trim().parse().map_err(|e: String| fail(format!("vertex_rule={text}: {e}")))?,
+        };
         let steps = self.timesteps() - 1;
-        let mut env = Env::new(&self.instance, steps as u32);
+        let mut env = Env::new(&self.instance, steps as u32).with_vertex_rule(rule);
         policy.reset(&env, seed);
         let grid = &self.instance.grid;
         let mut actions = vec![Action::Stay; self.agents()];

@@ -28,7 +28,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use cpl_common::movingai::FormatError;
-use cpl_common::{Cell, Grid};
+use cpl_common::{Cell, Grid, VertexRule};
 
 use crate::rollout::Rollout;
 
@@ -38,6 +38,8 @@ pub struct ResultHeader<'a> {
     pub solver: &'a str,
     pub comp_time_ms: f64,
     pub seed: u64,
+    /// Written as `vertex_rule=` only when it is not the default.
+    pub vertex_rule: VertexRule,
 }
 
 /// The text of a result file.
@@ -59,6 +61,9 @@ pub fn result_text(grid: &Grid, header: &ResultHeader<'_>, r: &Rollout) -> Strin
         m.tm,
         header.seed,
     );
+    if header.vertex_rule != VertexRule::default() {
+        let _ = writeln!(s, "vertex_rule={}", header.vertex_rule);
+    }
     s.push_str("starts=");
     push_cells(&mut s, grid, r.at(0));
     s.push_str("goals=");
@@ -226,8 +231,9 @@ mod tests {
     fn a_written_result_reads_back() {
         let grid = Grid::from_ascii(&["....", ".@..", "...."]);
         let instance = Instance::from_xy(grid, &[(0, 0), (3, 2)], &[(3, 2), (0, 0)]);
-        let r = rollout(&instance, &mut Pibt::default(), 64, 1);
-        let header = ResultHeader { map_file: "x.map", solver: "pibt", comp_time_ms: 0.5, seed: 1 };
+        let r = rollout(&instance, &mut Pibt::default(), 64, 1, VertexRule::StopAll);
+        let header =
+            ResultHeader { map_file: "x.map", solver: "pibt", comp_time_ms: 0.5, seed: 1, vertex_rule: VertexRule::StopAll };
         let text = result_text(&instance.grid, &header, &r);
         let file = parse_result(&text, Path::new("x.txt")).unwrap();
         let xy = |cells: &[Cell]| cells.iter().map(|&c| instance.grid.xy(c)).collect::<Vec<_>>();

@@ -1,6 +1,6 @@
 //! Running one episode of a policy on an instance and keeping its trajectory.
 
-use cpl_common::{Action, Cell, Env, EpisodeMetrics, Instance};
+use cpl_common::{Action, Cell, Env, EpisodeMetrics, Instance, VertexRule};
 
 use crate::policy::Policy;
 
@@ -29,9 +29,10 @@ impl Rollout {
     }
 }
 
-/// Runs `policy` on `instance` until success or `max_steps`.
-pub fn rollout(instance: &Instance, policy: &mut dyn Policy, max_steps: u32, seed: u64) -> Rollout {
-    let mut env = Env::new(instance, max_steps);
+/// Runs `policy` on `instance` until success or `max_steps`, with `rule`
+/// settling vertex conflicts.
+pub fn rollout(instance: &Instance, policy: &mut dyn Policy, max_steps: u32, seed: u64, rule: VertexRule) -> Rollout {
+    let mut env = Env::new(instance, max_steps).with_vertex_rule(rule);
     policy.reset(&env, seed);
     let k = env.num_agents();
     let mut actions = vec![Action::Stay; k];

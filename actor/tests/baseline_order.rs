@@ -31,7 +31,14 @@ fn pibt_beats_greedy_beats_random_in_every_cell() {
     let files = discover(&worlds, &Filter::default()).unwrap();
     assert_eq!(files.len(), 48);
     let sr = |policy: PolicySpec| -> Vec<(usize, f64, f64)> {
-        let opts = EvalOptions { policy: policy.clone(), max_steps: 128, seed: 0, learned: Default::default(), progress: false };
+        let opts = EvalOptions {
+            policy: policy.clone(),
+            max_steps: 128,
+            seed: 0,
+            learned: Default::default(),
+            progress: false,
+            vertex_rule: Default::default(),
+        };
         let results: Vec<InstanceResult> = evaluate(&files, &opts, &tmp(&policy.to_string())).unwrap();
         summarize(&results, None).iter().map(|c| (c.agents, c.density, c.means.sr)).collect()
     };

@@ -300,6 +300,37 @@ fn unstick_fires_only_on_agents_kept_blocked() {
     assert_eq!(check(&worlds, &out, &["--max-steps", "64"]), "checked 12 files: 0 violations");
 }
 
+/// `--vertex-rule lowest-index`: of two agents asking for one free cell,
+/// the lower-indexed one enters. On crowded worlds, where greedy agents
+/// meet head-on, the episodes change (11 of these 12 here); the files say
+/// the rule, pass the independent checker, and `render --replay` replays
+/// them with it, and refuses one whose rule line is taken away.
+#[test]
+fn lowest_index_first_changes_crowded_episodes_and_is_recorded() {
+    let worlds = tmp("vertex-worlds");
+    ok(&["generate", "--size", "8", "--density", "0", "--agents", "8", "--count", "12", "--seed", "5", "--out", s(&worlds)]);
+    let run = |name: &str, extra: &[&str]| shipped_episodes(&worlds, name, &[&["--max-steps", "64"], extra].concat());
+    let (plain, _) = run("vertex-plain", &[]);
+    let (first, out) = run("vertex-first", &["--vertex-rule", "lowest-index"]);
+    assert_eq!((plain.len(), first.len()), (12, 12));
+    assert_eq!(run("vertex-stop-all", &["--vertex-rule", "stop-all"]).0, plain, "stop-all is the default");
+    let changed: Vec<usize> = (0..12).filter(|&i| plain[i] != first[i]).collect();
+    assert!(changed.len() >= 3, "only {changed:?} changed");
+    assert!(plain.iter().all(|t| !t.contains("vertex_rule=")), "the default rule is not written");
+    assert!(first.iter().all(|t| t.contains("\nvertex_rule=lowest-index\n")));
+    assert_eq!(check(&worlds, &out, &["--max-steps", "64"]), "checked 12 files: 0 violations");
+    let txt: Vec<String> = names_in(&out).into_iter().filter(|n| n.ends_with(".txt")).collect();
+    let name = txt[changed[0]].trim_end_matches(".txt").to_string();
+    let (map, result) = (worlds.join(format!("{name}.map")), out.join(format!("{name}.txt")));
+    let svg = out.join("replayed.svg");
+    ok(&["render", "--instance", s(&map), "--result", s(&result), "--out", s(&svg), "--replay"]);
+    let text = std::fs::read_to_string(&result).unwrap().replace("vertex_rule=lowest-index\n", "");
+    let stripped = out.join("stripped.txt");
+    std::fs::write(&stripped, text).unwrap();
+    let e = fails(&["render", "--instance", s(&map), "--result", s(&stripped), "--out", s(&svg), "--replay"]);
+    assert!(e.contains("the file was not written by this solver"), "{e}");
+}
+
 /// The files in `dir`, sorted.
 fn names_in(dir: &Path) -> Vec<String> {
     let mut names: Vec<String> =
@@ -423,6 +454,8 @@ fn eval_and_generate_flags_are_checked() {
     assert!(e.contains("--unstick applies only to checkpoint: policies"), "{e}");
     let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--unstick", "0"]);
     assert!(e.contains("invalid value '0' for '--unstick <N>'"), "{e}");
+    let e = eval(&["--policy", "pibt", "--vertex-rule", "first"]);
+    assert!(e.contains("unknown vertex rule 'first': expected stop-all or lowest-index"), "{e}");
     let e = eval(&["--policy", "pibt", "--threads", "0"]);
     assert!(e.contains("invalid value '0' for '--threads <THREADS>'") && e.contains("1.."), "{e}");
     let e = eval(&["--policy", "pibt", "--agents", "-3"]);

@@ -10,7 +10,8 @@
 //!    the agent stays and one obstacle collision (CO) is counted. (Policies
 //!    that respect [`Env::legal_actions`] never do this.)
 //! 2. **Vertex conflict.** Two or more agents trying to enter the same cell all
-//!    stay.
+//!    stay. (With [`VertexRule::LowestIndex`], an option, the lowest-indexed
+//!    of them goes on to rules 3-4 and only the others stay.)
 //! 3. **Edge conflict.** Two agents trying to swap cells both stay.
 //! 4. **Blocked.** An agent trying to enter a cell whose occupant stays (by
 //!    choice, or because a rule stopped it) stays too; this repeats along
@@ -18,9 +19,9 @@
 //!
 //! Following an agent that leaves its cell in the same step is allowed, and so
 //! is a rotation of three or more agents. Each agent stopped by rules 2-4
-//! counts one agent collision (CA) in that step. The result does not depend on
-//! agent order, and the executed trajectory never has a vertex or an edge
-//! conflict.
+//! counts one agent collision (CA) in that step. Under the default rule 2 the
+//! result does not depend on agent order; under either rule the executed
+//! trajectory never has a vertex or an edge conflict.
 //!
 //! # Rewards (Table I)
 //!
@@ -71,6 +72,50 @@ impl Default for Rewards {
     }
 }
 
+/// How rule 2 settles two or more agents asking for one cell. The paper does
+/// not say; PRIMAL's environment, whose rewards it takes, applies the agents'
+/// moves one after another, so the first to ask takes the cell.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VertexRule {
+    /// All of them stay.
+    #[default]
+    StopAll,
+    /// The one with the lowest agent index goes on to rules 3-4 (it still
+    /// stays if the cell's occupant does, or if it asked to swap); the
+    /// others stay and each counts a collision. Mirror-image agents that a
+    /// deterministic policy sends at one free cell then part.
+    LowestIndex,
+}
+
+impl VertexRule {
+    /// The name in configs, command lines and result files.
+    pub fn name(self) -> &'static str {
+        match self {
+            VertexRule::StopAll => "stop-all",
+            VertexRule::LowestIndex => "lowest-index",
+        }
+    }
+}
+
+impl std::fmt::Display for VertexRule {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for VertexRule {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "stop-all" => Ok(VertexRule::StopAll),
+            "lowest-index" => Ok(VertexRule::LowestIndex),
+            _ => Err(format!("unknown vertex rule '{s}': expected stop-all or lowest-index")),
+        }
+    }
+}
+
 /// Default step cap of the paper's evaluation.
 pub const DEFAULT_MAX_STEPS: u32 = 256;
 
@@ -111,6 +156,7 @@ pub struct Env {
     pos: Vec<Cell>,
     max_steps: u32,
     rewards_cfg: Rewards,
+    vertex_rule: VertexRule,
     t: u32,
     done: bool,
     /// All agents have stood on their goals at once at some step.
@@ -140,6 +186,7 @@ impl Env {
             pos: Vec::new(),
             max_steps,
             rewards_cfg: Rewards::default(),
+            vertex_rule: VertexRule::default(),
             t: 0,
             done: false,
             solved: false,
@@ -164,6 +211,17 @@ impl Env {
     pub fn with_rewards(mut self, rewards: Rewards) -> Env {
         self.rewards_cfg = rewards;
         self
+    }
+
+    /// Replaces rule 2 (the default is [`VertexRule::StopAll`]); it holds
+    /// across resets.
+    pub fn with_vertex_rule(mut self, rule: VertexRule) -> Env {
+        self.vertex_rule = rule;
+        self
+    }
+
+    pub fn vertex_rule(&self) -> VertexRule {
+        self.vertex_rule
     }
 
     /// Starts a new episode on `instance`, reusing buffers.
@@ -391,7 +449,9 @@ impl Env {
                 }
             }
         }
-        // Rule 2: claims on target cells; a second claimant stops both.
+        // Rule 2: claims on target cells; a second claimant stops both (or,
+        // lowest index first, only itself: agents are visited in index order).
+        let first_wins = self.vertex_rule == VertexRule::LowestIndex;
         for i in 0..k {
             if self.outcomes[i] != Outcome::Moved && self.outcomes[i] != Outcome::Blocked {
                 continue;
@@ -400,6 +460,7 @@ impl Env {
             match self.claim[c] {
                 NONE => self.claim[c] = i as u32,
                 CONFLICT => self.block(i),
+                _ if first_wins => self.block(i),
                 j => {
                     self.block(j as usize);
                     self.block(i);

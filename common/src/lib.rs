@@ -37,7 +37,7 @@ pub mod rng;
 pub mod transport;
 pub mod world;
 
-pub use env::{Env, Outcome, Rewards, Step, DEFAULT_MAX_STEPS};
+pub use env::{Env, Outcome, Rewards, Step, VertexRule, DEFAULT_MAX_STEPS};
 pub use grid::{Action, Cell, Grid};
 pub use metrics::{EpisodeMetrics, MetricMeans};
 pub use obs::{AgentIndex, ObsLayout, Observer};

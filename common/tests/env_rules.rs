@@ -6,7 +6,7 @@
 //! tested step unless the test is about arriving.
 
 use cpl_common::grid::{Action, Cell, Grid};
-use cpl_common::{Env, Instance, Outcome, Rng, WorldSpec};
+use cpl_common::{Env, Instance, Outcome, Rng, VertexRule, WorldSpec};
 
 use Action::{Down, Left, Right, Stay, Up};
 use Outcome::{Blocked, Illegal, Moved, Stayed};
@@ -312,6 +312,115 @@ fn vertex_conflict_on_a_cell_being_vacated() {
             ca: 2,
             co: 0,
             tm: 1,
+        },
+    );
+}
+
+// ---------------------------------------------------------------- rule 2, lowest index first
+
+fn lowest_first(inst: &Instance) -> Env {
+    Env::new(inst, 100).with_vertex_rule(VertexRule::LowestIndex)
+}
+
+#[test]
+fn lowest_index_takes_a_free_cell_two_agents_ask_for() {
+    // The scene of `vertex_conflict_of_two_agents`: now agent 0 enters.
+    let inst = instance(&OPEN3, &[(0, 1), (2, 1), (0, 0)], &[(0, 2), (2, 2), (2, 0)]);
+    let mut env = lowest_first(&inst);
+    step_and_check(
+        &mut env,
+        &[Right, Left, Right],
+        Expect {
+            pos: &[(1, 1), (2, 1), (1, 0)],
+            outcomes: &[Moved, Blocked, Moved],
+            rewards: &[MOVE, HIT, MOVE],
+            team: HIT + 2.0 * MOVE,
+            ca: 1,
+            co: 0,
+            tm: 2,
+        },
+    );
+    // The rule is kept across a reset.
+    env.reset(&inst);
+    assert_eq!(env.vertex_rule(), VertexRule::LowestIndex);
+}
+
+#[test]
+fn lowest_index_is_the_agent_index_not_the_side() {
+    // The same scene with the two claimants' indices swapped: agent 0,
+    // now on the right, enters.
+    let inst = instance(&OPEN3, &[(2, 1), (0, 1)], &[(2, 2), (0, 2)]);
+    let mut env = lowest_first(&inst);
+    step_and_check(
+        &mut env,
+        &[Left, Right],
+        Expect {
+            pos: &[(1, 1), (0, 1)],
+            outcomes: &[Moved, Blocked],
+            rewards: &[MOVE, HIT],
+            team: MOVE + HIT,
+            ca: 1,
+            co: 0,
+            tm: 1,
+        },
+    );
+}
+
+#[test]
+fn lowest_index_of_four_claimants_enters() {
+    let inst = instance(&OPEN3, &[(0, 1), (2, 1), (1, 0), (1, 2)], &[(0, 0), (2, 2), (0, 2), (2, 0)]);
+    let mut env = lowest_first(&inst);
+    step_and_check(
+        &mut env,
+        &[Right, Left, Down, Up],
+        Expect {
+            pos: &[(1, 1), (2, 1), (1, 0), (1, 2)],
+            outcomes: &[Moved, Blocked, Blocked, Blocked],
+            rewards: &[MOVE, HIT, HIT, HIT],
+            team: MOVE + 3.0 * HIT,
+            ca: 3,
+            co: 0,
+            tm: 1,
+        },
+    );
+}
+
+#[test]
+fn lowest_index_follows_into_a_cell_being_vacated() {
+    // Agent 0 leaves (1, 1); of agents 1 and 2, agent 1 follows it in.
+    let inst = instance(&OPEN3, &[(1, 1), (0, 1), (1, 0)], &[(0, 0), (0, 2), (2, 2)]);
+    let mut env = lowest_first(&inst);
+    step_and_check(
+        &mut env,
+        &[Right, Right, Down],
+        Expect {
+            pos: &[(2, 1), (1, 1), (1, 0)],
+            outcomes: &[Moved, Moved, Blocked],
+            rewards: &[MOVE, MOVE, HIT],
+            team: 2.0 * MOVE + HIT,
+            ca: 1,
+            co: 0,
+            tm: 2,
+        },
+    );
+}
+
+#[test]
+fn lowest_index_stays_when_the_cell_stays_occupied() {
+    // Agent 2 holds (1, 1); agents 0 and 1 both ask for it: both stay.
+    let inst = instance(&OPEN3, &[(0, 1), (2, 1), (1, 1)], &[(0, 2), (2, 2), (0, 0)]);
+    let mut env = lowest_first(&inst);
+    step_and_check(
+        &mut env,
+        &[Right, Left, Stay],
+        Expect {
+            pos: &[(0, 1), (2, 1), (1, 1)],
+            outcomes: &[Blocked, Blocked, Stayed],
+            rewards: &[HIT, HIT, STAY_OFF],
+            team: 2.0 * HIT + STAY_OFF,
+            ca: 2,
+            co: 0,
+            tm: 0,
         },
     );
 }
@@ -909,7 +1018,7 @@ fn order_independence_over_all_permutations_of_small_scenarios() {
 
 /// An independent statement of rules 1-4: intended moves judged first, then
 /// stops propagated to a fixed point.
-fn reference_outcomes(grid: &Grid, pos: &[Cell], actions: &[Action]) -> Vec<Outcome> {
+fn reference_outcomes(grid: &Grid, pos: &[Cell], actions: &[Action], rule: VertexRule) -> Vec<Outcome> {
     let k = pos.len();
     let mut target = pos.to_vec();
     let mut out = vec![Stayed; k];
@@ -928,9 +1037,13 @@ fn reference_outcomes(grid: &Grid, pos: &[Cell], actions: &[Action]) -> Vec<Outc
         if !intended[i] {
             continue;
         }
-        let claimants = (0..k).filter(|&j| intended[j] && target[j] == target[i]).count();
+        let before = match rule {
+            VertexRule::StopAll => k,
+            VertexRule::LowestIndex => i,
+        };
+        let rival = (0..before).any(|j| j != i && intended[j] && target[j] == target[i]);
         let swap = (0..k).any(|j| j != i && intended[j] && target[j] == pos[i] && target[i] == pos[j]);
-        if claimants > 1 || swap {
+        if rival || swap {
             out[i] = Blocked;
         }
     }
@@ -950,6 +1063,15 @@ fn reference_outcomes(grid: &Grid, pos: &[Cell], actions: &[Action]) -> Vec<Outc
 
 #[test]
 fn random_joint_actions_never_break_the_invariants() {
+    random_joint_actions(VertexRule::StopAll);
+}
+
+#[test]
+fn random_joint_actions_never_break_the_invariants_lowest_index_first() {
+    random_joint_actions(VertexRule::LowestIndex);
+}
+
+fn random_joint_actions(rule: VertexRule) {
     let mut rng = Rng::new(20_240_601);
     let mut steps = 0;
     let mut counts = [0usize; 4];
@@ -969,7 +1091,7 @@ fn random_joint_actions_never_break_the_invariants() {
         };
         let k = inst.num_agents();
         let grid = inst.grid.clone();
-        let mut env = Env::new(&inst, 10_000);
+        let mut env = Env::new(&inst, 10_000).with_vertex_rule(rule);
         let mut arrived: Vec<bool> = inst.starts.iter().zip(&inst.goals).map(|(s, g)| s == g).collect();
         for _ in 0..40 {
             if env.is_done() {
@@ -977,7 +1099,7 @@ fn random_joint_actions_never_break_the_invariants() {
             }
             let old: Vec<Cell> = env.positions().to_vec();
             let actions: Vec<Action> = (0..k).map(|_| Action::ALL[rng.below(5) as usize]).collect();
-            let expected = reference_outcomes(&grid, &old, &actions);
+            let expected = reference_outcomes(&grid, &old, &actions, rule);
             let before = env.metrics();
             let step = env.step(&actions);
             steps += 1;
@@ -1032,8 +1154,9 @@ fn random_joint_actions_never_break_the_invariants() {
                 team += 20.0 * k as f32;
             }
             assert!(close(step.team_reward, team), "{} != {team}", step.team_reward);
-            // Order independence: a reversed agent order gives the reversed result.
-            if steps % 7 == 0 {
+            // Order independence: a reversed agent order gives the reversed
+            // result (lowest index first depends on the order by design).
+            if rule == VertexRule::StopAll && steps % 7 == 0 {
                 let perm: Vec<usize> = (0..k).rev().collect();
                 let pinst = Instance {
                     grid: grid.clone(),

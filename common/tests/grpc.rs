@@ -106,6 +106,7 @@ fn spec() -> RunSpec {
         lstm_reset: 0,
         seed: 17,
         max_policy_lag: 4,
+        vertex_rule: cpl_common::VertexRule::LowestIndex,
     }
 }
 

@@ -52,6 +52,7 @@ fn spec(run: &str) -> RunSpec {
         lstm_reset: 0,
         seed: 1,
         max_policy_lag: 10,
+        vertex_rule: cpl_common::VertexRule::LowestIndex,
     }
 }
 
@@ -201,7 +202,7 @@ fn learner(test: &str) -> (String, Arc<FakeIngest>, ShmServer, Shutdown) {
 fn episodes_arrive_in_order_stamped_and_every_one_gets_its_verdict() {
     let (run, ingest, _server, shutdown) = learner("basic");
     let mut a = actor(&run, "basic", 0xb0b, &shutdown);
-    assert_eq!(a.reply().spec.run, run);
+    assert_eq!(a.reply().spec, spec(&run), "the run spec crosses whole");
     a.playing(7);
     push(&mut a, 0..50);
     assert_eq!(a.flush(LONG), 0, "every episode has its verdict");

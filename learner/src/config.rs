@@ -5,6 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
+use cpl_common::VertexRule;
 use cpl_common::nets::{AgentNetConfig, MixerConfig};
 use serde::{Deserialize, Serialize};
 
@@ -45,6 +46,11 @@ pub struct EnvConfig {
     /// cell, read by the network past its convolutions (not in the paper;
     /// off: the paper's vector). See cpl_common::obs.
     pub heuristic_vector: bool,
+    /// How two or more agents asking for one cell are settled: "stop-all"
+    /// (all stay) or "lowest-index" (the lowest-indexed may enter, as in
+    /// PRIMAL's one-agent-at-a-time steps). The paper does not say. See
+    /// cpl_common::env::VertexRule; the final evaluation uses it too.
+    pub vertex_rule: VertexRule,
 }
 
 impl Default for EnvConfig {
@@ -58,6 +64,7 @@ impl Default for EnvConfig {
             fov: 11,
             heuristic_channels: false,
             heuristic_vector: false,
+            vertex_rule: VertexRule::StopAll,
         }
     }
 }
@@ -767,6 +774,10 @@ mod tests {
         assert!(err(&["train.n_step=99"]).contains("train.n_step = 99: expected 1 to 8"));
         assert!(err(&["train.progress_reward=-0.1"]).contains("train.progress_reward = -0.1: expected 0 or more"));
         assert!(err(&["train.progress_reward=nan"]).contains("train.progress_reward = NaN: expected 0 or more"));
+        let e = err(&["env.vertex_rule=first"]);
+        assert!(e.starts_with("--set env.vertex_rule=first: ") && e.contains("`lowest-index`"), "{e}");
+        let first = TrainConfig::load_with(Some(&file), &sets(&["env.vertex_rule=lowest-index"])).unwrap();
+        assert_eq!(crate::sources::run_spec(&first).vertex_rule, VertexRule::LowestIndex, "the actors are told");
         std::fs::write(&file, "[env]\nagnets = 4\n").unwrap();
         let e = err(&["train.n_step=3"]);
         assert!(e.contains("c.toml") && e.contains("agnets"), "a bad file is the file's error: {e}");

@@ -12,7 +12,7 @@ use cpl_actor::generate::generate;
 use cpl_actor::instances::{Filter, discover};
 use cpl_actor::policy::PolicySpec;
 use cpl_actor::summary::{summarize, summary_markdown};
-use cpl_common::WorldSpec;
+use cpl_common::{VertexRule, WorldSpec};
 
 use crate::config::TrainConfig;
 
@@ -40,9 +40,15 @@ pub fn final_eval(cfg: &TrainConfig, checkpoint: &Path, stage: u8) -> Result<Str
         seed: 0,
         learned: Default::default(),
         progress: false,
+        vertex_rule: cfg.env.vertex_rule,
     };
     let results = evaluate(&files, &opts, &root.join("results")).context("evaluating the final network")?;
     let cells = summarize(&results, None);
-    let title = format!("greedy, {} validation worlds per density (stage-{stage} network)", cfg.run.final_eval_worlds);
+    let rule = match cfg.env.vertex_rule {
+        VertexRule::StopAll => String::new(),
+        rule => format!(", vertex rule {rule}"),
+    };
+    let title =
+        format!("greedy, {} validation worlds per density (stage-{stage} network{rule})", cfg.run.final_eval_worlds);
     Ok(summary_markdown(&title, &cells, None))
 }

@@ -482,6 +482,7 @@ mod tests {
             lstm_reset: 0,
             seed: 1,
             max_policy_lag: 10,
+            vertex_rule: Default::default(),
         };
         IngestRules { spec, agents: 2, max_len: 5, actor_timeout: Duration::from_secs(3) }
     }

@@ -57,6 +57,7 @@ pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
         lstm_reset: cfg.train.acting_lstm_reset,
         seed: cfg.train.seed,
         max_policy_lag: cfg.transport.max_policy_lag,
+        vertex_rule: cfg.env.vertex_rule,
     }
 }
 

@@ -69,6 +69,7 @@ fn evaluate_on(checkpoint: &Path, worlds: &Path, out: &Path, max_steps: u32, eps
         seed: 0,
         learned: cpl_actor::policy::LearnedOptions { epsilon, ..Default::default() },
         progress: false,
+        vertex_rule: Default::default(),
     };
     let results = evaluate(&files, &opts, out).unwrap();
     MetricMeans::of(results.iter().map(|r| &r.metrics))

@@ -192,6 +192,9 @@ pub struct RunSpec {
     pub seed: u64,
     /// Episodes older than this many weight versions are dropped.
     pub max_policy_lag: u64,
+    /// How the worlds settle agents asking for one cell.
+    #[serde(default)]
+    pub vertex_rule: crate::env::VertexRule,
 }
 
 /// An actor asking to play.

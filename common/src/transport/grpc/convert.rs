@@ -8,6 +8,7 @@
 
 use super::proto as pb;
 use crate::codec::{decode_episode, encode_episode};
+use crate::env::VertexRule;
 use crate::nets::AgentNetConfig;
 use crate::obs::ObsLayout;
 use crate::transport::stats::{ActorInfo, LagBucket, StatsSnapshot, TransportStats};
@@ -31,6 +32,8 @@ pub enum ConvertError {
     MissingSpec,
     #[error("the run spec's model_json is not an agent network config: {0}")]
     ModelJson(String),
+    #[error("the run spec's vertex_rule: {0}")]
+    VertexRule(String),
     #[error("{field} is {value}, more than it can be")]
     OutOfRange { field: &'static str, value: u64 },
     #[error("the ack for seq {seq} has verdict {value}, which is not a verdict this side knows")]
@@ -87,6 +90,7 @@ impl From<&JoinReply> for pb::JoinReply {
                 lstm_reset: s.lstm_reset,
                 seed: s.seed,
                 max_policy_lag: s.max_policy_lag,
+                vertex_rule: s.vertex_rule.name().to_string(),
             }),
             // The server's limit, not the run's: the service fills it in.
             max_episode_bytes: 0,
@@ -101,6 +105,10 @@ impl TryFrom<pb::JoinReply> for JoinReply {
         let s = r.spec.ok_or(ConvertError::MissingSpec)?;
         let model: AgentNetConfig =
             serde_json::from_str(&s.model_json).map_err(|e| ConvertError::ModelJson(e.to_string()))?;
+        let vertex_rule = match s.vertex_rule.as_str() {
+            "" => VertexRule::default(),
+            name => name.parse().map_err(ConvertError::VertexRule)?,
+        };
         Ok(JoinReply {
             actor: r.actor_id,
             spec: RunSpec {
@@ -122,6 +130,7 @@ impl TryFrom<pb::JoinReply> for JoinReply {
                 lstm_reset: s.lstm_reset,
                 seed: s.seed,
                 max_policy_lag: s.max_policy_lag,
+                vertex_rule,
             },
         })
     }
@@ -415,13 +424,22 @@ mod tests {
                 lstm_reset: 24,
                 seed: 5,
                 max_policy_lag: 3,
+                vertex_rule: VertexRule::LowestIndex,
             },
         };
         let wire = pb::JoinReply::from(&reply);
         assert_eq!(JoinReply::try_from(wire.clone()).unwrap(), reply);
-        let mut bad = wire;
+        let mut bad = wire.clone();
         bad.spec.as_mut().unwrap().model_json = "{\"layers\": 3}".into();
         assert!(matches!(JoinReply::try_from(bad), Err(ConvertError::ModelJson(_))));
+        // A learner that predates the field sends no rule: the default.
+        let mut old = wire.clone();
+        old.spec.as_mut().unwrap().vertex_rule.clear();
+        assert_eq!(JoinReply::try_from(old).unwrap().spec.vertex_rule, VertexRule::StopAll);
+        let mut bad = wire;
+        bad.spec.as_mut().unwrap().vertex_rule = "first".into();
+        let e = JoinReply::try_from(bad).unwrap_err().to_string();
+        assert_eq!(e, "the run spec's vertex_rule: unknown vertex rule 'first': expected stop-all or lowest-index");
     }
 
     #[test]
