@@ -130,6 +130,10 @@ impl Actor {
         let mut recorder = EpisodeRecorder::new(&env, w.version, w.stage);
         self.actions.resize(w.agents, Action::Stay);
         let mut lingered = false;
+        // Guided exploration's shortest-path distances, one table per goal.
+        let guide = run.explore_guide;
+        let distances: Vec<Vec<u32>> =
+            if guide > 0.0 { env.goals().iter().map(|&g| env.grid().distances(g)).collect() } else { Vec::new() };
         loop {
             if env.is_done() && w.stage == 1 && env.solved() && !lingered {
                 env.linger(run.stage1_linger);
@@ -142,9 +146,16 @@ impl Actor {
             for (i, a) in self.actions.iter_mut().enumerate() {
                 let legal = env.legal_actions(i);
                 *a = if self.rng.unit_f64() < w.epsilon as f64 {
-                    let n = legal.iter().filter(|&&l| l).count() as u32;
-                    let pick = self.rng.below(n) as usize;
-                    Action::ALL.into_iter().filter(|a| legal[a.index()]).nth(pick).unwrap_or(Action::Stay)
+                    // The draw for the guide only when it is on, so runs
+                    // without it keep their random streams.
+                    if guide > 0.0 && self.rng.unit_f64() < guide {
+                        let (grid, at) = (env.grid(), env.positions()[i]);
+                        let d = &distances[i];
+                        let closer = |a: &Action| grid.apply(at, *a).is_some_and(|c| d[c as usize] < d[at as usize]);
+                        uniform(&mut self.rng, Action::ALL.into_iter().filter(closer)).unwrap_or(Action::Stay)
+                    } else {
+                        uniform(&mut self.rng, Action::ALL.into_iter().filter(|a| legal[a.index()])).unwrap_or(Action::Stay)
+                    }
                 } else {
                     greedy_legal(&q[i * Action::COUNT..(i + 1) * Action::COUNT], &legal)
                 };
@@ -154,6 +165,16 @@ impl Actor {
         }
         Ok(recorder.finish(&env))
     }
+}
+
+/// One of `moves`, each as likely (none if there are none).
+fn uniform(rng: &mut Rng, moves: impl Iterator<Item = Action> + Clone) -> Option<Action> {
+    let n = moves.clone().count() as u32;
+    if n == 0 {
+        return None;
+    }
+    let pick = rng.below(n) as usize;
+    moves.into_iter().nth(pick)
 }
 
 #[cfg(test)]
@@ -192,6 +213,7 @@ mod tests {
             seed: 1,
             max_policy_lag: 10,
             vertex_rule: Default::default(),
+            explore_guide: 0.0,
         }
     }
 
@@ -222,5 +244,26 @@ mod tests {
         assert_eq!(play(64), plain, "a reset at the cap never happens");
         let every = play(1);
         assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "no memory at all changes episodes");
+    }
+
+    /// Guided exploration: an agent that only explores (epsilon 1) and
+    /// always takes the guided move walks a shortest path to its goal, on
+    /// stage 1's 30 % worlds; with the guide off it walks at random.
+    #[test]
+    fn a_fully_guided_explorer_walks_a_shortest_path() {
+        let play = |explore_guide: f64| {
+            let mut a = actor(RunSpec { explore_guide, max_steps: 256, ..spec() }, 1, 1);
+            let w = a.weights.clone().unwrap();
+            a.set_weights(Arc::new(Weights { epsilon: 1.0, ..(*w).clone() })).unwrap();
+            (0..10).map(|_| a.episode().unwrap()).collect::<Vec<_>>()
+        };
+        for e in play(1.0) {
+            let shortest = e.grid.distances(e.goals[0])[e.positions[0] as usize];
+            assert!(e.success, "a guided walk arrives");
+            assert_eq!(e.len() as u32, shortest, "one step closer at every step");
+        }
+        let random = play(0.0);
+        let longer = random.iter().filter(|e| e.len() as u32 > e.grid.distances(e.goals[0])[e.positions[0] as usize]);
+        assert!(longer.count() >= 8, "a random walk is longer than the shortest path");
     }
 }

@@ -107,6 +107,7 @@ fn spec() -> RunSpec {
         seed: 17,
         max_policy_lag: 4,
         vertex_rule: cpl_common::VertexRule::LowestIndex,
+        explore_guide: 0.5,
     }
 }
 

@@ -53,6 +53,7 @@ fn spec(run: &str) -> RunSpec {
         seed: 1,
         max_policy_lag: 10,
         vertex_rule: cpl_common::VertexRule::LowestIndex,
+        explore_guide: 0.5,
     }
 }
 

@@ -174,6 +174,16 @@ pub struct LearnConfig {
     pub epsilon_start: f64,
     /// Episodes over which epsilon anneals linearly to `epsilon`.
     pub epsilon_anneal_episodes: u64,
+    /// Guided exploration (not the paper's): of the actors' exploratory
+    /// actions (the epsilon share), this fraction takes a legal move that
+    /// shortens the agent's shortest-path distance to its own goal (a
+    /// uniform pick among them; staying, on the goal), the rest a uniform
+    /// legal move as in the paper (0). With `epsilon_start = 1` the early
+    /// episodes then reach their goals from far away, where a random walk
+    /// rarely does. Acting only: the network's input and the greedy policy
+    /// are unchanged, and the distances are the same ones the heuristic
+    /// channels show.
+    pub explore_guide: f64,
     /// Updates per collected environment step (of the whole team); the
     /// update-to-data ratio.
     pub updates_per_step: f64,
@@ -227,6 +237,7 @@ impl Default for LearnConfig {
             epsilon: 0.05,
             epsilon_start: 0.05,
             epsilon_anneal_episodes: 0,
+            explore_guide: 0.0,
             updates_per_step: 0.05,
             publish_every: 10,
             bootstrap_on_goal: true,
@@ -580,7 +591,9 @@ impl TrainConfig {
         if !(t.lr > 0.0 && t.lr < 1.0) {
             return bad(format!("train.lr = {}: expected (0, 1)", t.lr));
         }
-        for (name, v) in [("train.epsilon", t.epsilon), ("train.epsilon_start", t.epsilon_start)] {
+        for (name, v) in
+            [("train.epsilon", t.epsilon), ("train.epsilon_start", t.epsilon_start), ("train.explore_guide", t.explore_guide)]
+        {
             if !(0.0..=1.0).contains(&v) {
                 return bad(format!("{name} = {v}: expected [0, 1]"));
             }
@@ -778,6 +791,9 @@ mod tests {
         assert!(e.starts_with("--set env.vertex_rule=first: ") && e.contains("`lowest-index`"), "{e}");
         let first = TrainConfig::load_with(Some(&file), &sets(&["env.vertex_rule=lowest-index"])).unwrap();
         assert_eq!(crate::sources::run_spec(&first).vertex_rule, VertexRule::LowestIndex, "the actors are told");
+        assert!(err(&["train.explore_guide=1.5"]).contains("train.explore_guide = 1.5: expected [0, 1]"));
+        let guided = TrainConfig::load_with(Some(&file), &sets(&["train.explore_guide=0.5"])).unwrap();
+        assert_eq!(crate::sources::run_spec(&guided).explore_guide, 0.5, "the actors are told");
         std::fs::write(&file, "[env]\nagnets = 4\n").unwrap();
         let e = err(&["train.n_step=3"]);
         assert!(e.contains("c.toml") && e.contains("agnets"), "a bad file is the file's error: {e}");

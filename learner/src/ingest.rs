@@ -483,6 +483,7 @@ mod tests {
             seed: 1,
             max_policy_lag: 10,
             vertex_rule: Default::default(),
+            explore_guide: 0.0,
         };
         IngestRules { spec, agents: 2, max_len: 5, actor_timeout: Duration::from_secs(3) }
     }

@@ -58,6 +58,7 @@ pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
         seed: cfg.train.seed,
         max_policy_lag: cfg.transport.max_policy_lag,
         vertex_rule: cfg.env.vertex_rule,
+        explore_guide: cfg.train.explore_guide,
     }
 }
 

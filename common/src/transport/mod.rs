@@ -195,6 +195,11 @@ pub struct RunSpec {
     /// How the worlds settle agents asking for one cell.
     #[serde(default)]
     pub vertex_rule: crate::env::VertexRule,
+    /// Of the actors' exploratory actions, the fraction that take a move
+    /// along a shortest path to the agent's own goal rather than a uniform
+    /// legal one (0: the paper's uniform exploration).
+    #[serde(default)]
+    pub explore_guide: f64,
 }
 
 /// An actor asking to play.

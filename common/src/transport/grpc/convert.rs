@@ -34,6 +34,8 @@ pub enum ConvertError {
     ModelJson(String),
     #[error("the run spec's vertex_rule: {0}")]
     VertexRule(String),
+    #[error("the run spec's explore_guide is {0}: expected a fraction in [0, 1]")]
+    ExploreGuide(String),
     #[error("{field} is {value}, more than it can be")]
     OutOfRange { field: &'static str, value: u64 },
     #[error("the ack for seq {seq} has verdict {value}, which is not a verdict this side knows")]
@@ -91,6 +93,7 @@ impl From<&JoinReply> for pb::JoinReply {
                 seed: s.seed,
                 max_policy_lag: s.max_policy_lag,
                 vertex_rule: s.vertex_rule.name().to_string(),
+                explore_guide: s.explore_guide,
             }),
             // The server's limit, not the run's: the service fills it in.
             max_episode_bytes: 0,
@@ -109,6 +112,9 @@ impl TryFrom<pb::JoinReply> for JoinReply {
             "" => VertexRule::default(),
             name => name.parse().map_err(ConvertError::VertexRule)?,
         };
+        if !(0.0..=1.0).contains(&s.explore_guide) {
+            return Err(ConvertError::ExploreGuide(s.explore_guide.to_string()));
+        }
         Ok(JoinReply {
             actor: r.actor_id,
             spec: RunSpec {
@@ -131,6 +137,7 @@ impl TryFrom<pb::JoinReply> for JoinReply {
                 seed: s.seed,
                 max_policy_lag: s.max_policy_lag,
                 vertex_rule,
+                explore_guide: s.explore_guide,
             },
         })
     }
@@ -425,6 +432,7 @@ mod tests {
                 seed: 5,
                 max_policy_lag: 3,
                 vertex_rule: VertexRule::LowestIndex,
+                explore_guide: 0.25,
             },
         };
         let wire = pb::JoinReply::from(&reply);
@@ -436,10 +444,16 @@ mod tests {
         let mut old = wire.clone();
         old.spec.as_mut().unwrap().vertex_rule.clear();
         assert_eq!(JoinReply::try_from(old).unwrap().spec.vertex_rule, VertexRule::StopAll);
-        let mut bad = wire;
+        let mut bad = wire.clone();
         bad.spec.as_mut().unwrap().vertex_rule = "first".into();
         let e = JoinReply::try_from(bad).unwrap_err().to_string();
         assert_eq!(e, "the run spec's vertex_rule: unknown vertex rule 'first': expected stop-all or lowest-index");
+        for guide in [1.5, -0.1, f64::NAN] {
+            let mut bad = wire.clone();
+            bad.spec.as_mut().unwrap().explore_guide = guide;
+            let e = JoinReply::try_from(bad).unwrap_err().to_string();
+            assert_eq!(e, format!("the run spec's explore_guide is {guide}: expected a fraction in [0, 1]"));
+        }
     }
 
     #[test]
