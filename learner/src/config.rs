@@ -167,6 +167,9 @@ pub struct LearnConfig {
     /// the agent went. The copies train, and count toward
     /// `replay.warmup_steps`, but are no collected episode or step: the
     /// curriculum and the update-to-data ratio see only the actors' own.
+    /// On the stage-1 proxy it tied the baseline over six seeds each (84.2
+    /// against 85.5 % alone at 30 %; docs/learning.md, "Guided
+    /// exploration, and hindsight again").
     pub hindsight: bool,
     /// Exploration epsilon of the actors once annealed (paper: 0.05).
     pub epsilon: f64,
@@ -182,7 +185,9 @@ pub struct LearnConfig {
     /// episodes then reach their goals from far away, where a random walk
     /// rarely does. Acting only: the network's input and the greedy policy
     /// are unchanged, and the distances are the same ones the heuristic
-    /// channels show.
+    /// channels show. At 0.5 on the stage-1 proxy it lost 4 points to the
+    /// baseline (fewer updates: guided episodes are shorter) and tied it
+    /// with the updates matched (docs/learning.md, same section).
     pub explore_guide: f64,
     /// Updates per collected environment step (of the whole team); the
     /// update-to-data ratio.
