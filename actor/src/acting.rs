@@ -8,7 +8,7 @@ use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::transport::{ActorLink, LinkError, RunSpec, Shutdown, Weights};
 use cpl_common::{Action, AgentIndex, Env, Rng, WorldSpec};
 
-use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal};
+use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal, random_legal, uniform};
 
 /// What an actor needs to know besides the weights it is sent: the run's
 /// spec (world sizes and densities, step cap, observation layout, net,
@@ -154,7 +154,7 @@ impl Actor {
                         let closer = |a: &Action| grid.apply(at, *a).is_some_and(|c| d[c as usize] < d[at as usize]);
                         uniform(&mut self.rng, Action::ALL.into_iter().filter(closer)).unwrap_or(Action::Stay)
                     } else {
-                        uniform(&mut self.rng, Action::ALL.into_iter().filter(|a| legal[a.index()])).unwrap_or(Action::Stay)
+                        random_legal(&mut self.rng, &legal)
                     }
                 } else {
                     greedy_legal(&q[i * Action::COUNT..(i + 1) * Action::COUNT], &legal)
@@ -165,16 +165,6 @@ impl Actor {
         }
         Ok(recorder.finish(&env))
     }
-}
-
-/// One of `moves`, each as likely (none if there are none).
-fn uniform(rng: &mut Rng, moves: impl Iterator<Item = Action> + Clone) -> Option<Action> {
-    let n = moves.clone().count() as u32;
-    if n == 0 {
-        return None;
-    }
-    let pick = rng.below(n) as usize;
-    moves.into_iter().nth(pick)
 }
 
 #[cfg(test)]

@@ -8,7 +8,7 @@ use std::path::Path;
 use cpl_common::{Action, AgentIndex, Env, Outcome, Rng};
 
 use super::{LearnedOptions, Policy};
-use super::network::{NetworkDriver, greedy_legal};
+use super::network::{NetworkDriver, greedy_legal, random_legal};
 use cpl_common::checkpoint::{CheckpointError, read_checkpoint};
 
 pub struct Learned {
@@ -61,8 +61,7 @@ impl Policy for Learned {
                 self.blocked[i] = 0;
             }
             *a = if unstick || (epsilon > 0.0 && self.rng.unit_f64() < epsilon) {
-                let choices: Vec<Action> = Action::ALL.into_iter().filter(|a| legal[a.index()]).collect();
-                choices[self.rng.below(choices.len() as u32) as usize]
+                random_legal(&mut self.rng, &legal)
             } else {
                 greedy_legal(&q[i * Action::COUNT..(i + 1) * Action::COUNT], &legal)
             };

@@ -5,7 +5,7 @@
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use cpl_common::nets::{AgentNet, AgentNetConfig, LstmState};
-use cpl_common::{Action, AgentIndex, Env, ObsLayout, Observer};
+use cpl_common::{Action, AgentIndex, Env, ObsLayout, Observer, Rng};
 
 /// The network plus everything needed to feed it from an `Env`.
 pub struct NetworkDriver {
@@ -113,6 +113,23 @@ pub fn greedy_legal(q: &[f32], legal: &[bool; Action::COUNT]) -> Action {
         }
     }
     best
+}
+
+/// A legal action, each as likely (staying is always legal): the explorer's
+/// and the unsticker's pick. One draw of `rng`.
+pub fn random_legal(rng: &mut Rng, legal: &[bool; Action::COUNT]) -> Action {
+    uniform(rng, Action::ALL.into_iter().filter(|a| legal[a.index()])).unwrap_or(Action::Stay)
+}
+
+/// One of `moves`, each as likely; none, and no draw of `rng`, if there are
+/// none.
+pub fn uniform(rng: &mut Rng, moves: impl Iterator<Item = Action> + Clone) -> Option<Action> {
+    let n = moves.clone().count() as u32;
+    if n == 0 {
+        return None;
+    }
+    let pick = rng.below(n) as usize;
+    moves.into_iter().nth(pick)
 }
 
 #[cfg(test)]
