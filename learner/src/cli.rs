@@ -23,6 +23,12 @@ pub struct RunArgs {
     /// Continue the run in the output folder (a new one if it holds none).
     #[arg(long, conflicts_with = "fresh")]
     pub resume: bool,
+    /// With --resume: go on as a branch of the run, taking every setting the
+    /// config now changes (logged) except those that shape the networks.
+    /// For forking a checkpoint into an experiment; copy it to a new folder
+    /// first, as the branch's own config replaces the run's.
+    #[arg(long, requires = "resume")]
+    pub branch: bool,
     /// Delete the run in the output folder, then start a new one.
     #[arg(long)]
     pub fresh: bool,

@@ -44,6 +44,7 @@ fn load(args: &RunArgs) -> Result<TrainConfig> {
 /// What `args` say to do with the run folder and how long to run.
 fn options(args: &RunArgs, mode: Mode) -> TrainOptions {
     let start = match (args.resume, args.fresh) {
+        (true, _) if args.branch => Start::Branch,
         (true, _) => Start::Resume,
         (_, true) => Start::Over,
         _ => Start::New,

@@ -225,6 +225,14 @@ fn is_hosting_key(key: &str) -> bool {
         || ["run.out_dir", "run.actors", "run.checkpoint_every", "run.final_eval_worlds", "run.lockstep"].contains(&key)
 }
 
+/// Keys that set the shapes of the networks' inputs and layers: a branch
+/// cannot change them, since the checkpoint's tensors would not fit.
+fn is_shape_key(key: &str) -> bool {
+    key.starts_with("model.")
+        || key.starts_with("mixer.")
+        || ["env.size", "env.agents", "env.fov", "env.heuristic_channels", "env.heuristic_vector"].contains(&key)
+}
+
 fn leaves(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
     match v {
         toml::Value::Table(t) => {
@@ -243,8 +251,9 @@ fn leaves(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<St
 /// one the run was made with (`saved`, TOML) only in budget and hosting
 /// keys, or in stage-3 keys while the checkpoint's `stage` is before 3,
 /// which are applied and logged. A difference anywhere else is refused,
-/// listing every differing key.
-pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8) -> anyhow::Result<TrainConfig> {
+/// listing every differing key. A `branch` takes every difference but the
+/// networks' shapes (`mixer.*` too once stage 3 has begun).
+pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8, branch: bool) -> anyhow::Result<TrainConfig> {
     let saved: TrainConfig = match toml::from_str(saved) {
         Ok(c) => c,
         Err(e) => {
@@ -257,24 +266,37 @@ pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8) ->
     leaves("", &table(&saved), &mut a);
     leaves("", &table(&now), &mut b);
     let keys: std::collections::BTreeSet<&String> = a.keys().chain(b.keys()).collect();
-    let (mut refused, mut applied) = (Vec::new(), Vec::new());
+    let (mut refused, mut applied, mut branched) = (Vec::new(), Vec::new(), Vec::new());
     for key in keys {
         let (was, is) = (a.get(key).map_or("(none)", |s| s.as_str()), b.get(key).map_or("(none)", |s| s.as_str()));
         if was == is {
             continue;
         }
+        if is_hosting_key(key) {
+            continue;
+        }
         let change = format!("{key} {was} -> {is}");
         if BUDGET_KEYS.contains(&key.as_str()) || (stage < 3 && is_stage_three_key(key)) {
             applied.push(change);
-        } else if !is_hosting_key(key) {
+        } else if branch && !is_shape_key(key) {
+            branched.push(change);
+        } else {
             refused.push(change);
         }
+    }
+    if branch && !refused.is_empty() {
+        anyhow::bail!(
+            "{}: --branch cannot change {}: they set the networks' shapes, and the checkpoint's tensors would not fit",
+            checkpoint.display(),
+            refused.join(", ")
+        );
     }
     if !refused.is_empty() {
         anyhow::bail!(
             "{}: the config differs from the one this run was made with in {}. These shape what the run learns, so \
              a resumed run cannot change them: resume with the run's own config (`learner.config` in {}), or \
-             start a new run in another folder (or here, with --fresh)",
+             start a new run in another folder (or here, with --fresh), or fork this one with --resume --branch in a \
+             copy of its folder",
             checkpoint.display(),
             refused.join(", "),
             sidecar_path(checkpoint).display()
@@ -282,6 +304,9 @@ pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8) ->
     }
     for change in &applied {
         tracing::info!(%change, "resuming with a changed budget or stage-3 setting");
+    }
+    for change in &branched {
+        tracing::warn!(%change, "branching: the run goes on with a changed setting");
     }
     Ok(now)
 }

@@ -45,6 +45,12 @@ pub enum Start {
     /// replay log alone if it crashed before its first checkpoint); a new
     /// run if the folder holds none.
     Resume,
+    /// Continue the checkpoint in the folder as a branch of its run: every
+    /// setting the new config changes is taken and logged, except those that
+    /// shape the networks (refused, named). For experiments that fork one
+    /// checkpoint, such as a rule or an exploration setting changed
+    /// mid-run; the branch's folder keeps the new config as its own.
+    Branch,
     /// Delete the run in the folder, then start a new one.
     Over,
 }
@@ -334,7 +340,7 @@ impl Run {
         cfg.validate()?;
         let dir = RunDir::new(&cfg.run.out_dir);
         let existing = dir.run_files();
-        let resume = start == Start::Resume;
+        let resume = matches!(start, Start::Resume | Start::Branch);
         if !existing.is_empty() && start == Start::New {
             let names: Vec<_> = existing.iter().filter_map(|p| p.file_name()).map(|n| n.to_string_lossy()).collect();
             bail!(
@@ -361,10 +367,13 @@ impl Run {
         let (mut log_consumed, mut seen) = (LogMark::default(), Seen::default());
         let ckpt = dir.checkpoint();
         let resuming = resume && ckpt.exists();
+        if start == Start::Branch && !resuming {
+            bail!("--branch: {} holds no checkpoint to branch from", dir.root.display());
+        }
         if resuming {
             let (sidecar, bytes) = cpl_common::checkpoint::read_checkpoint(&ckpt)?;
             let state = LearnerState::of(&sidecar, &ckpt)?;
-            cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt, sidecar.stage)?;
+            cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt, sidecar.stage, start == Start::Branch)?;
             let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
             curriculum = state.curriculum;

@@ -110,6 +110,19 @@ fn a_tiny_run_checkpoints_and_resumes() {
     let rows: Vec<u64> = curve.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
     assert!(curve.matches("episodes,stage").count() == 1 && rows.windows(2).all(|w| w[0] < w[1]), "a fresh curve: {curve}");
     assert!(episodes_of() < episodes + 4, "counted from zero again, not from the longer run's {}", episodes + 4);
+    // --branch takes what a plain resume refuses, says so and keeps it as
+    // the run's config; it still refuses the networks' shapes.
+    let burn_in = d.join("burn_in.toml");
+    std::fs::write(&burn_in, text.replace("burn_in = 2", "burn_in = 1")).unwrap();
+    let e = stderr_of(&["train", "--config", changed.to_str().unwrap(), "--resume", "--branch"]);
+    assert!(e.contains("--branch cannot change env.agents 2 -> 3") && !e.contains("burn_in"), "{e}");
+    let o = learner(&["train", "--config", burn_in.to_str().unwrap(), "--resume", "--branch"]);
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && log.contains("branching") && log.contains("replay.burn_in 2 -> 1"), "{log}");
+    let o = learner(&["train", "--config", burn_in.to_str().unwrap(), "--resume"]);
+    assert!(o.status.success(), "the branch's config is the run's now: {}", String::from_utf8_lossy(&o.stderr));
+    let e = stderr_of(&["train", "--config", cfg.to_str().unwrap(), "--out", d.join("empty").to_str().unwrap(), "--resume", "--branch"]);
+    assert!(e.contains("holds no checkpoint to branch from"), "{e}");
 }
 
 /// The heuristic channels and vector entries and the dueling heads reach the

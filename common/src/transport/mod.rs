@@ -202,6 +202,49 @@ pub struct RunSpec {
     pub explore_guide: f64,
 }
 
+impl RunSpec {
+    /// The largest world side an actor accepts from a peer: far past any
+    /// training world (the learner's own limit is 128), short of a world
+    /// whose allocation alone would hurt the host.
+    pub const MAX_SIZE: u32 = 1024;
+
+    /// Whether an actor can play by this spec, checked by both transports
+    /// as a spec arrives: the first field out of its range, named, with
+    /// what it holds and what was expected.
+    pub fn validate(&self) -> Result<(), String> {
+        let density = |lo: f64, hi: f64| 0.0 <= lo && lo <= hi && hi < 1.0;
+        if !(2..=Self::MAX_SIZE).contains(&self.size) {
+            return Err(format!("size is {}: expected 2 to {}", self.size, Self::MAX_SIZE));
+        }
+        if !density(self.density_min, self.density_max) {
+            return Err(format!(
+                "density range is {} to {}: expected 0 <= min <= max < 1",
+                self.density_min, self.density_max
+            ));
+        }
+        if !density(self.stage1_density_min, self.stage1_density_max) {
+            return Err(format!(
+                "stage-1 density range is {} to {}: expected 0 <= min <= max < 1",
+                self.stage1_density_min, self.stage1_density_max
+            ));
+        }
+        if self.max_steps == 0 {
+            return Err("max_steps is 0: expected at least 1".into());
+        }
+        let fov = self.layout.fov;
+        if fov.is_multiple_of(2) || fov > 63 {
+            return Err(format!("fov is {fov}: expected an odd number up to 63"));
+        }
+        if !(1..=256).contains(&self.layout.index_width) {
+            return Err(format!("index_width is {}: expected 1 to 256", self.layout.index_width));
+        }
+        if !(0.0..=1.0).contains(&self.explore_guide) {
+            return Err(format!("explore_guide is {}: expected a fraction in [0, 1]", self.explore_guide));
+        }
+        Ok(())
+    }
+}
+
 /// An actor asking to play.
 #[derive(Clone, Debug, PartialEq)]
 pub struct JoinRequest {
@@ -414,6 +457,46 @@ mod tests {
     use super::*;
     use crate::episode::EpisodeRecorder;
     use crate::{Env, Rng, WorldSpec};
+
+    pub(crate) fn spec() -> RunSpec {
+        RunSpec {
+            run: "r".into(),
+            size: 20,
+            density_min: 0.0,
+            density_max: 0.3,
+            max_steps: 256,
+            layout: ObsLayout::default(),
+            model: Default::default(),
+            stage1_linger: 0,
+            stage1_density_min: 0.0,
+            stage1_density_max: 0.3,
+            lstm_reset: 0,
+            seed: 1,
+            max_policy_lag: 10,
+            vertex_rule: Default::default(),
+            explore_guide: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_spec_out_of_range_is_refused_by_field() {
+        assert_eq!(spec().validate(), Ok(()));
+        let cases: [(RunSpec, &str); 9] = [
+            (RunSpec { size: 1, ..spec() }, "size is 1: expected 2 to 1024"),
+            (RunSpec { size: 1 << 20, ..spec() }, "size is 1048576"),
+            (RunSpec { density_min: 0.4, ..spec() }, "density range is 0.4 to 0.3"),
+            (RunSpec { density_max: f64::NAN, ..spec() }, "density range is 0 to NaN"),
+            (RunSpec { stage1_density_max: 1.0, ..spec() }, "stage-1 density range is 0 to 1"),
+            (RunSpec { max_steps: 0, ..spec() }, "max_steps is 0"),
+            (RunSpec { layout: ObsLayout::new(10, 8), ..spec() }, "fov is 10: expected an odd number up to 63"),
+            (RunSpec { layout: ObsLayout::new(11, 0), ..spec() }, "index_width is 0"),
+            (RunSpec { explore_guide: 1.5, ..spec() }, "explore_guide is 1.5: expected a fraction in [0, 1]"),
+        ];
+        for (bad, says) in cases {
+            let e = bad.validate().unwrap_err();
+            assert!(e.starts_with(says), "{e}");
+        }
+    }
 
     #[test]
     fn an_envelope_round_trips_and_refuses_trailing_bytes() {

@@ -34,8 +34,8 @@ pub enum ConvertError {
     ModelJson(String),
     #[error("the run spec's vertex_rule: {0}")]
     VertexRule(String),
-    #[error("the run spec's explore_guide is {0}: expected a fraction in [0, 1]")]
-    ExploreGuide(String),
+    #[error("the run spec's {0}")]
+    Spec(String),
     #[error("{field} is {value}, more than it can be")]
     OutOfRange { field: &'static str, value: u64 },
     #[error("the ack for seq {seq} has verdict {value}, which is not a verdict this side knows")]
@@ -112,10 +112,7 @@ impl TryFrom<pb::JoinReply> for JoinReply {
             "" => VertexRule::default(),
             name => name.parse().map_err(ConvertError::VertexRule)?,
         };
-        if !(0.0..=1.0).contains(&s.explore_guide) {
-            return Err(ConvertError::ExploreGuide(s.explore_guide.to_string()));
-        }
-        Ok(JoinReply {
+        let reply = JoinReply {
             actor: r.actor_id,
             spec: RunSpec {
                 run: s.run,
@@ -139,7 +136,9 @@ impl TryFrom<pb::JoinReply> for JoinReply {
                 vertex_rule,
                 explore_guide: s.explore_guide,
             },
-        })
+        };
+        reply.spec.validate().map_err(ConvertError::Spec)?;
+        Ok(reply)
     }
 }
 

@@ -96,6 +96,7 @@ pub fn decode_join_reply(b: &[u8]) -> Result<Result<Joined, String>, String> {
             let actor = u32_at(b, 1, "actor id")?;
             let max = u64_at(b, 5, "episode limit")?;
             let spec: RunSpec = serde_json::from_slice(&b[13..]).map_err(|e| format!("run spec: {e}"))?;
+            spec.validate().map_err(|e| format!("run spec: {e}"))?;
             Ok(Ok(Joined { reply: JoinReply { actor, spec }, max_episode_bytes: max as usize }))
         }
         Some(1) => Ok(Err(String::from_utf8_lossy(&b[1..]).into_owned())),
@@ -195,4 +196,23 @@ pub fn decode_weights(b: &[u8]) -> Result<Weights, String> {
         epsilon: f32::from_le_bytes(take::<4>(b, 13, "epsilon")?),
         safetensors: Arc::new(b[WEIGHTS_HEADER..].to_vec()),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_join_reply_round_trips_and_a_spec_out_of_range_is_refused_by_field() {
+        let joined = |spec| Ok(Joined { reply: JoinReply { actor: 3, spec }, max_episode_bytes: 1 << 20 });
+        let mut out = Vec::new();
+        let good = joined(crate::transport::tests::spec());
+        encode_join_reply(&good, &mut out);
+        assert_eq!(decode_join_reply(&out), Ok(good));
+        // JSON carries what the proto's types would narrow, so the same check
+        // as gRPC's stands between it and the actor.
+        encode_join_reply(&joined(RunSpec { explore_guide: 2.0, ..crate::transport::tests::spec() }), &mut out);
+        assert_eq!(decode_join_reply(&out), Err("run spec: explore_guide is 2: expected a fraction in [0, 1]".into()));
+        assert!(decode_join_reply(&out[..9]).unwrap_err().contains("before the episode limit"));
+    }
 }
