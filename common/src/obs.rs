@@ -82,6 +82,10 @@ pub const STATE_CHANNELS: usize = 3;
 /// Entries of the vector input before the one-hot index, in the paper's
 /// layout ([`ObsLayout::vector_base`] in general).
 pub const VECTOR_BASE: usize = 4;
+/// The widest window a run trains with: the learner's config and the run
+/// spec an actor is sent both hold to it (a window up to 255 still renders,
+/// for evaluation).
+pub const MAX_TRAINING_FOV: usize = 63;
 
 /// Shapes of the agent observation.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

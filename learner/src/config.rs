@@ -568,8 +568,9 @@ impl TrainConfig {
         if e.max_steps == 0 {
             return bad("env.max_steps = 0: expected at least 1".into());
         }
-        if e.fov.is_multiple_of(2) || e.fov > 63 {
-            return bad(format!("env.fov = {}: expected an odd number up to 63", e.fov));
+        let max_fov = cpl_common::obs::MAX_TRAINING_FOV;
+        if e.fov.is_multiple_of(2) || e.fov > max_fov {
+            return bad(format!("env.fov = {}: expected an odd number up to {max_fov}", e.fov));
         }
         let r = &self.replay;
         for (name, v) in [

@@ -203,18 +203,16 @@ pub struct RunSpec {
 }
 
 impl RunSpec {
-    /// The largest world side an actor accepts from a peer: far past any
-    /// training world (the learner's own limit is 128), short of a world
-    /// whose allocation alone would hurt the host.
-    pub const MAX_SIZE: u32 = 1024;
-
     /// Whether an actor can play by this spec, checked by both transports
     /// as a spec arrives: the first field out of its range, named, with
     /// what it holds and what was expected.
     pub fn validate(&self) -> Result<(), String> {
         let density = |lo: f64, hi: f64| 0.0 <= lo && lo <= hi && hi < 1.0;
-        if !(2..=Self::MAX_SIZE).contains(&self.size) {
-            return Err(format!("size is {}: expected 2 to {}", self.size, Self::MAX_SIZE));
+        // The world's own limit: far past any training world (the learner's
+        // is 128), short of a world whose allocation alone would hurt.
+        let max_size = crate::world::MAX_SIDE;
+        if !(2..=max_size).contains(&self.size) {
+            return Err(format!("size is {}: expected 2 to {max_size}", self.size));
         }
         if !density(self.density_min, self.density_max) {
             return Err(format!(
@@ -232,8 +230,8 @@ impl RunSpec {
             return Err("max_steps is 0: expected at least 1".into());
         }
         let fov = self.layout.fov;
-        if fov.is_multiple_of(2) || fov > 63 {
-            return Err(format!("fov is {fov}: expected an odd number up to 63"));
+        if fov.is_multiple_of(2) || fov > crate::obs::MAX_TRAINING_FOV {
+            return Err(format!("fov is {fov}: expected an odd number up to {}", crate::obs::MAX_TRAINING_FOV));
         }
         if !(1..=256).contains(&self.layout.index_width) {
             return Err(format!("index_width is {}: expected 1 to 256", self.layout.index_width));
