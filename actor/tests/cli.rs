@@ -222,7 +222,7 @@ fn checker_self_tests_pass() {
 
 /// The shipped model still loads and acts as measured with today's code (a
 /// change to the observation or the network would break it): greedy on the
-/// 100 8-agent worlds at 0 % of the benchmark, where it solved 68 %
+/// 100 8-agent worlds at 0 % of the benchmark, where it solved 98 %
 /// (docs/learning.md). Greedy evaluation is deterministic: here it gives
 /// the recorded figure exactly.
 #[test]
@@ -241,13 +241,13 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     // all but at random, and random legal moves solve none of the 1,600
     // benchmark worlds (docs/baselines.md).
     assert!(sr >= 50.0 && ms <= 150.0, "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}, below the floor");
-    // The recorded figure is 68 % and MS 102.10, exactly, on this machine.
+    // The recorded figure is 98 % and MS 33.85, exactly, on this machine.
     // Another CPU's matrix kernels (other SIMD widths, FMA or not) round
     // differently, and a near-tie between two actions may then flip in a
     // few of the 100 episodes: the pin allows 2 episodes either way.
     assert!(
-        (sr - 68.0).abs() <= 2.0 && (ms - 102.10).abs() <= 2.5,
-        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 68 and 102.10"
+        (sr - 98.0).abs() <= 2.0 && (ms - 33.85).abs() <= 2.5,
+        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 98 and 33.85"
     );
 }
 

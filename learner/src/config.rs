@@ -832,9 +832,9 @@ mod tests {
     }
 
     /// The shipped model was made with the committed config: the run's own
-    /// config in its sidecar is configs/cpl-8.toml but for the run's folder
-    /// and its seed. Its stage-2 network is the same run's, saved at the
-    /// end of stage 2.
+    /// config in its sidecar is configs/cpl-8.toml but for the run's folder,
+    /// its seed and its end-of-run evaluation. Its stage-2 network is the
+    /// same run's, saved at the end of stage 2.
     #[test]
     fn the_shipped_model_was_trained_with_configs_cpl_8() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -847,6 +847,9 @@ mod tests {
             assert_eq!(cfg.train.seed, 1, "{model}");
             cfg.train.seed = committed.train.seed;
             cfg.run.out_dir = committed.run.out_dir.clone();
+            // The chunks ran without the end-of-run evaluation (a run
+            // setting a resume may change, as it may the folder).
+            cfg.run.final_eval_worlds = committed.run.final_eval_worlds;
             (sidecar.stage, cfg)
         };
         let (stage, shipped) = made_with("models/cpl-8.safetensors");
