@@ -24,21 +24,23 @@ NAME = re.compile(r"^(\d+)_([0-9.]+)_(\d+)\.txt$")
 
 
 def solved(folder):
-    """{(agents, density, id): solved} from a folder's result files."""
+    """{(agents, density, id): (solved, starts and goals)} from a folder's result files."""
     out = {}
     for path in glob.glob(os.path.join(folder, "*.txt")):
         m = NAME.match(os.path.basename(path))
         if not m:
             continue
-        flag = None
+        header = {}
         with open(path) as f:
             for line in f:
-                if line.startswith("solved="):
-                    flag = line.strip().split("=", 1)[1] == "1"
+                if line.startswith("solution="):
                     break
-        if flag is None:
+                key, _, value = line.strip().partition("=")
+                header[key] = value
+        if "solved" not in header:
             sys.exit(f"{path}: no 'solved=' line")
-        out[(m.group(1), m.group(2), m.group(3))] = flag
+        out[(m.group(1), m.group(2), m.group(3))] = (header["solved"] == "1",
+                                                     (header.get("starts"), header.get("goals")))
     if not out:
         sys.exit(f"{folder}: no result files ({{agents}}_{{density}}_{{id}}.txt)")
     return out
@@ -63,6 +65,13 @@ def main():
     if a.keys() != b.keys():
         only = sorted(a.keys() ^ b.keys())[:3]
         sys.exit(f"the folders hold different worlds (e.g. {only}): compare runs over one instance set")
+    differ = sorted(k for k in a if a[k][1] != b[k][1])
+    if differ:
+        name = "_".join(differ[0])
+        sys.exit(f"{name}.txt has other starts or goals in {b_dir} than in {a_dir}: "
+                 "compare runs over one instance set")
+    a = {k: v[0] for k, v in a.items()}
+    b = {k: v[0] for k, v in b.items()}
     densities = sorted({k[1] for k in a}, key=float)
     print(f"density,{la},{lb},both,{la}_only,{lb}_only,diff,se,p")
     for d in densities + ["all"]:
