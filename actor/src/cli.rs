@@ -62,6 +62,17 @@ pub enum Command {
         /// into; docs/learning.md measures it).
         #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
         unstick: Option<u32>,
+        /// A checkpoint: policy's agent that has stood on its goal with an agent off its own goal
+        /// within --yield-radius, N steps running, steps aside with one random legal move (not the
+        /// paper's: it measures how many failures are agents walled in by arrived ones;
+        /// docs/learning.md, "Arrived agents that yield").
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        yield_after: Option<u32>,
+        /// How near, in grid steps, an agent off its goal makes an arrived one yield (1: the four
+        /// neighbours; 5: the window's reach).
+        #[arg(long, value_name = "R", default_value_t = 1, requires = "yield_after",
+              value_parser = clap::value_parser!(u32).range(1..=5))]
+        yield_radius: u32,
         /// Directory of {agents}_{density}_{id}.map/.scen pairs.
         #[arg(long)]
         instances: PathBuf,

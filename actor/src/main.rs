@@ -47,6 +47,8 @@ fn run(cli: Cli) -> Result<()> {
             epsilon,
             lstm_reset,
             unstick,
+            yield_after,
+            yield_radius,
             instances,
             agents,
             densities,
@@ -79,6 +81,9 @@ fn run(cli: Cli) -> Result<()> {
             if unstick.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
                 bail!("--unstick applies only to checkpoint: policies (a learned network); {policy} has its own rules");
             }
+            if yield_after.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
+                bail!("--yield-after applies only to checkpoint: policies (a learned network); {policy} has its own rules");
+            }
             if let Some(n) = threads {
                 rayon::ThreadPoolBuilder::new().num_threads(n).build_global().context("starting worker threads")?;
             }
@@ -88,7 +93,7 @@ fn run(cli: Cli) -> Result<()> {
                 tracing::warn!("skipping an invalid instance: {e}");
             }
             tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
-            let learned = LearnedOptions { epsilon, lstm_reset, unstick };
+            let learned = LearnedOptions { epsilon, lstm_reset, unstick, yield_after, yield_radius };
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet, vertex_rule };
             let started = std::time::Instant::now();
             let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;

@@ -282,22 +282,39 @@ fn lstm_reset_changes_only_what_it_reaches() {
     assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "no memory at all changes episodes");
 }
 
+/// An acting rule of the shipped model on 12 crowded worlds (8 agents on an
+/// open 8x8, 64 steps): `never` (a threshold past the cap) changes no
+/// episode, `every` (a threshold of 1) changes at least 3, `why` says what
+/// the rule failed to do, and what it writes passes the independent checker.
+fn rule_fires_only_where_it_applies(name: &str, never: &[&str], every: &[&str], why: &str) {
+    let worlds = tmp(&format!("{name}-worlds"));
+    ok(&["generate", "--size", "8", "--density", "0", "--agents", "8", "--count", "12", "--seed", "5", "--out", s(&worlds)]);
+    let run = |tag: &str, extra: &[&str]| {
+        shipped_episodes(&worlds, &format!("{name}-{tag}"), &[&["--max-steps", "64"], extra].concat())
+    };
+    let (plain, _) = run("plain", &[]);
+    assert_eq!(plain.len(), 12);
+    assert_eq!(run("never", never).0, plain, "{never:?} fired within 64 steps");
+    let (changed, out) = run("every", every);
+    assert!(changed.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "{every:?}: {why}");
+    assert_eq!(check(&worlds, &out, &["--max-steps", "64"]), "checked 12 files: 0 violations");
+}
+
 /// `--unstick N`: an agent that another agent has stopped N steps running
-/// takes one random legal action. Past the step cap it never fires; on
-/// crowded worlds, where agents stop each other often, it changes the
-/// episodes (11 of these 12 here), and what it writes still passes the
-/// independent checker.
+/// takes one random legal action. An agent cannot be stopped 64 steps
+/// running in 64 steps; stopped once, it acts otherwise (11 of these 12
+/// episodes change).
 #[test]
 fn unstick_fires_only_on_agents_kept_blocked() {
-    let worlds = tmp("unstick-worlds");
-    ok(&["generate", "--size", "8", "--density", "0", "--agents", "8", "--count", "12", "--seed", "5", "--out", s(&worlds)]);
-    let run = |name: &str, extra: &[&str]| shipped_episodes(&worlds, name, &[&["--max-steps", "64"], extra].concat());
-    let (plain, _) = run("unstick-plain", &[]);
-    assert_eq!(plain.len(), 12);
-    assert_eq!(run("unstick-never", &["--unstick", "64"]).0, plain, "an agent cannot be stopped 64 steps running in 64 steps");
-    let (every, out) = run("unstick-every", &["--unstick", "1"]);
-    assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "agents stopped once acted as before");
-    assert_eq!(check(&worlds, &out, &["--max-steps", "64"]), "checked 12 files: 0 violations");
+    rule_fires_only_where_it_applies("unstick", &["--unstick", "64"], &["--unstick", "1"], "agents stopped once acted as before");
+}
+
+/// `--yield-after N`: an agent on its goal beside an agent off its own, N
+/// steps running, steps aside. 64 steps cannot hold 65 such steps; where
+/// arrived agents stand in others' way, the episodes change.
+#[test]
+fn yield_after_fires_only_on_arrived_agents_kept_crowded() {
+    rule_fires_only_where_it_applies("yield", &["--yield-after", "65"], &["--yield-after", "1"], "arrived agents did not step aside");
 }
 
 /// `--vertex-rule lowest-index`: of two agents asking for one free cell,
@@ -444,18 +461,24 @@ fn eval_and_generate_flags_are_checked() {
             assert!(e.contains("--epsilon applies only to checkpoint: policies"), "{policy} {eps}: {e}");
         }
     }
-    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--epsilon", "1.5"]);
-    assert!(e.contains("--epsilon 1.5: expected a number in [0, 1]"), "{e}");
-    let e = eval(&["--policy", "pibt", "--lstm-reset", "24"]);
-    assert!(e.contains("--lstm-reset applies only to checkpoint: policies"), "{e}");
-    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--lstm-reset", "0"]);
-    assert!(e.contains("invalid value '0' for '--lstm-reset <N>'"), "{e}");
-    let e = eval(&["--policy", "greedy", "--unstick", "4"]);
-    assert!(e.contains("--unstick applies only to checkpoint: policies"), "{e}");
-    let e = eval(&["--policy", "checkpoint:models/cpl-8.safetensors", "--unstick", "0"]);
-    assert!(e.contains("invalid value '0' for '--unstick <N>'"), "{e}");
-    let e = eval(&["--policy", "pibt", "--vertex-rule", "first"]);
-    assert!(e.contains("unknown vertex rule 'first': expected stop-all or lowest-index"), "{e}");
+    let net = "checkpoint:models/cpl-8.safetensors";
+    let cases: &[(&[&str], &str)] = &[
+        (&["--policy", net, "--epsilon", "1.5"], "--epsilon 1.5: expected a number in [0, 1]"),
+        (&["--policy", "pibt", "--lstm-reset", "24"], "--lstm-reset applies only to checkpoint: policies"),
+        (&["--policy", net, "--lstm-reset", "0"], "invalid value '0' for '--lstm-reset <N>'"),
+        (&["--policy", "greedy", "--unstick", "4"], "--unstick applies only to checkpoint: policies"),
+        (&["--policy", net, "--unstick", "0"], "invalid value '0' for '--unstick <N>'"),
+        (&["--policy", "greedy", "--yield-after", "4"], "--yield-after applies only to checkpoint: policies"),
+        (&["--policy", net, "--yield-after", "0"], "invalid value '0' for '--yield-after <N>'"),
+        // A radius without --yield-after: clap names the missing flag.
+        (&["--policy", net, "--yield-radius", "2"], "--yield-after <N>"),
+        (&["--policy", net, "--yield-after", "4", "--yield-radius", "6"], "invalid value '6' for '--yield-radius <R>'"),
+        (&["--policy", "pibt", "--vertex-rule", "first"], "unknown vertex rule 'first': expected stop-all or lowest-index"),
+    ];
+    for (args, expected) in cases {
+        let e = eval(args);
+        assert!(e.contains(expected), "{args:?}: {e}");
+    }
     let e = eval(&["--policy", "pibt", "--threads", "0"]);
     assert!(e.contains("invalid value '0' for '--threads <THREADS>'") && e.contains("1.."), "{e}");
     let e = eval(&["--policy", "pibt", "--agents", "-3"]);

@@ -6,17 +6,21 @@
 #
 #   tools/experiments/run_solo.sh ROOT LABEL NET SET_NAME SET_DIR MODE
 #
-# MODE is greedy or eps (epsilon 0.05). The split set is written once to
+# MODE is greedy, eps (epsilon 0.05), yN (greedy with --yield-after N),
+# yNrR (and --yield-radius R), eps-yN or eps-yNrR. The split set is written once to
 # ROOT/SET_NAME-solo. Result files stay in ROOT/LABEL-SET_NAME-MODE-{team,solo}.
 # Needs cpl-actor on PATH; runs the evaluations on one thread each.
 set -euo pipefail
 root=$1 label=$2 net=$3 set_name=$4 set_dir=$5 mode=$6
 here=$(cd "$(dirname "$0")" && pwd)
-case $mode in
-    greedy) args=() ;;
-    eps) args=(--epsilon 0.05) ;;
-    *) echo "run_solo.sh: unknown mode '$mode' (greedy, eps)" >&2; exit 2 ;;
-esac
+if [[ $mode =~ ^(eps|greedy)$ || $mode =~ ^(eps-)?y([0-9]+)(r([0-9]+))?$ ]]; then
+    args=()
+    [[ $mode != eps* ]] || args+=(--epsilon 0.05)
+    [ -z "${BASH_REMATCH[2]:-}" ] || args+=(--yield-after "${BASH_REMATCH[2]}")
+    [ -z "${BASH_REMATCH[4]:-}" ] || args+=(--yield-radius "${BASH_REMATCH[4]}")
+else
+    echo "run_solo.sh: unknown mode '$mode' (greedy, eps, yN, yNrR, eps-yN, eps-yNrR)" >&2; exit 2
+fi
 mkdir -p "$root"
 solo_set="$root/$set_name-solo"
 [ -d "$solo_set" ] || python3 "$here/solo.py" split "$set_dir" "$solo_set"

@@ -81,6 +81,18 @@ pub struct LearnedOptions {
     /// cell at every step), which the 5 % random actions of epsilon-greedy
     /// acting break by chance. Each agent needs only its own last outcome.
     pub unstick: Option<u32>,
+    /// An agent standing on its goal with an agent that is not on its own
+    /// goal within `yield_radius` (grid distance), in each of its last N
+    /// steps, takes one uniformly random legal move (never `Stay`), then
+    /// counts afresh (None: never). Not the paper's: it measures how many
+    /// failures are agents walled in by agents that have already arrived
+    /// (docs/learning.md, "Arrived agents that yield"). Each agent needs the
+    /// cells of the agents near it, which its window shows, and whether each
+    /// stands on its own goal, one bit the observation does not carry exactly.
+    pub yield_after: Option<u32>,
+    /// See `yield_after`; 1 (the four neighbours) by default, at most 5 (the
+    /// window's reach).
+    pub yield_radius: u32,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
