@@ -59,8 +59,8 @@ pub struct RenderArgs {
     /// Timesteps for the PNG strip, comma-separated (0 is the starts).
     #[arg(long, value_delimiter = ',', requires = "png")]
     pub at: Vec<usize>,
-    /// Rerun the file's solver (its solver= and seed=, epsilon 0, no --unstick) to mark which agents it stopped and
-    /// why: executed positions alone never show the collisions the metrics count.
+    /// Rerun the file's solver (its solver= and seed=, epsilon 0, no --unstick or --yield-after) to mark which
+    /// agents it stopped and why: executed positions alone never show the collisions the metrics count.
     #[arg(long)]
     pub replay: bool,
 }
@@ -249,7 +249,7 @@ impl Episode {
                 let (fx, fy) = grid.xy(self.at(t)[i]);
                 return Err(fail(format!(
                     "{solver} with seed {seed} puts agent {i} at ({x},{y}) at timestep {t}, the file at ({fx},{fy}): \
-                     the file was not written by this solver, seed and epsilon 0 (without --unstick)"
+                     the file was not written by this solver, seed and epsilon 0 (without --unstick or --yield-after)"
                 )));
             }
         }
