@@ -9,6 +9,7 @@ use cpl_common::transport::{ActorLink, LinkError, RunSpec, Shutdown, Weights};
 use cpl_common::{Action, AgentIndex, Env, Rng, WorldSpec};
 
 use crate::policy::network::{NetworkDriver, NetworkError, greedy_legal, random_legal, uniform};
+use crate::policy::yielding::Yielder;
 
 /// What an actor needs to know besides the weights it is sent: the run's
 /// spec (world sizes and densities, step cap, observation layout, net,
@@ -134,6 +135,7 @@ impl Actor {
         let guide = run.explore_guide;
         let distances: Vec<Vec<u32>> =
             if guide > 0.0 { env.goals().iter().map(|&g| env.grid().distances(g)).collect() } else { Vec::new() };
+        let mut yielder = (run.yield_after > 0).then(|| Yielder::new(run.yield_after, run.yield_radius, w.agents));
         loop {
             if env.is_done() && w.stage == 1 && env.solved() && !lingered {
                 env.linger(run.stage1_linger);
@@ -145,6 +147,10 @@ impl Actor {
             let q = driver.q_values(&env, index).map_err(net_err)?;
             for (i, a) in self.actions.iter_mut().enumerate() {
                 let legal = env.legal_actions(i);
+                if let Some(step_aside) = yielder.as_mut().and_then(|y| y.act(&env, i, &legal, &mut self.rng)) {
+                    *a = step_aside;
+                    continue;
+                }
                 *a = if self.rng.unit_f64() < w.epsilon as f64 {
                     // The draw for the guide only when it is on, so runs
                     // without it keep their random streams.
@@ -204,6 +210,8 @@ mod tests {
             max_policy_lag: 10,
             vertex_rule: Default::default(),
             explore_guide: 0.0,
+            yield_after: 0,
+            yield_radius: 1,
         }
     }
 
@@ -234,6 +242,20 @@ mod tests {
         assert_eq!(play(64), plain, "a reset at the cap never happens");
         let every = play(1);
         assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "no memory at all changes episodes");
+    }
+
+    /// `yield_after`: arrived agents step aside while the team plays. Past the
+    /// step cap it never fires; at every crowded step it changes episodes.
+    #[test]
+    fn acting_yield_changes_only_what_it_reaches() {
+        let play = |yield_after: u32| {
+            let mut a = actor(RunSpec { yield_after, yield_radius: 5, size: 8, ..spec() }, 2, 8);
+            (0..6).map(|_| a.episode().unwrap().actions).collect::<Vec<_>>()
+        };
+        let plain = play(0);
+        assert_eq!(play(65), plain, "64 steps cannot hold 65 crowded ones");
+        let every = play(1);
+        assert!(every.iter().zip(&plain).filter(|(a, b)| a != b).count() >= 3, "arrived agents did not step aside");
     }
 
     /// Guided exploration: an agent that only explores (epsilon 1) and

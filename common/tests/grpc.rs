@@ -108,6 +108,8 @@ fn spec() -> RunSpec {
         max_policy_lag: 4,
         vertex_rule: cpl_common::VertexRule::LowestIndex,
         explore_guide: 0.5,
+        yield_after: 4,
+        yield_radius: 5,
     }
 }
 

@@ -54,6 +54,8 @@ fn spec(run: &str) -> RunSpec {
         max_policy_lag: 10,
         vertex_rule: cpl_common::VertexRule::LowestIndex,
         explore_guide: 0.5,
+        yield_after: 4,
+        yield_radius: 5,
     }
 }
 

@@ -189,6 +189,15 @@ pub struct LearnConfig {
     /// baseline (fewer updates: guided episodes are shorter) and tied it
     /// with the updates matched (docs/learning.md, same section).
     pub explore_guide: f64,
+    /// Arrived agents that yield, while acting (not the paper's; 0: never):
+    /// an agent on its goal with an agent off its own within `yield_radius`
+    /// grid steps, this many steps running, takes one random legal move,
+    /// and the episode records it as the agent's action, so the learner
+    /// sees what a yield buys. The same rule as `cpl-actor eval
+    /// --yield-after` (docs/learning.md, "Arrived agents that yield").
+    pub yield_after: u32,
+    /// See `yield_after`: 1 (the four neighbours) to 5 (the window's reach).
+    pub yield_radius: u32,
     /// Updates per collected environment step (of the whole team); the
     /// update-to-data ratio.
     pub updates_per_step: f64,
@@ -243,6 +252,8 @@ impl Default for LearnConfig {
             epsilon_start: 0.05,
             epsilon_anneal_episodes: 0,
             explore_guide: 0.0,
+            yield_after: 0,
+            yield_radius: 1,
             updates_per_step: 0.05,
             publish_every: 10,
             bootstrap_on_goal: true,
@@ -618,6 +629,9 @@ impl TrainConfig {
                 return bad(format!("{name} = 0: expected at least 1"));
             }
         }
+        if !(1..=5).contains(&t.yield_radius) {
+            return bad(format!("train.yield_radius = {}: expected 1 to 5", t.yield_radius));
+        }
         if !(t.individual_td_weight >= 0.0 && t.individual_td_weight.is_finite()) {
             return bad(format!("train.individual_td_weight = {}: expected 0 or more", t.individual_td_weight));
         }
@@ -800,6 +814,10 @@ mod tests {
         assert!(err(&["train.explore_guide=1.5"]).contains("train.explore_guide = 1.5: expected [0, 1]"));
         let guided = TrainConfig::load_with(Some(&file), &sets(&["train.explore_guide=0.5"])).unwrap();
         assert_eq!(crate::sources::run_spec(&guided).explore_guide, 0.5, "the actors are told");
+        assert!(err(&["train.yield_radius=6"]).contains("train.yield_radius = 6: expected 1 to 5"));
+        let yielding = TrainConfig::load_with(Some(&file), &sets(&["train.yield_after=4", "train.yield_radius=5"])).unwrap();
+        let spec = crate::sources::run_spec(&yielding);
+        assert_eq!((spec.yield_after, spec.yield_radius), (4, 5), "the actors are told");
         std::fs::write(&file, "[env]\nagnets = 4\n").unwrap();
         let e = err(&["train.n_step=3"]);
         assert!(e.contains("c.toml") && e.contains("agnets"), "a bad file is the file's error: {e}");

@@ -484,6 +484,8 @@ mod tests {
             max_policy_lag: 10,
             vertex_rule: Default::default(),
             explore_guide: 0.0,
+            yield_after: 0,
+            yield_radius: 1,
         };
         IngestRules { spec, agents: 2, max_len: 5, actor_timeout: Duration::from_secs(3) }
     }

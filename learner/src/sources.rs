@@ -59,6 +59,8 @@ pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
         max_policy_lag: cfg.transport.max_policy_lag,
         vertex_rule: cfg.env.vertex_rule,
         explore_guide: cfg.train.explore_guide,
+        yield_after: cfg.train.yield_after,
+        yield_radius: cfg.train.yield_radius,
     }
 }
 

@@ -10,6 +10,7 @@ mod learned;
 pub mod network;
 mod pibt;
 mod random;
+pub mod yielding;
 
 use std::fmt;
 use std::path::PathBuf;

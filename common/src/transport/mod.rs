@@ -200,6 +200,18 @@ pub struct RunSpec {
     /// legal one (0: the paper's uniform exploration).
     #[serde(default)]
     pub explore_guide: f64,
+    /// Arrived agents that step aside (not the paper's; 0: never): an agent
+    /// on its goal with an agent off its own within `yield_radius` grid
+    /// steps, this many steps running, takes one random legal move.
+    #[serde(default)]
+    pub yield_after: u32,
+    /// See `yield_after`: 1 (the four neighbours) to 5 (the window's reach).
+    #[serde(default = "default_yield_radius")]
+    pub yield_radius: u32,
+}
+
+fn default_yield_radius() -> u32 {
+    1
 }
 
 impl RunSpec {
@@ -238,6 +250,9 @@ impl RunSpec {
         }
         if !(0.0..=1.0).contains(&self.explore_guide) {
             return Err(format!("explore_guide is {}: expected a fraction in [0, 1]", self.explore_guide));
+        }
+        if !(1..=5).contains(&self.yield_radius) {
+            return Err(format!("yield_radius is {}: expected 1 to 5", self.yield_radius));
         }
         Ok(())
     }
@@ -473,13 +488,15 @@ mod tests {
             max_policy_lag: 10,
             vertex_rule: Default::default(),
             explore_guide: 0.0,
+            yield_after: 0,
+            yield_radius: 1,
         }
     }
 
     #[test]
     fn a_spec_out_of_range_is_refused_by_field() {
         assert_eq!(spec().validate(), Ok(()));
-        let cases: [(RunSpec, &str); 9] = [
+        let cases: [(RunSpec, &str); 10] = [
             (RunSpec { size: 1, ..spec() }, "size is 1: expected 2 to 1024"),
             (RunSpec { size: 1 << 20, ..spec() }, "size is 1048576"),
             (RunSpec { density_min: 0.4, ..spec() }, "density range is 0.4 to 0.3"),
@@ -489,6 +506,7 @@ mod tests {
             (RunSpec { layout: ObsLayout::new(10, 8), ..spec() }, "fov is 10: expected an odd number up to 63"),
             (RunSpec { layout: ObsLayout::new(11, 0), ..spec() }, "index_width is 0"),
             (RunSpec { explore_guide: 1.5, ..spec() }, "explore_guide is 1.5: expected a fraction in [0, 1]"),
+            (RunSpec { yield_radius: 0, ..spec() }, "yield_radius is 0: expected 1 to 5"),
         ];
         for (bad, says) in cases {
             let e = bad.validate().unwrap_err();

@@ -94,6 +94,8 @@ impl From<&JoinReply> for pb::JoinReply {
                 max_policy_lag: s.max_policy_lag,
                 vertex_rule: s.vertex_rule.name().to_string(),
                 explore_guide: s.explore_guide,
+                yield_after: s.yield_after,
+                yield_radius: s.yield_radius,
             }),
             // The server's limit, not the run's: the service fills it in.
             max_episode_bytes: 0,
@@ -135,6 +137,9 @@ impl TryFrom<pb::JoinReply> for JoinReply {
                 max_policy_lag: s.max_policy_lag,
                 vertex_rule,
                 explore_guide: s.explore_guide,
+                yield_after: s.yield_after,
+                // proto3's default: a peer that does not know the field.
+                yield_radius: if s.yield_radius == 0 { 1 } else { s.yield_radius },
             },
         };
         reply.spec.validate().map_err(ConvertError::Spec)?;
@@ -432,6 +437,8 @@ mod tests {
                 max_policy_lag: 3,
                 vertex_rule: VertexRule::LowestIndex,
                 explore_guide: 0.25,
+                yield_after: 4,
+                yield_radius: 5,
             },
         };
         let wire = pb::JoinReply::from(&reply);
@@ -447,6 +454,15 @@ mod tests {
         bad.spec.as_mut().unwrap().vertex_rule = "first".into();
         let e = JoinReply::try_from(bad).unwrap_err().to_string();
         assert_eq!(e, "the run spec's vertex_rule: unknown vertex rule 'first': expected stop-all or lowest-index");
+        // A learner that predates the yield rule sends neither field: off, radius 1.
+        let mut old = wire.clone();
+        (old.spec.as_mut().unwrap().yield_after, old.spec.as_mut().unwrap().yield_radius) = (0, 0);
+        let spec = JoinReply::try_from(old).unwrap().spec;
+        assert_eq!((spec.yield_after, spec.yield_radius), (0, 1));
+        let mut bad = wire.clone();
+        bad.spec.as_mut().unwrap().yield_radius = 6;
+        let e = JoinReply::try_from(bad).unwrap_err().to_string();
+        assert_eq!(e, "the run spec's yield_radius is 6: expected 1 to 5");
         for guide in [1.5, -0.1, f64::NAN] {
             let mut bad = wire.clone();
             bad.spec.as_mut().unwrap().explore_guide = guide;
