@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use clap::builder::RangedU64ValueParser;
 use clap::{Parser, Subcommand};
 
+use cpl_common::transport::MAX_YIELD_RADIUS;
 use cpl_common::{DEFAULT_MAX_STEPS, VertexRule};
 
 use crate::render::RenderArgs;
@@ -71,7 +72,7 @@ pub enum Command {
         /// How near, in grid steps, an agent off its goal makes an arrived one yield (1: the four
         /// neighbours; 5: the window's reach).
         #[arg(long, value_name = "R", default_value_t = 1, requires = "yield_after",
-              value_parser = clap::value_parser!(u32).range(1..=5))]
+              value_parser = clap::value_parser!(u32).range(1..=i64::from(MAX_YIELD_RADIUS)))]
         yield_radius: u32,
         /// Directory of {agents}_{density}_{id}.map/.scen pairs.
         #[arg(long)]

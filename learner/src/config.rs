@@ -6,6 +6,7 @@
 use std::path::{Path, PathBuf};
 
 use cpl_common::VertexRule;
+use cpl_common::transport::MAX_YIELD_RADIUS;
 use cpl_common::nets::{AgentNetConfig, MixerConfig};
 use serde::{Deserialize, Serialize};
 
@@ -629,8 +630,8 @@ impl TrainConfig {
                 return bad(format!("{name} = 0: expected at least 1"));
             }
         }
-        if !(1..=5).contains(&t.yield_radius) {
-            return bad(format!("train.yield_radius = {}: expected 1 to 5", t.yield_radius));
+        if !(1..=MAX_YIELD_RADIUS).contains(&t.yield_radius) {
+            return bad(format!("train.yield_radius = {}: expected 1 to {MAX_YIELD_RADIUS}", t.yield_radius));
         }
         if !(t.individual_td_weight >= 0.0 && t.individual_td_weight.is_finite()) {
             return bad(format!("train.individual_td_weight = {}: expected 0 or more", t.individual_td_weight));

@@ -107,6 +107,14 @@ def reaches(rows, source, target, blocked):
     return False
 
 
+def walled(cells, last, goals):
+    """(the agents on their goals at the last step, the stuck agents they wall in) for one team episode."""
+    arrived = [b for b in range(len(goals)) if last[b] == goals[b]]
+    blocked = {last[b] for b in arrived}
+    stuck = [a for a in range(len(goals)) if last[a] != goals[a]]
+    return arrived, [a for a in stuck if not reaches(cells, last[a], goals[a], blocked)]
+
+
 def report(team_dir, solo_dir, set_dir, label):
     team, solo = results(team_dir), results(solo_dir)
     rows = collections.defaultdict(collections.Counter)
@@ -123,14 +131,12 @@ def report(team_dir, solo_dir, set_dir, label):
                          f"(goal {s_goals[0]} against {goals[a]})")
             alone.append(s_solved)
         stuck = [a for a in range(n) if last[a] != goals[a]]
-        walled = 0
+        walled_in = 0
         if stuck:
             map_path = os.path.join(set_dir, map_file)
             if not os.path.exists(map_path):
                 sys.exit(f"{team_dir}: world {n}_{density}_{wid} names map {map_file}, which {set_dir} lacks")
-            cells = grid(map_path)
-            arrived = {last[b] for b in range(n) if last[b] == goals[b]}
-            walled = sum(not reaches(cells, last[a], goals[a], arrived) for a in stuck)
+            walled_in = len(walled(grid(map_path), last, goals)[1])
         for c in (rows[density], rows["all"]):
             c["n"] = n
             c["worlds"] += 1
@@ -143,8 +149,8 @@ def report(team_dir, solo_dir, set_dir, label):
             c["agents_alone"] += sum(alone)
             c["stuck"] += len(stuck)
             c["stuck_alone"] += sum(not alone[a] for a in stuck)
-            c["walled"] += walled
-            c["walled_worlds"] += walled > 0
+            c["walled"] += walled_in
+            c["walled_worlds"] += walled_in > 0
     print("label,density,worlds,team,solo_all,team_and_solo,team_only,solo_only,p_agent,p_agent_pow_n,"
           "stuck_agents,stuck_also_alone,walled,walled_worlds")
     for density in sorted(k for k in rows if k != "all") + ["all"]:

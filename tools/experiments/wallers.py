@@ -17,7 +17,7 @@ import os
 import sys
 
 from detours import grid
-from solo import reaches, results
+from solo import reaches, results, walled
 
 
 def main():
@@ -30,10 +30,8 @@ def main():
         if float(d) != float(density) or solved:
             continue
         cells = grid(os.path.join(set_dir, map_file))
-        arrived = [b for b in range(n) if last[b] == goals[b]]
-        for a in range(n):
-            if last[a] == goals[a] or reaches(cells, last[a], goals[a], {last[b] for b in arrived}):
-                continue
+        arrived, walled_in = walled(cells, last, goals)
+        for a in walled_in:
             c["walled"] += 1
             one = [b for b in arrived if reaches(cells, last[a], goals[a], {last[x] for x in arrived if x != b})]
             if not one:

@@ -11,9 +11,6 @@ use cpl_common::{Action, Env, Rng};
 
 use super::network::uniform;
 
-/// The widest radius: the observation window's reach (11 x 11 around the agent).
-pub const MAX_RADIUS: u32 = 5;
-
 /// The rule's per-agent counters for one episode.
 #[derive(Clone, Debug)]
 pub struct Yielder {
@@ -24,7 +21,7 @@ pub struct Yielder {
 }
 
 impl Yielder {
-    /// For a team of `agents`, fresh; `after` >= 1, `radius` in 1..=[`MAX_RADIUS`].
+    /// For a team of `agents`, fresh; `after` >= 1, `radius` in 1..=[`cpl_common::transport::MAX_YIELD_RADIUS`].
     pub fn new(after: u32, radius: u32, agents: usize) -> Yielder {
         Yielder { after, radius, crowded: vec![0; agents] }
     }

@@ -210,6 +210,10 @@ pub struct RunSpec {
     pub yield_radius: u32,
 }
 
+/// The widest `yield_radius`: the training window's reach (11 x 11 around
+/// the agent), so an agent could see every agent that makes it yield.
+pub const MAX_YIELD_RADIUS: u32 = 5;
+
 fn default_yield_radius() -> u32 {
     1
 }
@@ -251,8 +255,8 @@ impl RunSpec {
         if !(0.0..=1.0).contains(&self.explore_guide) {
             return Err(format!("explore_guide is {}: expected a fraction in [0, 1]", self.explore_guide));
         }
-        if !(1..=5).contains(&self.yield_radius) {
-            return Err(format!("yield_radius is {}: expected 1 to 5", self.yield_radius));
+        if !(1..=MAX_YIELD_RADIUS).contains(&self.yield_radius) {
+            return Err(format!("yield_radius is {}: expected 1 to {MAX_YIELD_RADIUS}", self.yield_radius));
         }
         Ok(())
     }
