@@ -15,6 +15,8 @@
 //!   Adam and gradient clipping.
 //! - [`episode`]: the compact episode record sent from actor to learner,
 //!   its recorder, and its boundary check.
+//! - [`blocking`]: which arrived agents stand in another's way (PRIMAL's
+//!   blocking penalty, a training option).
 //! - [`codec`]: the one binary encoding of an episode (replay file, replay
 //!   log, transports).
 //! - [`checkpoint`]: safetensors weights plus a JSON sidecar, written
@@ -23,6 +25,7 @@
 //!   traits, and the transports (in-process; iceoryx2 and gRPC behind the
 //!   `shm` and `grpc` features).
 
+pub mod blocking;
 pub mod checkpoint;
 pub mod codec;
 pub mod env;

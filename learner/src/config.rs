@@ -199,6 +199,16 @@ pub struct LearnConfig {
     pub yield_after: u32,
     /// See `yield_after`: 1 (the four neighbours) to 5 (the window's reach).
     pub yield_radius: u32,
+    /// PRIMAL's blocking penalty (Sartoretti et al. 2019; not the paper's;
+    /// 0: off): each step, an agent standing on its goal loses this much of
+    /// its individual reward for every agent within its window whose path
+    /// to its goal it cuts or lengthens by more than `blocking_slack` steps
+    /// (`cpl_common::blocking`). Charged by the learner as episodes arrive,
+    /// so actors and the wire are unchanged; the team reward is not
+    /// charged (a wall already costs the team its success).
+    pub blocking_penalty: f64,
+    /// See `blocking_penalty`: the detour that is no block (PRIMAL: 10).
+    pub blocking_slack: u32,
     /// Updates per collected environment step (of the whole team); the
     /// update-to-data ratio.
     pub updates_per_step: f64,
@@ -255,6 +265,8 @@ impl Default for LearnConfig {
             explore_guide: 0.0,
             yield_after: 0,
             yield_radius: 1,
+            blocking_penalty: 0.0,
+            blocking_slack: 10,
             updates_per_step: 0.05,
             publish_every: 10,
             bootstrap_on_goal: true,
@@ -636,6 +648,9 @@ impl TrainConfig {
         if !(t.individual_td_weight >= 0.0 && t.individual_td_weight.is_finite()) {
             return bad(format!("train.individual_td_weight = {}: expected 0 or more", t.individual_td_weight));
         }
+        if !(t.blocking_penalty >= 0.0 && t.blocking_penalty.is_finite()) {
+            return bad(format!("train.blocking_penalty = {}: expected 0 or more", t.blocking_penalty));
+        }
         if !(t.progress_reward >= 0.0 && t.progress_reward.is_finite()) {
             return bad(format!("train.progress_reward = {}: expected 0 or more", t.progress_reward));
         }
@@ -808,6 +823,7 @@ mod tests {
         assert!(err(&["train.n_step=99"]).contains("train.n_step = 99: expected 1 to 8"));
         assert!(err(&["train.progress_reward=-0.1"]).contains("train.progress_reward = -0.1: expected 0 or more"));
         assert!(err(&["train.progress_reward=nan"]).contains("train.progress_reward = NaN: expected 0 or more"));
+        assert!(err(&["train.blocking_penalty=-1"]).contains("train.blocking_penalty = -1: expected 0 or more"));
         let e = err(&["env.vertex_rule=first"]);
         assert!(e.starts_with("--set env.vertex_rule=first: ") && e.contains("`lowest-index`"), "{e}");
         let first = TrainConfig::load_with(Some(&file), &sets(&["env.vertex_rule=lowest-index"])).unwrap();

@@ -11,6 +11,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
+use cpl_common::blocking::{Blocking, BlockingRule};
 use cpl_common::checkpoint::{FORMAT, Sidecar, write_atomic, write_checkpoint};
 use cpl_common::transport::{Arrival, LogMark, Shutdown, Weights};
 use cpl_common::{AgentIndex, ObsLayout, Rng};
@@ -112,6 +113,10 @@ pub(crate) struct Run {
     last: UpdateStats,
     /// The latest episodes of the stage: success, length, CA.
     recent: VecDeque<(bool, usize, usize)>,
+    /// Scratch of `train.blocking_penalty`, and the (step, agent) rewards
+    /// it charged and the episodes it looked at in this invocation.
+    blocking: Blocking,
+    charged: (u64, u64),
     curve: String,
     started: Instant,
     seconds_before: f64,
@@ -148,7 +153,7 @@ impl Run {
     }
 
     /// Takes an episode in; true if the stage changed.
-    pub(crate) fn accept(&mut self, ep: cpl_common::episode::Episode) -> Result<bool> {
+    pub(crate) fn accept(&mut self, mut ep: cpl_common::episode::Episode) -> Result<bool> {
         if let Err(e) = ep.validate() {
             tracing::warn!(error = %e, "dropping an invalid episode");
             return Ok(false);
@@ -167,6 +172,12 @@ impl Run {
             self.recent.pop_front();
         }
         let (ep_stage, success) = (ep.stage, ep.success);
+        let t = &self.cfg.train;
+        if t.blocking_penalty > 0.0 {
+            let rule = BlockingRule { slack: t.blocking_slack, reach: (self.cfg.env.fov / 2) as u32 };
+            let n = ep.charge_blocking(t.blocking_penalty as f32, rule, &mut self.blocking);
+            self.charged = (self.charged.0 + n as u64, self.charged.1 + 1);
+        }
         let relabelled = if self.cfg.train.hindsight { ep.hindsight() } else { None };
         self.replay.push(ep)?;
         // A copy is derived data: one the replay refuses (it cannot, if
@@ -412,6 +423,8 @@ impl Run {
             batch: Batch::default(),
             last: UpdateStats::default(),
             recent: VecDeque::new(),
+            blocking: Blocking::default(),
+            charged: (0, 0),
             curve: String::new(),
             started: Instant::now(),
             seconds_before: progress.seconds,
@@ -486,6 +499,11 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
                     time_left = limits.left(&run).map_or("no limit".to_string(), clock),
                     "training"
                 );
+                if run.cfg.train.blocking_penalty > 0.0 {
+                    let (charged, episodes) = run.charged;
+                    let per_episode = format!("{:.2}", charged as f64 / episodes.max(1) as f64);
+                    tracing::info!(charged, episodes, per_episode, "blocking penalty, this invocation");
+                }
             }
             if run.owed() {
                 run.update()?;
@@ -870,6 +888,29 @@ mod tests {
             run.accept(solved.clone()).unwrap();
             assert_eq!(run.replay.len(), if on { 3 } else { 2 }, "a solved episode has no copy");
             assert_eq!((run.progress.episodes, run.progress.env_steps), (2, (failed.len() + solved.len()) as u64));
+        }
+    }
+
+    #[test]
+    fn the_blocking_penalty_is_charged_to_stored_individual_rewards() {
+        // No slack: on 8x8 worlds a path lengthened by more than 10 is rare.
+        let rule = BlockingRule { slack: 0, reach: 5 };
+        let counts = |e: &Episode| Blocking::default().counts(e, rule);
+        let walls = (1..).map(|seed| episode(2, 3, seed)).find(|e| counts(e).iter().any(|&n| n > 0)).unwrap();
+        for penalty in [0.0, 0.5] {
+            let mut cfg = config(&format!("blocking-{penalty}"));
+            cfg.train.blocking_penalty = penalty;
+            cfg.train.blocking_slack = 0;
+            let mut run = Run::open(cfg, Start::New).unwrap();
+            run.accept(episode(1, 1, 1)).unwrap();
+            run.accept(episode(1, 1, 2)).unwrap();
+            assert_eq!(run.curriculum.stage(), 2);
+            run.accept(walls.clone()).unwrap();
+            let stored = run.replay.iter().last().unwrap();
+            let expected: Vec<f32> =
+                walls.rewards.iter().zip(counts(&walls)).map(|(r, n)| r - penalty as f32 * n as f32).collect();
+            assert_eq!(stored.rewards, expected, "penalty {penalty}");
+            assert_eq!(stored.team_rewards, walls.team_rewards, "the team reward is not charged");
         }
     }
 
