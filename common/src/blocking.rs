@@ -96,20 +96,23 @@ impl Blocking {
                     if !near(&a) {
                         continue;
                     }
+                    // With every arrived agent but `a` as obstacles.
                     let c = pos[a] as usize;
                     self.avoid[c] = false;
                     let without = path_len(&ep.grid, &self.avoid, from, to, &mut self.dist, &mut self.queue);
                     self.avoid[c] = true;
-                    let blocks = walled > without.saturating_add(rule.slack) || {
+                    let mut blocks = walled > without.saturating_add(rule.slack);
+                    if !blocks {
+                        // PRIMAL's test: `a` the only agent obstacle.
                         for &o in self.arrived.iter().filter(|&&o| o != a) {
                             self.avoid[pos[o] as usize] = false;
                         }
                         let alone = path_len(&ep.grid, &self.avoid, from, to, &mut self.dist, &mut self.queue);
+                        blocks = alone > free.saturating_add(rule.slack);
                         for &o in &self.arrived {
                             self.avoid[pos[o] as usize] = true;
                         }
-                        alone > free.saturating_add(rule.slack)
-                    };
+                    }
                     row[a] += blocks as u32;
                 }
                 for &a in &self.arrived {
