@@ -68,6 +68,9 @@ impl Blocking {
                 continue;
             }
             let row = &mut out[(s - 1) * k..s * k];
+            for &a in &self.arrived {
+                self.avoid[pos[a] as usize] = true;
+            }
             for b in (0..k).filter(|&b| pos[b] != ep.goals[b]) {
                 let (from, to) = (pos[b], ep.goals[b]);
                 let (bx, by) = ep.grid.xy(from);
@@ -79,16 +82,10 @@ impl Blocking {
                     continue;
                 }
                 let free = self.to_goal[b][from as usize];
-                for &a in &self.arrived {
-                    self.avoid[pos[a] as usize] = true;
-                }
                 let walled = path_len(&ep.grid, &self.avoid, from, to, &mut self.dist, &mut self.queue);
                 // Fewer obstacles never lengthen a path, so if every arrived
                 // agent together costs `b` no more than the slack, no one does.
                 if walled <= free.saturating_add(rule.slack) {
-                    for &a in &self.arrived {
-                        self.avoid[pos[a] as usize] = false;
-                    }
                     continue;
                 }
                 for i in 0..self.arrived.len() {
@@ -115,9 +112,9 @@ impl Blocking {
                     }
                     row[a] += blocks as u32;
                 }
-                for &a in &self.arrived {
-                    self.avoid[pos[a] as usize] = false;
-                }
+            }
+            for &a in &self.arrived {
+                self.avoid[pos[a] as usize] = false;
             }
         }
         out

@@ -645,14 +645,14 @@ impl TrainConfig {
         if !(1..=MAX_YIELD_RADIUS).contains(&t.yield_radius) {
             return bad(format!("train.yield_radius = {}: expected 1 to {MAX_YIELD_RADIUS}", t.yield_radius));
         }
-        if !(t.individual_td_weight >= 0.0 && t.individual_td_weight.is_finite()) {
-            return bad(format!("train.individual_td_weight = {}: expected 0 or more", t.individual_td_weight));
-        }
-        if !(t.blocking_penalty >= 0.0 && t.blocking_penalty.is_finite()) {
-            return bad(format!("train.blocking_penalty = {}: expected 0 or more", t.blocking_penalty));
-        }
-        if !(t.progress_reward >= 0.0 && t.progress_reward.is_finite()) {
-            return bad(format!("train.progress_reward = {}: expected 0 or more", t.progress_reward));
+        for (name, v) in [
+            ("train.individual_td_weight", t.individual_td_weight),
+            ("train.blocking_penalty", t.blocking_penalty),
+            ("train.progress_reward", t.progress_reward),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                return bad(format!("{name} = {v}: expected 0 or more"));
+            }
         }
         let counted = r.seq_len - r.burn_in;
         if !(1..=counted).contains(&t.n_step) {
