@@ -35,6 +35,10 @@ pub struct Sidecar {
     /// cell (absent where it does not).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub heuristic_vector: bool,
+    /// Whether the vector input says the agent's last move was stopped
+    /// (absent where it does not).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub stopped_vector: bool,
     pub model: AgentNetConfig,
     /// The learner's own state (counters, curriculum, the config as TOML).
     pub learner: serde_json::Value,
@@ -52,6 +56,7 @@ impl Sidecar {
             index_width: self.agents,
             heuristic_channels: self.heuristic_channels,
             heuristic_vector: self.heuristic_vector,
+            stopped_vector: self.stopped_vector,
         }
     }
 }
@@ -190,6 +195,7 @@ mod tests {
             fov: 3,
             heuristic_channels: name.contains("heuristic"),
             heuristic_vector: name.contains("vector"),
+            stopped_vector: name.contains("stopped"),
             model: AgentNetConfig::cpu(),
             learner: serde_json::Value::Null,
             weights_crc32: None,
@@ -206,10 +212,13 @@ mod tests {
         assert!(layout.heuristic_channels && !layout.heuristic_vector);
         let path = checkpoint("heuristic-vector", &[1.0]);
         let layout = read_sidecar(&path).unwrap().layout();
-        assert!(layout.heuristic_channels && layout.heuristic_vector);
+        assert!(layout.heuristic_channels && layout.heuristic_vector && !layout.stopped_vector);
+        let path = checkpoint("stopped", &[1.0]);
+        let layout = read_sidecar(&path).unwrap().layout();
+        assert!(!layout.heuristic_channels && layout.stopped_vector);
         let path = checkpoint("paper", &[1.0]);
         let text = std::fs::read_to_string(sidecar_path(&path)).unwrap();
-        assert!(!text.contains("heuristic"), "the paper's sidecars stay as they were: {text}");
+        assert!(!text.contains("heuristic") && !text.contains("stopped"), "the paper's sidecars stay as they were: {text}");
         let sidecar = read_sidecar(&path).unwrap();
         assert_eq!(sidecar.layout(), ObsLayout::new(3, 1));
     }

@@ -133,6 +133,15 @@ pub enum Outcome {
     Blocked,
 }
 
+impl Outcome {
+    /// Asked to move and did not: what the observation's `stopped` entry
+    /// says (cpl_common::obs). A replay tells it from the action and the
+    /// positions alone.
+    pub fn stopped(self) -> bool {
+        matches!(self, Outcome::Illegal | Outcome::Blocked)
+    }
+}
+
 /// The team's view of one step.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Step {

@@ -152,6 +152,20 @@ impl Episode {
         &self.rewards[t * k..(t + 1) * k]
     }
 
+    /// Per agent, at timestep `t` (`0..=T`): was its last move stopped
+    /// ([`crate::Outcome::stopped`]: it asked to move at step `t - 1` and is
+    /// where it was)? None is at `t = 0`. Fills `out`, one entry per agent.
+    pub fn stopped_at(&self, t: usize, out: &mut Vec<bool>) {
+        out.clear();
+        if t == 0 {
+            out.resize(self.num_agents(), false);
+            return;
+        }
+        let (before, now) = (self.positions_at(t - 1), self.positions_at(t));
+        let asked = self.actions_at(t - 1).iter().map(|&a| a != Action::Stay);
+        out.extend(asked.zip(before.iter().zip(now)).map(|(asked, (p, q))| asked && p == q));
+    }
+
     /// CA of the episode: the moves another agent stopped, one per agent
     /// and step (a legal move whose agent did not change cell).
     pub fn blocked_moves(&self) -> usize {

@@ -49,6 +49,15 @@
 //! fails oscillates between two cells, so at least one of its moves goes
 //! against its own cell's channels (docs/learning.md).
 //!
+//! With [`ObsLayout::stopped_vector`] on (not in the paper) one entry comes
+//! just before `arrived`: 1.0 when the agent's last action was a move that
+//! did not happen (another agent stopped it; [`crate::Outcome::Blocked`]),
+//! 0.0 otherwise and at an episode's first step. [`Observer::encode`]
+//! writes 0.0 there and [`Observer::encode_stopped`] sets it. Two agents
+//! asking for one cell see the same window step after step; without it a
+//! greedy network asks again forever (docs/learning.md, "Greedy
+//! standoffs").
+//!
 //! The `arrived` entry is not in the paper's list. Table I pays +20 only for
 //! the *first* arrival, so without it an agent next to its goal cannot tell
 //! a +20 step from a -0.3 one: its value is not a function of what it sees.
@@ -72,7 +81,7 @@ pub const HEURISTIC_CHANNELS: usize = 4;
 /// the vector entries). Actor and learner must render alike, so an actor
 /// process of another encoding is refused at join; bump it with any change
 /// to [`Observer`]'s output.
-pub const ENCODING_VERSION: u32 = 3;
+pub const ENCODING_VERSION: u32 = 4;
 /// Window channel of the other agents.
 pub const OTHER_AGENTS_CHANNEL: usize = 1;
 /// Window channel of the other agents' goals.
@@ -103,6 +112,10 @@ pub struct ObsLayout {
     /// agent's own cell (not in the paper; see the module docs).
     #[serde(default)]
     pub heuristic_vector: bool,
+    /// Whether the vector input says that the agent's last move was stopped
+    /// (not in the paper; see the module docs).
+    #[serde(default)]
+    pub stopped_vector: bool,
 }
 
 impl Default for ObsLayout {
@@ -114,7 +127,7 @@ impl Default for ObsLayout {
 impl ObsLayout {
     /// The paper's window (no heuristic channels).
     pub fn new(fov: usize, index_width: usize) -> ObsLayout {
-        ObsLayout { fov, index_width, heuristic_channels: false, heuristic_vector: false }
+        ObsLayout { fov, index_width, heuristic_channels: false, heuristic_vector: false, stopped_vector: false }
     }
 
     /// Channels of an agent window.
@@ -130,7 +143,13 @@ impl ObsLayout {
     /// Entries of the vector input before the one-hot index; `arrived` is
     /// the last of them.
     pub fn vector_base(&self) -> usize {
-        VECTOR_BASE + if self.heuristic_vector { HEURISTIC_CHANNELS } else { 0 }
+        VECTOR_BASE + if self.heuristic_vector { HEURISTIC_CHANNELS } else { 0 } + self.stopped_vector as usize
+    }
+
+    /// Where the `stopped` entry sits in the vector input, if it has one:
+    /// just before `arrived`.
+    pub fn stopped_entry(&self) -> Option<usize> {
+        self.stopped_vector.then(|| self.vector_base() - 2)
     }
 
     /// Floats per agent vector input.
@@ -170,6 +189,8 @@ pub enum ObsError {
     IndexWidth { agents: usize, width: usize },
     #[error("{positions} positions but {arrived} arrived flags")]
     Arrived { positions: usize, arrived: usize },
+    #[error("{agents} agents' vector inputs but {stopped} stopped flags")]
+    Stopped { agents: usize, stopped: usize },
     #[error("{positions} positions but {goals} goals")]
     Agents { positions: usize, goals: usize },
 }
@@ -507,6 +528,9 @@ impl Observer {
                 }
             }
             let base = lay.vector_base();
+            if let Some(at) = lay.stopped_entry() {
+                v[at] = 0.0;
+            }
             v[base - 1] = if arrived[i] { 1.0 } else { 0.0 };
             let onehot = &mut v[base..];
             onehot.fill(0.0);
@@ -518,6 +542,21 @@ impl Observer {
             let padded = (self.ys[i] as usize + r) * pw + self.xs[i] as usize + r;
             self.occupant[padded] = NONE;
             self.agent_map[padded] = 0.0;
+        }
+        Ok(())
+    }
+
+    /// Sets the `stopped` entry of the vector inputs [`Observer::encode`]
+    /// rendered (`stopped[i]`: agent `i`'s last move was stopped); nothing
+    /// to do for a layout without it, so callers need not ask.
+    pub fn encode_stopped(&self, stopped: &[bool], vectors: &mut [f32]) -> Result<(), ObsError> {
+        let Some(at) = self.layout.stopped_entry() else { return Ok(()) };
+        let len = self.layout.vector_len();
+        if vectors.len() != stopped.len() * len {
+            return Err(ObsError::Stopped { agents: vectors.len() / len, stopped: stopped.len() });
+        }
+        for (v, &s) in vectors.chunks_exact_mut(len).zip(stopped) {
+            v[at] = if s { 1.0 } else { 0.0 };
         }
         Ok(())
     }

@@ -144,6 +144,34 @@ fn the_heuristic_vector_is_the_window_centre_of_the_heuristic_channels() {
 }
 
 #[test]
+fn the_stopped_entry_sits_before_arrived_and_is_set_apart_from_encode() {
+    use cpl_common::{Env, Instance, Outcome};
+    // Two agents asking for the free cell between them: both are stopped.
+    let g = Grid::from_ascii(&["...", "..."]);
+    let lay = ObsLayout { stopped_vector: true, ..ObsLayout::new(3, 2) };
+    assert_eq!((lay.vector_base(), lay.vector_len(), lay.stopped_entry()), (VECTOR_BASE + 1, 7, Some(3)));
+    assert_eq!(ObsLayout::new(3, 2).stopped_entry(), None);
+    let mut env = Env::new(&Instance::from_xy(g.clone(), &[(0, 0), (2, 0)], &[(0, 1), (2, 1)]), 10);
+    env.step(&[Action::Right, Action::Left]);
+    assert_eq!(env.outcomes(), [Outcome::Blocked, Outcome::Blocked]);
+    let mut obs = Observer::new(&g, lay).unwrap();
+    let mut w = vec![0.0; 2 * lay.window_len()];
+    let mut v = vec![f32::NAN; 2 * lay.vector_len()];
+    obs.encode(env.positions(), env.goals(), env.arrived(), AgentIndex::OneHot, &mut w, &mut v).unwrap();
+    // [ux, uy, dist, stopped, arrived, index...]: encode leaves it at 0.
+    assert_eq!(&v[3..7], &[0.0, 0.0, 1.0, 0.0]);
+    let stopped: Vec<bool> = env.outcomes().iter().map(|o| o.stopped()).collect();
+    obs.encode_stopped(&stopped, &mut v).unwrap();
+    assert_eq!((&v[3..7], &v[10..14]), (&[1.0, 0.0, 1.0, 0.0][..], &[1.0, 0.0, 0.0, 1.0][..]));
+    assert_eq!(obs.encode_stopped(&[true], &mut v), Err(ObsError::Stopped { agents: 2, stopped: 1 }));
+    // Without the entry there is nothing to set.
+    let plain = Observer::new(&g, ObsLayout::new(3, 2)).unwrap();
+    let mut untouched = vec![0.5; 2 * ObsLayout::new(3, 2).vector_len()];
+    plain.encode_stopped(&[true, true], &mut untouched).unwrap();
+    assert!(untouched.iter().all(|&x| x == 0.5));
+}
+
+#[test]
 fn following_the_heuristic_walks_a_shortest_path() {
     use cpl_common::{Rng, WorldSpec};
     for seed in 0..10 {

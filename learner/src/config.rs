@@ -47,6 +47,12 @@ pub struct EnvConfig {
     /// cell, read by the network past its convolutions (not in the paper;
     /// off: the paper's vector). See cpl_common::obs.
     pub heuristic_vector: bool,
+    /// One more vector entry: 1.0 when the agent's last move was stopped by
+    /// another agent (not in the paper; off: the paper's vector). A branch
+    /// (`--branch`) may turn it on over a checkpoint without it: the entry's
+    /// weights start at zero, so the network acts as before until it learns
+    /// to read it. See cpl_common::obs.
+    pub stopped_vector: bool,
     /// How two or more agents asking for one cell are settled: "stop-all"
     /// (all stay) or "lowest-index" (the lowest-indexed may enter, as in
     /// PRIMAL's one-agent-at-a-time steps). The paper does not say. See
@@ -65,6 +71,7 @@ impl Default for EnvConfig {
             fov: 11,
             heuristic_channels: false,
             heuristic_vector: false,
+            stopped_vector: false,
             vertex_rule: VertexRule::StopAll,
         }
     }

@@ -394,6 +394,8 @@ impl Replay {
         let mut observer = Observer::new(&oldest.grid, lay)?;
         // Which agents have stood on their goal by the timestep rendered.
         let mut arrived = vec![false; k];
+        // Whose last move was stopped, where the layout shows it.
+        let mut stopped = Vec::with_capacity(k);
         // Each agent's shortest-path distances to its goal, for the progress
         // reward; a row's k tables are filled from its episode's grid.
         let shaping = spec.progress_reward != 0.0;
@@ -447,6 +449,10 @@ impl Replay {
                         &mut out.windows[slot * k * win..(slot + 1) * k * win],
                         &mut out.vectors[slot * k * vec..(slot + 1) * k * vec],
                     )?;
+                    if lay.stopped_vector {
+                        episode.stopped_at(time, &mut stopped);
+                        observer.encode_stopped(&stopped, &mut out.vectors[slot * k * vec..(slot + 1) * k * vec])?;
+                    }
                     observer.encode_state(
                         positions,
                         &episode.goals,

@@ -226,11 +226,19 @@ fn is_hosting_key(key: &str) -> bool {
 }
 
 /// Keys that set the shapes of the networks' inputs and layers: a branch
-/// cannot change them, since the checkpoint's tensors would not fit.
+/// cannot change them, since the checkpoint's tensors would not fit, with
+/// one exception: it may turn `env.stopped_vector` on (see
+/// [`crate::trainer::add_stopped_entry`]).
 fn is_shape_key(key: &str) -> bool {
     key.starts_with("model.")
         || key.starts_with("mixer.")
-        || ["env.size", "env.agents", "env.fov", "env.heuristic_channels", "env.heuristic_vector"].contains(&key)
+        || ["env.size", "env.agents", "env.fov", "env.heuristic_channels", "env.heuristic_vector", "env.stopped_vector"]
+            .contains(&key)
+}
+
+/// The shape change a branch may make: a first layer widened by a zero column.
+fn is_widening(key: &str, is: &str) -> bool {
+    key == "env.stopped_vector" && is == "true"
 }
 
 fn leaves(prefix: &str, v: &toml::Value, out: &mut std::collections::BTreeMap<String, String>) {
@@ -278,7 +286,7 @@ pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8, br
         let change = format!("{key} {was} -> {is}");
         if BUDGET_KEYS.contains(&key.as_str()) || (stage < 3 && is_stage_three_key(key)) {
             applied.push(change);
-        } else if branch && !is_shape_key(key) {
+        } else if branch && (!is_shape_key(key) || is_widening(key, is)) {
             branched.push(change);
         } else {
             refused.push(change);

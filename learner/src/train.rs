@@ -84,6 +84,7 @@ pub(crate) fn layout(cfg: &TrainConfig) -> ObsLayout {
         index_width: env.agents,
         heuristic_channels: env.heuristic_channels,
         heuristic_vector: env.heuristic_vector,
+        stopped_vector: env.stopped_vector,
     }
 }
 
@@ -315,6 +316,7 @@ impl Run {
             fov: self.cfg.env.fov,
             heuristic_channels: self.cfg.env.heuristic_channels,
             heuristic_vector: self.cfg.env.heuristic_vector,
+            stopped_vector: self.cfg.env.stopped_vector,
             model: self.cfg.model.clone(),
             learner: serde_json::to_value(&state).context("learner state to JSON")?,
             weights_crc32: None,
@@ -385,8 +387,14 @@ impl Run {
             let (sidecar, bytes) = cpl_common::checkpoint::read_checkpoint(&ckpt)?;
             let state = LearnerState::of(&sidecar, &ckpt)?;
             cfg = crate::run_dir::reconcile(&state.config, cfg, &ckpt, sidecar.stage, start == Start::Branch)?;
-            let tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+            let mut tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
                 .with_context(|| format!("{}: not a safetensors file", ckpt.display()))?;
+            if lay != sidecar.layout() {
+                // `reconcile` lets a branch through only to add the stopped entry.
+                let widened = crate::trainer::add_stopped_entry(&mut tensors, sidecar.layout(), lay)
+                    .with_context(|| format!("branching from {}", ckpt.display()))?;
+                tracing::warn!(tensors = widened, "branching: the vector input gains the stopped entry, its weights zero");
+            }
             curriculum = state.curriculum;
             curriculum.rebudget(&cfg.curriculum);
             progress = state.progress;

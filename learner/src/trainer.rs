@@ -96,10 +96,10 @@ fn zero_stage_two_inputs(vars: &VarMap, layout: ObsLayout) -> Result<()> {
         let keep = Tensor::from_vec(keep, shape, w.device())?;
         w.set(&w.as_tensor().broadcast_mul(&keep)?)
     };
-    // The vector input comes last: [features..., ux, uy, dist, (heuristic...), arrived, index...].
+    // The vector input comes last: [features..., ux, uy, dist, (heuristic...), (stopped), arrived, index...].
     let fc = get(format!("{AGENT}.fc.weight"))?;
     let (_, inputs) = fc.dims2()?;
-    let first = inputs - layout.vector_len() + layout.vector_base() - 1;
+    let first = inputs - layout.vector_len() + layout.stopped_entry().unwrap_or(layout.vector_base() - 1);
     keep_where(fc, (0..inputs).map(|i| if i < first { 1.0 } else { 0.0 }).collect(), &[1, inputs])?;
     // Window channels 1 and 2 in the first convolution, [out, channel, k, k].
     let conv = get(format!("{AGENT}.conv1.weight"))?;
@@ -110,6 +110,31 @@ fn zero_stage_two_inputs(vars: &VarMap, layout: ObsLayout) -> Result<()> {
     let others = [OTHER_AGENTS_CHANNEL, OTHER_GOALS_CHANNEL];
     let keep = (0..channels).map(|c| if others.contains(&c) { 0.0 } else { 1.0 }).collect();
     keep_where(conv, keep, &[1, channels, 1, 1])
+}
+
+/// Fits checkpoint tensors written for layout `from` to `to`, which adds the
+/// `stopped` vector entry and is otherwise the same: a zero column goes
+/// into the first layer's weights (and Adam's moments of them, online and
+/// target alike) where the entry enters, so the network computes what it did.
+/// Returns how many tensors were widened.
+pub fn add_stopped_entry(tensors: &mut HashMap<String, Tensor>, from: ObsLayout, to: ObsLayout) -> Result<usize> {
+    if from.stopped_vector || (ObsLayout { stopped_vector: true, ..from }) != to {
+        candle_core::bail!("adding the stopped entry: layout {from:?} does not become {to:?} by it alone");
+    }
+    let name = format!("{AGENT}.fc.weight");
+    let mut widened = 0;
+    for (key, t) in tensors.iter_mut().filter(|(key, t)| key.ends_with(&name) && t.rank() == 2) {
+        let (rows, cols) = t.dims2()?;
+        let Some(features) = cols.checked_sub(from.vector_len()) else {
+            candle_core::bail!("checkpoint tensor '{key}' has {cols} inputs, fewer than the vector's {}", from.vector_len())
+        };
+        // The entry goes where `arrived` was, which moves one to the right.
+        let at = features + to.stopped_entry().expect("checked above");
+        let zeros = Tensor::zeros((rows, 1), t.dtype(), t.device())?;
+        *t = Tensor::cat(&[&t.narrow(1, 0, at)?, &zeros, &t.narrow(1, at, cols - at)?], 1)?;
+        widened += 1;
+    }
+    Ok(widened)
 }
 
 /// Copies every variable of `from` into the same-named one of `to`.
@@ -392,7 +417,8 @@ mod tests {
     #[test]
     fn a_fresh_network_ignores_the_inputs_stage_one_never_sets_unless_told_not_to() {
         // The paper's vector, and one with the heuristic entries before `arrived`.
-        for layout in [ObsLayout::new(5, 3), ObsLayout { heuristic_vector: true, ..ObsLayout::new(5, 3) }] {
+        let heuristic = ObsLayout { heuristic_vector: true, ..ObsLayout::new(5, 3) };
+        for layout in [ObsLayout::new(5, 3), heuristic, ObsLayout { stopped_vector: true, ..heuristic }] {
             fresh_network_ignores_unseen_inputs(layout);
         }
     }
@@ -447,9 +473,12 @@ mod tests {
         assert_eq!(q(1.0, false), base, "the arrived flag starts without effect");
         assert_eq!(q(1.0, true), base, "so does the one-hot index");
         assert_eq!(q_with(&window(true), 1.0, true), base, "and so do other agents and their goals in view");
+        if let Some(at) = layout.stopped_entry() {
+            assert_eq!(q_moved(&trainer, &windows, 0.0, false, Some(at)), base, "and the stopped entry");
+        }
         // The inputs stage 1 sets do matter (the test would pass on a dead
         // network otherwise): the distance, and the heuristic entries.
-        for entry in 2..base_len - 1 {
+        for entry in 2..layout.stopped_entry().unwrap_or(base_len - 1) {
             let moved = q_moved(&trainer, &windows, 0.0, false, Some(entry));
             assert_ne!(moved, base, "vector entry {entry} is one stage 1 sets");
         }
@@ -458,5 +487,43 @@ mod tests {
         assert_ne!(q_of(&random, &windows, 1.0, false), base, "random weights for the arrived flag");
         assert_ne!(q_of(&random, &windows, 0.0, true), base, "and for the index");
         assert_ne!(q_of(&random, &window(true), 0.0, false), base, "and for other agents in view");
+    }
+
+    #[test]
+    fn a_branch_that_adds_the_stopped_entry_computes_what_its_checkpoint_did() {
+        let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
+        let plain = ObsLayout { heuristic_vector: true, ..ObsLayout::new(5, 3) };
+        let with = ObsLayout { stopped_vector: true, ..plain };
+        let trainer = |layout, seed| {
+            let learn = LearnConfig { seed, zero_unseen_inputs: false, ..LearnConfig::default() };
+            Trainer::new(&model, &MixerConfig::default(), layout, (6, 6), learn).unwrap()
+        };
+        let old = trainer(plain, 1);
+        let mut saved: HashMap<String, Tensor> = old.checkpoint_tensors().unwrap().into_iter().collect();
+        assert!(add_stopped_entry(&mut saved.clone(), with, plain).is_err(), "an entry is not taken away");
+        assert!(add_stopped_entry(&mut saved.clone(), plain, ObsLayout { fov: 7, ..with }).is_err(), "nor a window");
+        // The online and target weights, and Adam's two moments of them.
+        assert_eq!(add_stopped_entry(&mut saved, plain, with).unwrap(), 4);
+        let mut new = trainer(with, 2);
+        new.restore(&saved, 2, 0).unwrap();
+        let dev = Device::Cpu;
+        let n = 4;
+        let windows = Tensor::randn(0f32, 1.0, (n, plain.channels(), 5, 5), &dev).unwrap();
+        let vectors = Tensor::randn(0f32, 1.0, (n, plain.vector_len()), &dev).unwrap();
+        let q = |t: &Trainer, v: &Tensor| {
+            let state = t.agent.net.initial_state(n, &dev).unwrap();
+            t.agent.net.step(&windows, v, &state).unwrap().0.to_vec2::<f32>().unwrap()
+        };
+        let before = q(&old, &vectors);
+        let at = with.stopped_entry().unwrap();
+        for stopped in [0.0f32, 1.0] {
+            let entry = Tensor::full(stopped, (n, 1), &dev).unwrap();
+            let tail = vectors.narrow(1, at, plain.vector_len() - at).unwrap();
+            let widened = Tensor::cat(&[&vectors.narrow(1, 0, at).unwrap(), &entry, &tail], 1).unwrap();
+            let after = q(&new, &widened);
+            for (a, b) in after.iter().flatten().zip(before.iter().flatten()) {
+                assert!((a - b).abs() < 1e-5, "stopped {stopped}: {a} against {b}");
+            }
+        }
     }
 }

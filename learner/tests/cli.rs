@@ -155,6 +155,33 @@ fn a_tiny_run_with_heuristic_channels_and_dueling_heads_plays_trains_and_keeps_t
     assert!(progress(&out, "updates").as_u64().unwrap() > 0, "the trainer ran on the wider windows");
 }
 
+/// A branch may add the `stopped` vector entry to a network trained without
+/// it (a zero column in the first layer), trains on with it and keeps it in
+/// the sidecar; it cannot take the entry away again.
+#[test]
+fn a_branch_adds_the_stopped_entry_and_cannot_take_it_away() {
+    let d = tmp("stopped");
+    let (cfg, out) = tiny_config(&d, "tiny.toml", "stage1_episodes = 6\nstage2_episodes = 4\nlast_stage = 2", "");
+    let o = learner(&["train", "--config", cfg.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let updates = progress(&out, "updates").as_u64().unwrap();
+    let on = ["--set", "env.stopped_vector=true", "--set", "curriculum.stage2_episodes=8"];
+    let o = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
+        .args([&["train", "--config", cfg.to_str().unwrap(), "--resume", "--branch"][..], &on].concat())
+        .env("RUST_LOG", "info")
+        .output()
+        .unwrap();
+    let log = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && log.contains("gains the stopped entry") && log.contains("tensors=4"), "{log}");
+    let sidecar: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
+    assert_eq!(sidecar["stopped_vector"], true, "{sidecar}");
+    assert!(progress(&out, "updates").as_u64().unwrap() > updates, "the trainer ran on the wider vector");
+    let off = ["--set", "env.stopped_vector=false", "--set", "curriculum.stage2_episodes=12"];
+    let e = stderr_of(&[&["train", "--config", cfg.to_str().unwrap(), "--resume", "--branch"][..], &off].concat());
+    assert!(e.contains("--branch cannot change env.stopped_vector true -> false"), "{e}");
+}
+
 #[test]
 fn the_time_limit_counts_this_invocation_and_the_config_the_run() {
     let d = tmp("limit");

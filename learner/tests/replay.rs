@@ -87,6 +87,8 @@ fn play(instance: &Instance, max_steps: u32, greed: f64, seed: u64, spec: &Sampl
         let mut s = vec![0.0; STATE_CHANNELS * env.grid().num_cells()];
         let mut m = vec![false; k * Action::COUNT];
         observer.encode(env.positions(), env.goals(), env.arrived(), spec.index, &mut w, &mut v).unwrap();
+        let stopped: Vec<bool> = env.outcomes().iter().map(|o| o.stopped()).collect();
+        observer.encode_stopped(&stopped, &mut v).unwrap();
         observer.encode_state(env.positions(), env.goals(), &mut s).unwrap();
         env.legal_actions_into(&mut m);
         played.windows.push(w);
@@ -131,7 +133,20 @@ fn idle(grid: Grid, agents: usize, steps: u32, version: u64) -> Episode {
 
 #[test]
 fn sampled_rows_are_what_the_actor_saw() {
-    let spec = spec(16, 3, 6);
+    sampled_rows_are_what_the_actor_saw_with(ObsLayout::new(11, 8));
+}
+
+/// The same with every optional input on, the `stopped` entry among them,
+/// which the replay tells from actions and positions and the actor from the
+/// environment's outcomes.
+#[test]
+fn sampled_rows_are_what_the_actor_saw_with_every_optional_input() {
+    let lay = ObsLayout { heuristic_channels: true, heuristic_vector: true, stopped_vector: true, ..ObsLayout::new(11, 8) };
+    sampled_rows_are_what_the_actor_saw_with(lay);
+}
+
+fn sampled_rows_are_what_the_actor_saw_with(layout: ObsLayout) {
+    let spec = SampleSpec { layout, ..spec(16, 3, 6) };
     let t = spec.burn_in + spec.seq_len;
     let mut played = HashMap::new();
     let mut replay = Replay::new(100);
@@ -144,6 +159,11 @@ fn sampled_rows_are_what_the_actor_saw() {
     }
     let solved = played.values().filter(|p| p.episode.success).count();
     assert!((2..=10).contains(&solved), "both endings are exercised: {solved} of 12 solved");
+    if let Some(at) = layout.stopped_entry() {
+        let entries = played.values().flat_map(|p| &p.vectors).flat_map(|v| v.chunks_exact(layout.vector_len()));
+        let stopped = entries.filter(|v| v[at] == 1.0).count();
+        assert!(stopped > 0, "some agent's move was stopped");
+    }
 
     let (k, win, vec, state) = (4, spec.layout.window_len(), spec.layout.vector_len(), STATE_CHANNELS * 14 * 12);
     let mut out = Batch::default();

@@ -21,6 +21,9 @@ pub struct NetworkDriver {
     steps: u32,
     windows: Vec<f32>,
     vectors: Vec<f32>,
+    /// Per agent: was its last move stopped (the observation's `stopped`
+    /// entry, where the layout has it).
+    stopped: Vec<bool>,
     q: Vec<f32>,
 }
 
@@ -49,6 +52,7 @@ impl NetworkDriver {
             steps: 0,
             windows: Vec::new(),
             vectors: Vec::new(),
+            stopped: Vec::new(),
             q: Vec::new(),
         })
     }
@@ -92,6 +96,11 @@ impl NetworkDriver {
         self.vectors.resize(k * lay.vector_len(), 0.0);
         let observer = self.observer.as_mut().expect("reset before q_values");
         observer.encode(env.positions(), env.goals(), env.arrived(), index, &mut self.windows, &mut self.vectors)?;
+        if lay.stopped_vector {
+            self.stopped.clear();
+            self.stopped.extend(env.outcomes().iter().map(|o| o.stopped()));
+            observer.encode_stopped(&self.stopped, &mut self.vectors)?;
+        }
         let w = Tensor::from_slice(&self.windows, (k, lay.channels(), lay.fov, lay.fov), &self.device)?;
         let v = Tensor::from_slice(&self.vectors, (k, lay.vector_len()), &self.device)?;
         let state = self.state.as_ref().expect("reset before q_values");
