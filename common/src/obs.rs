@@ -56,7 +56,7 @@
 //! writes 0.0 there and [`Observer::encode_stopped`] sets it. Two agents
 //! asking for one cell see the same window step after step; without it a
 //! greedy network asks again forever (docs/learning.md, "Greedy
-//! standoffs").
+//! standoffs"; the entry measured: "Standoffs seen from inside").
 //!
 //! The `arrived` entry is not in the paper's list. Table I pays +20 only for
 //! the *first* arrival, so without it an agent next to its goal cannot tell

@@ -51,7 +51,9 @@ pub struct EnvConfig {
     /// another agent (not in the paper; off: the paper's vector). A branch
     /// (`--branch`) may turn it on over a checkpoint without it: the entry's
     /// weights start at zero, so the network acts as before until it learns
-    /// to read it. See cpl_common::obs.
+    /// to read it. Branched from the shipped run's stage 2 with the blocking
+    /// penalty, four seeds: +7.75 greedy validation worlds of 400, a tie at
+    /// epsilon 0.05 (docs/learning.md). See cpl_common::obs.
     pub stopped_vector: bool,
     /// How two or more agents asking for one cell are settled: "stop-all"
     /// (all stay) or "lowest-index" (the lowest-indexed may enter, as in

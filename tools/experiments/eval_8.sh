@@ -8,7 +8,9 @@
 # MODE is greedy, eps (epsilon 0.05, the paper's acting epsilon), r24
 # (greedy, LSTM states afresh every 24 steps), eps-r24, unN (greedy with
 # --unstick N) or eps-unN; the default is greedy and eps. A mode ending
-# in -li (greedy-li, eps-li, un4-li) runs with --vertex-rule lowest-index.
+# in -li (greedy-li, eps-li, un4-li) runs with --vertex-rule lowest-index;
+# y4r5 is greedy with the evaluation yield rule (--yield-after 4
+# --yield-radius 5).
 # The validation sets are made with `cpl-actor generate --agents 8 --seed
 # 4242 --density D` (D = 0, 0.1, 0.2, 0.3; 100 worlds each); the PICO set
 # (../shared/benchmarks/pico-20x20, --agents 8) is for the final table
@@ -32,7 +34,8 @@ for mode in "${modes[@]}"; do
         eps-r24) args=(--epsilon 0.05 --lstm-reset 24) ;;
         eps-un*) args=(--epsilon 0.05 --unstick "${base#eps-un}") ;;
         un*) args=(--unstick "${base#un}") ;;
-        *) echo "eval_8.sh: unknown mode '$mode' (greedy, eps, r24, eps-r24, unN, eps-unN, each with or without -li)" >&2; exit 2 ;;
+        y4r5) args=(--yield-after 4 --yield-radius 5) ;;
+        *) echo "eval_8.sh: unknown mode '$mode' (greedy, eps, r24, eps-r24, unN, eps-unN, y4r5, each with or without -li)" >&2; exit 2 ;;
     esac
     out="$root/$label-$set_name-$mode"
     cpl-actor eval --policy "checkpoint:$net" --instances "$set_dir" --agents 8 "${args[@]}" \
