@@ -51,8 +51,9 @@
 //!
 //! With [`ObsLayout::stopped_vector`] on (not in the paper) one entry comes
 //! just before `arrived`: 1.0 when the agent's last action was a move that
-//! did not happen (another agent stopped it; [`crate::Outcome::Blocked`]),
-//! 0.0 otherwise and at an episode's first step. [`Observer::encode`]
+//! did not happen ([`crate::Outcome::stopped`]: another agent stopped it,
+//! as the actors' masks leave no illegal move), 0.0 otherwise and at an
+//! episode's first step. [`Observer::encode`]
 //! writes 0.0 there and [`Observer::encode_stopped`] sets it. Two agents
 //! asking for one cell see the same window step after step; without it a
 //! greedy network asks again forever (docs/learning.md, "Greedy
