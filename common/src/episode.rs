@@ -154,7 +154,7 @@ impl Episode {
 
     /// Per agent, at timestep `t` (`0..=T`): was its last move stopped
     /// ([`crate::Outcome::stopped`]: it asked to move at step `t - 1` and is
-    /// where it was)? None is at `t = 0`. Fills `out`, one entry per agent.
+    /// where it was)? No agent is at `t = 0`. Fills `out`, one entry per agent.
     pub fn stopped_at(&self, t: usize, out: &mut Vec<bool>) {
         out.clear();
         if t == 0 {
