@@ -395,7 +395,7 @@ impl Replay {
         // Which agents have stood on their goal by the timestep rendered.
         let mut arrived = vec![false; k];
         // Whose last move was stopped, where the layout shows it.
-        let mut stopped = Vec::with_capacity(k);
+        let mut stopped = Vec::new();
         // Each agent's shortest-path distances to its goal, for the progress
         // reward; a row's k tables are filled from its episode's grid.
         let shaping = spec.progress_reward != 0.0;

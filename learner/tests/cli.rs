@@ -8,7 +8,12 @@ use std::process::{Command, Output};
 use support::{tiny_config, tmp};
 
 fn learner(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cpl-learner")).args(args).env("RUST_LOG", "warn").output().unwrap()
+    learner_logging("warn", args)
+}
+
+/// `cpl-learner ARGS` with `RUST_LOG=level`, for the tests that read its log.
+fn learner_logging(level: &str, args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cpl-learner")).args(args).env("RUST_LOG", level).output().unwrap()
 }
 
 
@@ -94,11 +99,7 @@ fn a_tiny_run_checkpoints_and_resumes() {
     assert!(e.contains("env.agents 2 -> 3") && e.contains("replay.burn_in 2 -> 1"), "{e}");
     let longer = d.join("longer.toml");
     std::fs::write(&longer, text.replace("stage3_episodes = 4", "stage3_episodes = 8")).unwrap();
-    let o = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
-        .args(["train", "--config", longer.to_str().unwrap(), "--resume"])
-        .env("RUST_LOG", "info")
-        .output()
-        .unwrap();
+    let o = learner_logging("info", &["train", "--config", longer.to_str().unwrap(), "--resume"]);
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success(), "{log}");
     assert!(log.contains("changed budget") && log.contains("curriculum.stage3_episodes 4 -> 8"), "{log}");
@@ -166,11 +167,8 @@ fn a_branch_adds_the_stopped_entry_and_cannot_take_it_away() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let updates = progress(&out, "updates").as_u64().unwrap();
     let on = ["--set", "env.stopped_vector=true", "--set", "curriculum.stage2_episodes=8"];
-    let o = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
-        .args([&["train", "--config", cfg.to_str().unwrap(), "--resume", "--branch"][..], &on].concat())
-        .env("RUST_LOG", "info")
-        .output()
-        .unwrap();
+    let branch = ["train", "--config", cfg.to_str().unwrap(), "--resume", "--branch"];
+    let o = learner_logging("info", &[&branch[..], &on].concat());
     let log = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success() && log.contains("gains the stopped entry") && log.contains("tensors=4"), "{log}");
     let sidecar: serde_json::Value =
@@ -178,7 +176,7 @@ fn a_branch_adds_the_stopped_entry_and_cannot_take_it_away() {
     assert_eq!(sidecar["stopped_vector"], true, "{sidecar}");
     assert!(progress(&out, "updates").as_u64().unwrap() > updates, "the trainer ran on the wider vector");
     let off = ["--set", "env.stopped_vector=false", "--set", "curriculum.stage2_episodes=12"];
-    let e = stderr_of(&[&["train", "--config", cfg.to_str().unwrap(), "--resume", "--branch"][..], &off].concat());
+    let e = stderr_of(&[&branch[..], &off].concat());
     assert!(e.contains("--branch cannot change env.stopped_vector true -> false"), "{e}");
 }
 
@@ -188,12 +186,7 @@ fn the_time_limit_counts_this_invocation_and_the_config_the_run() {
     let (cfg, out) = tiny_config(&d, "long.toml", "stage1_episodes = 1000000", "time_limit_secs = 0\nfinal_eval_worlds = 0");
     let seconds = || progress(&out, "seconds").as_f64().unwrap();
     let run = |args: &[&str]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
-            .args(["train", "--config", cfg.to_str().unwrap()])
-            .args(args)
-            .env("RUST_LOG", "info")
-            .output()
-            .unwrap();
+        let o = learner_logging("info", &[&["train", "--config", cfg.to_str().unwrap()][..], args].concat());
         let log = String::from_utf8_lossy(&o.stderr).into_owned();
         assert!(o.status.success(), "{log}");
         log
