@@ -6,7 +6,11 @@
 //! holds what the tensors cannot: the network shapes, the stage, counters
 //! and the whole training config. Anything that acts (an actor, the
 //! evaluation harness) needs only `agent.*` and the sidecar's shapes.
-//! Writes are atomic: a temporary file renamed over the old one.
+//! Each file is written atomically (a temporary file renamed over the old
+//! one) and the pair rolls forward: the new sidecar waits beside the old
+//! one (`run.json.next`) while the weights are renamed into place, so a
+//! writer killed between the two renames leaves weights that the pending
+//! sidecar, not the old one, describes; [`read_checkpoint`] takes it.
 
 use std::path::{Path, PathBuf};
 
@@ -88,8 +92,18 @@ pub fn sidecar_path(weights: &Path) -> PathBuf {
     weights.with_extension("json")
 }
 
+/// `x.safetensors` -> `x.json.next`: the sidecar of a write in progress.
+pub fn pending_sidecar_path(weights: &Path) -> PathBuf {
+    weights.with_extension("json.next")
+}
+
+/// The sidecar beside `weights`, unchecked against them; [`read_checkpoint`]
+/// pairs the two.
 pub fn read_sidecar(weights: &Path) -> Result<Sidecar, CheckpointError> {
-    let path = sidecar_path(weights);
+    read_sidecar_at(sidecar_path(weights))
+}
+
+fn read_sidecar_at(path: PathBuf) -> Result<Sidecar, CheckpointError> {
     let text = std::fs::read_to_string(&path).map_err(|source| CheckpointError::Read { path: path.clone(), source })?;
     let sidecar: Sidecar = serde_json::from_str(&text)
         .map_err(|e| CheckpointError::Sidecar { path: path.clone(), message: e.to_string() })?;
@@ -111,17 +125,20 @@ pub fn read_weights(weights: &Path) -> Result<Vec<u8>, CheckpointError> {
 /// recorded, a well-formed safetensors file, and every float finite.
 pub fn read_checkpoint(weights: &Path) -> Result<(Sidecar, Vec<u8>), CheckpointError> {
     let bytes = read_weights(weights)?;
+    let actual = crc32fast::hash(&bytes);
+    // A write stopped between its two renames: the weights are new and
+    // the sidecar that goes with them is still the pending one.
+    if let Ok(pending) = read_sidecar_at(pending_sidecar_path(weights))
+        && pending.weights_crc32 == Some(actual)
+    {
+        check_finite(weights, &bytes)?;
+        return Ok((pending, bytes));
+    }
     let sidecar = read_sidecar(weights)?;
-    if let Some(recorded) = sidecar.weights_crc32 {
-        let actual = crc32fast::hash(&bytes);
-        if actual != recorded {
-            return Err(CheckpointError::Checksum {
-                path: weights.to_path_buf(),
-                sidecar: sidecar_path(weights),
-                actual,
-                recorded,
-            });
-        }
+    if let Some(recorded) = sidecar.weights_crc32
+        && actual != recorded
+    {
+        return Err(CheckpointError::Checksum { path: weights.to_path_buf(), sidecar: sidecar_path(weights), actual, recorded });
     }
     check_finite(weights, &bytes)?;
     Ok((sidecar, bytes))
@@ -169,12 +186,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), CheckpointError> {
     std::fs::rename(&tmp, path).map_err(err)
 }
 
-/// Writes a checkpoint: the weights first, then the sidecar.
+/// Writes a checkpoint so that, wherever the writer is stopped, what is on
+/// disk reads back as the old checkpoint or the new one: the new sidecar
+/// (with the new weights' checksum) goes in pending first, then the weights
+/// are renamed into place, then the pending sidecar over the old.
 pub fn write_checkpoint(weights: &Path, safetensors: &[u8], sidecar: &Sidecar) -> Result<(), CheckpointError> {
-    write_atomic(weights, safetensors)?;
     let sidecar = Sidecar { weights_crc32: Some(crc32fast::hash(safetensors)), ..sidecar.clone() };
     let json = serde_json::to_vec_pretty(&sidecar).expect("sidecar serializes");
-    write_atomic(&sidecar_path(weights), &json)
+    let pending = pending_sidecar_path(weights);
+    write_atomic(&pending, &json)?;
+    write_atomic(weights, safetensors)?;
+    let target = sidecar_path(weights);
+    std::fs::rename(&pending, &target).map_err(|source| CheckpointError::Write { path: target, source })
 }
 
 #[cfg(test)]
@@ -239,6 +262,41 @@ mod tests {
         std::fs::write(&path, bytes).unwrap();
         let err = read_checkpoint(&path).unwrap_err().to_string();
         assert!(err.contains("run.safetensors") && err.contains("checksum"), "{err}");
+    }
+
+    /// A writer killed between its two renames: the weights are the new
+    /// checkpoint's, the sidecar beside them still the old one's.
+    #[test]
+    fn a_write_stopped_between_its_renames_reads_back_as_the_new_checkpoint() {
+        let old = checkpoint("interrupted", &[1.0]);
+        let new = checkpoint("interrupted-new", &[2.0, 3.0]);
+        std::fs::copy(sidecar_path(&new), pending_sidecar_path(&old)).unwrap();
+        std::fs::copy(&new, &old).unwrap();
+        let (sidecar, bytes) = read_checkpoint(&old).unwrap();
+        assert_eq!(bytes, std::fs::read(&new).unwrap());
+        assert_eq!(sidecar, read_sidecar(&new).unwrap());
+        // The next write completes the pair and leaves nothing pending.
+        write_checkpoint(&old, &bytes, &sidecar).unwrap();
+        assert!(!pending_sidecar_path(&old).exists());
+        assert_eq!(read_checkpoint(&old).unwrap().0, sidecar);
+    }
+
+    /// Killed before the weights' rename: the pending sidecar describes
+    /// weights that never landed, and the old pair is what reads back.
+    #[test]
+    fn a_write_stopped_before_the_weights_landed_reads_back_as_the_old_checkpoint() {
+        let old = checkpoint("early", &[1.0]);
+        let new = checkpoint("early-new", &[2.0, 3.0]);
+        std::fs::copy(sidecar_path(&new), pending_sidecar_path(&old)).unwrap();
+        let (sidecar, bytes) = read_checkpoint(&old).unwrap();
+        assert_eq!(bytes, std::fs::read(&old).unwrap());
+        assert_eq!(sidecar.weights_crc32, Some(crc32fast::hash(&bytes)));
+        // Damaged weights are not excused by a pending sidecar either.
+        let mut damaged = bytes.clone();
+        let last = damaged.len() - 1;
+        damaged[last] ^= 0x5a;
+        std::fs::write(&old, damaged).unwrap();
+        assert!(read_checkpoint(&old).unwrap_err().to_string().contains("checksum"));
     }
 
     #[test]

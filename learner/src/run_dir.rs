@@ -16,7 +16,7 @@ use std::path::{Path, PathBuf};
 use cpl_common::transport::LogMark;
 use serde::{Deserialize, Serialize};
 
-use cpl_common::checkpoint::sidecar_path;
+use cpl_common::checkpoint::{pending_sidecar_path, sidecar_path};
 
 use crate::config::TrainConfig;
 use crate::ingest::Seen;
@@ -63,10 +63,9 @@ impl RunDir {
     /// The files of a run that are in the folder now: what `train` refuses
     /// to overwrite and `--fresh` deletes. Other files are left alone.
     pub fn run_files(&self) -> Vec<PathBuf> {
-        let mut paths = vec![self.checkpoint(), sidecar_path(&self.checkpoint()), self.replay(), self.replay_log()];
-        for stage in 1..=3 {
-            paths.push(self.stage_snapshot(stage));
-            paths.push(sidecar_path(&self.stage_snapshot(stage)));
+        let mut paths = vec![self.replay(), self.replay_log()];
+        for weights in std::iter::once(self.checkpoint()).chain((1..=3).map(|stage| self.stage_snapshot(stage))) {
+            paths.extend([sidecar_path(&weights), pending_sidecar_path(&weights), weights]);
         }
         paths.push(self.curve());
         paths.push(self.root.join("learner.url"));
@@ -82,6 +81,21 @@ impl RunDir {
         }
         text.push_str(rows);
         cpl_common::checkpoint::write_atomic(&path, text.as_bytes())?;
+        Ok(())
+    }
+
+    /// Drops the curve rows past `episodes`, the checkpoint's count: a run
+    /// stopped between appending its rows and writing the checkpoint that
+    /// counts them writes them again as it takes the log's tail back in.
+    pub fn truncate_curve(&self, episodes: u64) -> anyhow::Result<()> {
+        let path = self.curve();
+        let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
+        let counted = |line: &&str| line.split(',').next().and_then(|n| n.parse::<u64>().ok()).is_none_or(|n| n <= episodes);
+        let kept: String = text.split_inclusive('\n').filter(counted).collect();
+        if kept.len() != text.len() {
+            cpl_common::checkpoint::write_atomic(&path, kept.as_bytes())?;
+            tracing::info!(path = %path.display(), episodes, "dropped the curve rows the checkpoint had not counted");
+        }
         Ok(())
     }
 }
@@ -317,4 +331,25 @@ pub fn reconcile(saved: &str, now: TrainConfig, checkpoint: &Path, stage: u8, br
         tracing::warn!(%change, "branching: the run goes on with a changed setting");
     }
     Ok(now)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_curve_keeps_only_the_rows_its_checkpoint_counted() {
+        let root = std::env::temp_dir().join(format!("cpl-run-dir-{}-curve", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let dir = RunDir::new(&root);
+        dir.truncate_curve(0).unwrap();
+        assert!(!dir.curve().exists(), "no curve, nothing to do");
+        dir.append_curve("50,1,10,500,0.1,20.0,1.0,0.5,3.0,0.00\n100,1,20,900,0.2,18.0,1.0,0.5,6.0,0.00\n").unwrap();
+        dir.truncate_curve(100).unwrap();
+        let whole = std::fs::read_to_string(dir.curve()).unwrap();
+        assert_eq!(whole.lines().count(), 3);
+        dir.truncate_curve(99).unwrap();
+        let kept = std::fs::read_to_string(dir.curve()).unwrap();
+        assert_eq!(kept, format!("{CURVE_HEADER}50,1,10,500,0.1,20.0,1.0,0.5,3.0,0.00\n"));
+    }
 }

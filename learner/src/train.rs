@@ -283,16 +283,17 @@ impl Run {
         Ok(())
     }
 
-    /// Writes the replay snapshot, the checkpoint and the curve rows; then
+    /// Writes the replay snapshot, the curve rows and the checkpoint; then
     /// the log records before `log_consumed` are redundant.
     fn checkpoint(&mut self) -> Result<PathBuf> {
         let path = self.dir.checkpoint();
-        // The replay first: a checkpoint is only ever paired with a replay
-        // at least as new as itself.
+        // The replay and the curve first: a checkpoint is only ever paired
+        // with a replay at least as new as itself, and rows it does not
+        // count are dropped on resume (`truncate_curve`).
         write_atomic(&self.dir.replay(), &replay_file::encode(&self.replay))?;
-        self.save(&path, self.curriculum.stage())?;
         self.dir.append_curve(&self.curve)?;
         self.curve.clear();
+        self.save(&path, self.curriculum.stage())?;
         Ok(path)
     }
 
@@ -398,6 +399,7 @@ impl Run {
             curriculum = state.curriculum;
             curriculum.rebudget(&cfg.curriculum);
             progress = state.progress;
+            dir.truncate_curve(progress.episodes)?;
             log_consumed = state.log_consumed;
             seen = state.seen;
             // The optimizer state is that of the stage the sidecar names.
