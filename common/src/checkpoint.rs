@@ -138,7 +138,8 @@ pub fn read_checkpoint(weights: &Path) -> Result<(Sidecar, Vec<u8>), CheckpointE
     if let Some(recorded) = sidecar.weights_crc32
         && actual != recorded
     {
-        return Err(CheckpointError::Checksum { path: weights.to_path_buf(), sidecar: sidecar_path(weights), actual, recorded });
+        let (path, sidecar) = (weights.to_path_buf(), sidecar_path(weights));
+        return Err(CheckpointError::Checksum { path, sidecar, actual, recorded });
     }
     check_finite(weights, &bytes)?;
     Ok((sidecar, bytes))

@@ -13,6 +13,7 @@
 
 use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use cpl_common::transport::LogMark;
 use serde::{Deserialize, Serialize};
 
@@ -89,8 +90,15 @@ impl RunDir {
     /// counts them writes them again as it takes the log's tail back in.
     pub fn truncate_curve(&self, episodes: u64) -> anyhow::Result<()> {
         let path = self.curve();
-        let Ok(text) = std::fs::read_to_string(&path) else { return Ok(()) };
-        let counted = |line: &&str| line.split(',').next().and_then(|n| n.parse::<u64>().ok()).is_none_or(|n| n <= episodes);
+        let text = match std::fs::read_to_string(&path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+            read => read.with_context(|| format!("reading {}", path.display()))?,
+        };
+        // The header's first field is no number: it stays.
+        let counted = |line: &&str| {
+            let first = line.split(',').next().and_then(|n| n.parse::<u64>().ok());
+            first.is_none_or(|n| n <= episodes)
+        };
         let kept: String = text.split_inclusive('\n').filter(counted).collect();
         if kept.len() != text.len() {
             cpl_common::checkpoint::write_atomic(&path, kept.as_bytes())?;
@@ -144,7 +152,6 @@ pub struct LearnerState {
 impl LearnerState {
     /// The learner state in `sidecar`, the sidecar of the checkpoint `checkpoint`.
     pub fn of(sidecar: &cpl_common::checkpoint::Sidecar, checkpoint: &Path) -> anyhow::Result<LearnerState> {
-        use anyhow::Context;
         serde_json::from_value(sidecar.learner.clone()).with_context(|| format!("{}: learner state", checkpoint.display()))
     }
 }
