@@ -174,7 +174,8 @@ impl Run {
         }
         let (ep_stage, success) = (ep.stage, ep.success);
         let t = &self.cfg.train;
-        if t.blocking_penalty > 0.0 {
+        // A lone agent blocks no one: stage 1 is neither charged nor counted.
+        if t.blocking_penalty > 0.0 && ep.goals.len() > 1 {
             let rule = BlockingRule { slack: t.blocking_slack, reach: (self.cfg.env.fov / 2) as u32 };
             let n = ep.charge_blocking(t.blocking_penalty as f32, rule, &mut self.blocking);
             self.charged = (self.charged.0 + n as u64, self.charged.1 + 1);
@@ -509,7 +510,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
                     time_left = limits.left(&run).map_or("no limit".to_string(), clock),
                     "training"
                 );
-                if run.cfg.train.blocking_penalty > 0.0 {
+                if run.cfg.train.blocking_penalty > 0.0 && run.charged.1 > 0 {
                     let (charged, episodes) = run.charged;
                     let per_episode = format!("{:.2}", charged as f64 / episodes.max(1) as f64);
                     tracing::info!(charged, episodes, per_episode, "blocking penalty, this invocation");
