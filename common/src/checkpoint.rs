@@ -126,21 +126,21 @@ pub fn read_weights(weights: &Path) -> Result<Vec<u8>, CheckpointError> {
 pub fn read_checkpoint(weights: &Path) -> Result<(Sidecar, Vec<u8>), CheckpointError> {
     let bytes = read_weights(weights)?;
     let actual = crc32fast::hash(&bytes);
-    // A write stopped between its two renames: the weights are new and
-    // the sidecar that goes with them is still the pending one.
-    if let Ok(pending) = read_sidecar_at(pending_sidecar_path(weights))
-        && pending.weights_crc32 == Some(actual)
-    {
-        check_finite(weights, &bytes)?;
-        return Ok((pending, bytes));
-    }
-    let sidecar = read_sidecar(weights)?;
-    if let Some(recorded) = sidecar.weights_crc32
-        && actual != recorded
-    {
-        let (path, sidecar) = (weights.to_path_buf(), sidecar_path(weights));
-        return Err(CheckpointError::Checksum { path, sidecar, actual, recorded });
-    }
+    let sidecar = match read_sidecar_at(pending_sidecar_path(weights)) {
+        // A write stopped between its two renames: the weights are new and
+        // the sidecar that goes with them is still the pending one.
+        Ok(pending) if pending.weights_crc32 == Some(actual) => pending,
+        _ => {
+            let sidecar = read_sidecar(weights)?;
+            if let Some(recorded) = sidecar.weights_crc32
+                && actual != recorded
+            {
+                let (path, sidecar) = (weights.to_path_buf(), sidecar_path(weights));
+                return Err(CheckpointError::Checksum { path, sidecar, actual, recorded });
+            }
+            sidecar
+        }
+    };
     check_finite(weights, &bytes)?;
     Ok((sidecar, bytes))
 }

@@ -510,9 +510,10 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
                     time_left = limits.left(&run).map_or("no limit".to_string(), clock),
                     "training"
                 );
-                if run.cfg.train.blocking_penalty > 0.0 && run.charged.1 > 0 {
+                // Counted only where the penalty is on and the team has company.
+                if run.charged.1 > 0 {
                     let (charged, episodes) = run.charged;
-                    let per_episode = format!("{:.2}", charged as f64 / episodes.max(1) as f64);
+                    let per_episode = format!("{:.2}", charged as f64 / episodes as f64);
                     tracing::info!(charged, episodes, per_episode, "blocking penalty, this invocation");
                 }
             }
