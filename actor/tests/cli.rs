@@ -222,7 +222,7 @@ fn checker_self_tests_pass() {
 
 /// The shipped model still loads and acts as measured with today's code (a
 /// change to the observation or the network would break it): greedy on the
-/// 100 8-agent worlds at 0 % of the benchmark, where it solved 98 %
+/// 100 8-agent worlds at 0 % of the benchmark, where it solved 99 %
 /// (docs/learning.md). Greedy evaluation is deterministic: here it gives
 /// the recorded figure exactly.
 #[test]
@@ -241,13 +241,13 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     // all but at random, and random legal moves solve none of the 1,600
     // benchmark worlds (docs/baselines.md).
     assert!(sr >= 50.0 && ms <= 150.0, "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}, below the floor");
-    // The recorded figure is 98 % and MS 33.85, exactly, on this machine.
+    // The recorded figure is 99 % and MS 29.36, exactly, on this machine.
     // Another CPU's matrix kernels (other SIMD widths, FMA or not) round
     // differently, and a near-tie between two actions may then flip in a
     // few of the 100 episodes: the pin allows 2 episodes either way.
     assert!(
-        (sr - 98.0).abs() <= 2.0 && (ms - 33.85).abs() <= 2.5,
-        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 98 and 33.85"
+        (sr - 99.0).abs() <= 2.0 && (ms - 29.36).abs() <= 2.5,
+        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 99 and 29.36"
     );
 }
 
@@ -302,8 +302,8 @@ fn rule_fires_only_where_it_applies(name: &str, never: &[&str], every: &[&str], 
 
 /// `--unstick N`: an agent that another agent has stopped N steps running
 /// takes one random legal action. An agent cannot be stopped 64 steps
-/// running in 64 steps; stopped once, it acts otherwise (11 of these 12
-/// episodes change).
+/// running in 64 steps; stopped once, it acts otherwise (all 12 of these
+/// episodes change with the shipped model).
 #[test]
 fn unstick_fires_only_on_agents_kept_blocked() {
     rule_fires_only_where_it_applies("unstick", &["--unstick", "64"], &["--unstick", "1"], "agents stopped once acted as before");
@@ -319,7 +319,7 @@ fn yield_after_fires_only_on_arrived_agents_kept_crowded() {
 
 /// `--vertex-rule lowest-index`: of two agents asking for one free cell,
 /// the lower-indexed one enters. On crowded worlds, where greedy agents
-/// meet head-on, the episodes change (11 of these 12 here); the files say
+/// meet head-on, the episodes change (10 of these 12 here); the files say
 /// the rule, pass the independent checker, and `render --replay` replays
 /// them with it, and refuses one whose rule line is taken away.
 #[test]
@@ -331,7 +331,9 @@ fn lowest_index_first_changes_crowded_episodes_and_is_recorded() {
     let (first, out) = run("vertex-first", &["--vertex-rule", "lowest-index"]);
     assert_eq!((plain.len(), first.len()), (12, 12));
     assert_eq!(run("vertex-stop-all", &["--vertex-rule", "stop-all"]).0, plain, "stop-all is the default");
-    let changed: Vec<usize> = (0..12).filter(|&i| plain[i] != first[i]).collect();
+    // The rule's own line aside: every file under it has one.
+    let moves = |t: &str| t.replace("\nvertex_rule=lowest-index\n", "\n");
+    let changed: Vec<usize> = (0..12).filter(|&i| plain[i] != moves(&first[i])).collect();
     assert!(changed.len() >= 3, "only {changed:?} changed");
     assert!(plain.iter().all(|t| !t.contains("vertex_rule=")), "the default rule is not written");
     assert!(first.iter().all(|t| t.contains("\nvertex_rule=lowest-index\n")));

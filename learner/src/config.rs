@@ -863,22 +863,33 @@ mod tests {
 
     /// The ablation is the default run with the curriculum taken away: the
     /// two files may differ in nothing else, so a change to cpl-8 that is
-    /// not made to its ablation fails here.
+    /// not made to its ablation fails here. Its stage 3 runs until its time
+    /// limit, which is the shipped model's run time (as its sidecar counts
+    /// it, to the second above).
     #[test]
     fn the_non_cpl_ablation_is_cpl_8_without_the_curriculum() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
-        let cpl = TrainConfig::load(&dir.join("cpl-8.toml")).unwrap();
-        let mut ablation = TrainConfig::load(&dir.join("non-cpl-8.toml")).unwrap();
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let cpl = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
+        let mut ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
         assert_eq!((cpl.curriculum.start_stage, ablation.curriculum.start_stage), (1, 3));
+        let shipped = crate::run_dir::LearnerState::of(
+            &cpl_common::checkpoint::read_sidecar(&root.join("models/cpl-8.safetensors")).unwrap(),
+            &root.join("models/cpl-8.safetensors"),
+        )
+        .unwrap();
+        assert_eq!(ablation.run.time_limit_secs, shipped.progress.seconds.ceil() as u64);
+        assert!(ablation.curriculum.stage3_episodes as f64 > shipped.progress.seconds * 10.0, "ended by its time");
         ablation.curriculum.start_stage = cpl.curriculum.start_stage;
+        ablation.curriculum.stage3_episodes = cpl.curriculum.stage3_episodes;
+        ablation.run.time_limit_secs = cpl.run.time_limit_secs;
         ablation.run.out_dir = cpl.run.out_dir.clone();
         assert_eq!(ablation, cpl);
     }
 
     /// The shipped model was made with the committed config: the run's own
-    /// config in its sidecar is configs/cpl-8.toml but for the run's folder,
-    /// its seed and its end-of-run evaluation. Its stage-2 network is the
-    /// same run's, saved at the end of stage 2.
+    /// config in its sidecar is configs/cpl-8.toml but for the run's folder
+    /// and its end-of-run evaluation. Its stage-2 network is the same
+    /// run's, saved at the end of stage 2.
     #[test]
     fn the_shipped_model_was_trained_with_configs_cpl_8() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -888,8 +899,6 @@ mod tests {
             let sidecar = cpl_common::checkpoint::read_sidecar(&path).unwrap();
             let state = crate::run_dir::LearnerState::of(&sidecar, &path).unwrap();
             let mut cfg: TrainConfig = toml::from_str(&state.config).unwrap();
-            assert_eq!(cfg.train.seed, 1, "{model}");
-            cfg.train.seed = committed.train.seed;
             cfg.run.out_dir = committed.run.out_dir.clone();
             // The chunks ran without the end-of-run evaluation (a run
             // setting a resume may change, as it may the folder).
