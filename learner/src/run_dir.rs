@@ -160,7 +160,9 @@ impl LearnerState {
 #[derive(Debug, Serialize)]
 pub struct LogReport {
     pub log: crate::replay_log::LogSummary,
-    /// The checkpoint's counters, if the folder has a checkpoint.
+    /// The checkpoint's counters, if the folder has a checkpoint: the ones
+    /// a resume would load (the sidecar paired with the weights, a pending
+    /// one included, checked as a resume checks it).
     pub checkpoint: Option<Progress>,
 }
 
@@ -173,7 +175,7 @@ impl LogReport {
         let log = crate::replay_log::summarize(&dir.replay_log())?;
         let ckpt = dir.checkpoint();
         let checkpoint = if ckpt.exists() {
-            let sidecar = cpl_common::checkpoint::read_sidecar(&ckpt)?;
+            let (sidecar, _) = cpl_common::checkpoint::read_checkpoint(&ckpt)?;
             Some(LearnerState::of(&sidecar, &ckpt)?.progress)
         } else {
             None
@@ -358,5 +360,31 @@ mod tests {
         dir.truncate_curve(99).unwrap();
         let kept = std::fs::read_to_string(dir.curve()).unwrap();
         assert_eq!(kept, format!("{CURVE_HEADER}50,1,10,500,0.1,20.0,1.0,0.5,3.0,0.00\n"));
+    }
+
+    /// `cpl-learner log` on a folder whose learner was killed between a
+    /// checkpoint's two renames reports what a resume would load: the new
+    /// weights' pending sidecar, not the stale one beside them. The two
+    /// shipped checkpoints stand in for the old and the new.
+    #[test]
+    fn the_log_report_counts_the_checkpoint_a_resume_would_load() {
+        use cpl_common::checkpoint::read_sidecar;
+        let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models");
+        let (old, new) = (models.join("cpl-8.safetensors"), models.join("cpl-8-stage2.safetensors"));
+        let root = std::env::temp_dir().join(format!("cpl-run-dir-{}-log", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let dir = RunDir::new(&root);
+        let counted = |weights: &Path| LearnerState::of(&read_sidecar(weights).unwrap(), weights).unwrap().progress;
+        std::fs::copy(&new, dir.checkpoint()).unwrap();
+        std::fs::copy(sidecar_path(&old), sidecar_path(&dir.checkpoint())).unwrap();
+        std::fs::copy(sidecar_path(&new), pending_sidecar_path(&dir.checkpoint())).unwrap();
+        let report = LogReport::read(&root).unwrap();
+        assert_eq!(report.checkpoint.as_ref().map(|p| p.episodes), Some(counted(&new).episodes));
+        assert_ne!(counted(&new).episodes, counted(&old).episodes);
+        // Without the pending sidecar the pair does not match, and it says so.
+        std::fs::remove_file(pending_sidecar_path(&dir.checkpoint())).unwrap();
+        let err = LogReport::read(&root).unwrap_err().to_string();
+        assert!(err.contains("checksum"), "{err}");
     }
 }
