@@ -73,10 +73,16 @@ impl RunDir {
         paths.into_iter().filter(|p| p.exists()).collect()
     }
 
-    /// Appends `rows` to the learning curve, writing the header first.
+    /// Appends `rows` to the learning curve, writing the header first. The
+    /// file is rewritten whole (atomically: a kill leaves the old curve or
+    /// the new, never a torn row); one that exists but cannot be read is an
+    /// error, not a fresh curve over it.
     pub fn append_curve(&self, rows: &str) -> anyhow::Result<()> {
         let path = self.curve();
-        let mut text = std::fs::read_to_string(&path).unwrap_or_else(|_| CURVE_HEADER.to_string());
+        let mut text = match std::fs::read_to_string(&path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => CURVE_HEADER.to_string(),
+            read => read.with_context(|| format!("reading {}", path.display()))?,
+        };
         if let Some(rows) = text.strip_prefix(CURVE_HEADER_V1) {
             text = format!("{CURVE_HEADER}{rows}");
         }
@@ -360,6 +366,11 @@ mod tests {
         dir.truncate_curve(99).unwrap();
         let kept = std::fs::read_to_string(dir.curve()).unwrap();
         assert_eq!(kept, format!("{CURVE_HEADER}50,1,10,500,0.1,20.0,1.0,0.5,3.0,0.00\n"));
+        // A curve it cannot read is not replaced by a fresh one.
+        std::fs::write(dir.curve(), [0xff, 0xfe, b'\n']).unwrap();
+        let err = dir.append_curve("150,1,30,1300,0.3,16.0,1.0,0.5,9.0,0.00\n").unwrap_err();
+        assert!(format!("{err:#}").contains("curve.csv"), "{err:#}");
+        assert_eq!(std::fs::read(dir.curve()).unwrap(), [0xff, 0xfe, b'\n']);
     }
 
     /// `cpl-learner log` on a folder whose learner was killed between a
