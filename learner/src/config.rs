@@ -863,9 +863,10 @@ mod tests {
 
     /// The ablation is the default run with the curriculum taken away: the
     /// two files may differ in nothing else, so a change to cpl-8 that is
-    /// not made to its ablation fails here. Its stage 3 runs until its time
-    /// limit, which is the shipped model's run time (as its sidecar counts
-    /// it, to the second above).
+    /// not made to its ablation fails here. Its stage 3 runs as many
+    /// episodes as the shipped model's run took in all (its sidecar's
+    /// count): the paper's ablation compares "the same total number of
+    /// episodes".
     #[test]
     fn the_non_cpl_ablation_is_cpl_8_without_the_curriculum() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -877,11 +878,9 @@ mod tests {
             &root.join("models/cpl-8.safetensors"),
         )
         .unwrap();
-        assert_eq!(ablation.run.time_limit_secs, shipped.progress.seconds.ceil() as u64);
-        assert!(ablation.curriculum.stage3_episodes as f64 > shipped.progress.seconds * 10.0, "ended by its time");
+        assert_eq!(ablation.curriculum.stage3_episodes, shipped.progress.episodes);
         ablation.curriculum.start_stage = cpl.curriculum.start_stage;
         ablation.curriculum.stage3_episodes = cpl.curriculum.stage3_episodes;
-        ablation.run.time_limit_secs = cpl.run.time_limit_secs;
         ablation.run.out_dir = cpl.run.out_dir.clone();
         assert_eq!(ablation, cpl);
     }
