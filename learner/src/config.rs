@@ -885,31 +885,33 @@ mod tests {
         assert_eq!(ablation, cpl);
     }
 
+    /// The config in `model`'s sidecar (under the repository root), with the
+    /// run's folder and end-of-run evaluation taken from `committed`: the
+    /// chunks ran without the evaluation, a run setting a resume may change
+    /// as it may the folder. Returns the checkpoint's stage too.
+    fn made_with(model: &str, committed: &TrainConfig) -> (u8, TrainConfig) {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(model);
+        let sidecar = cpl_common::checkpoint::read_sidecar(&path).unwrap();
+        let state = crate::run_dir::LearnerState::of(&sidecar, &path).unwrap();
+        let mut cfg: TrainConfig = toml::from_str(&state.config).unwrap();
+        cfg.run.out_dir = committed.run.out_dir.clone();
+        cfg.run.final_eval_worlds = committed.run.final_eval_worlds;
+        (sidecar.stage, cfg)
+    }
+
     /// The shipped model was made with the committed config: the run's own
     /// config in its sidecar is configs/cpl-8.toml but for the run's folder
     /// and its end-of-run evaluation. Its stage-2 network is the same
-    /// run's, saved at the end of stage 2.
+    /// run's, saved at the end of stage 2. The ablation's model was made
+    /// with configs/non-cpl-8.toml in the same way.
     #[test]
-    fn the_shipped_model_was_trained_with_configs_cpl_8() {
+    fn the_shipped_models_were_trained_with_the_committed_configs() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let committed = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
-        let made_with = |model: &str| {
-            let path = root.join(model);
-            let sidecar = cpl_common::checkpoint::read_sidecar(&path).unwrap();
-            let state = crate::run_dir::LearnerState::of(&sidecar, &path).unwrap();
-            let mut cfg: TrainConfig = toml::from_str(&state.config).unwrap();
-            cfg.run.out_dir = committed.run.out_dir.clone();
-            // The chunks ran without the end-of-run evaluation (a run
-            // setting a resume may change, as it may the folder).
-            cfg.run.final_eval_worlds = committed.run.final_eval_worlds;
-            (sidecar.stage, cfg)
-        };
-        let (stage, shipped) = made_with("models/cpl-8.safetensors");
-        assert_eq!(stage, 3);
-        assert_eq!(shipped, committed);
-        let (stage, stage_two) = made_with("models/cpl-8-stage2.safetensors");
-        assert_eq!(stage, 2);
-        assert_eq!(stage_two, committed);
+        assert_eq!(made_with("models/cpl-8.safetensors", &committed), (3, committed.clone()));
+        assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed));
+        let ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
+        assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation));
     }
 
     #[test]
