@@ -10,17 +10,16 @@ collisions (CA) over all worlds and over the worlds both solve, and
 makespan and moves over the worlds both solve; then, per folder and over
 the worlds both solve, each agent's moves before its first arrival on its
 goal and after it, and the times an agent steps off its goal. Standard
-library only; the files are read by stuck.py's `load`.
+library only; the files are read by stuck.py's `load` and detours.py's
+`field`.
 """
 import math
 import os
-import re
 import statistics
 import sys
 
+from detours import field
 from stuck import load
-
-HEADER = re.compile(r"^(makespan|ca|tm)=(\d+)$", re.M)
 
 
 def moves(path):
@@ -43,7 +42,8 @@ def moves(path):
 
 def header(path):
     """{"makespan", "ca", "tm"} of one result file's header."""
-    return {k: int(v) for k, v in HEADER.findall(open(path).read())}
+    text = open(path).read()
+    return {name: int(field(text, name, path)) for name in ("makespan", "ca", "tm")}
 
 
 def folder(path):
