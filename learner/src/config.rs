@@ -873,11 +873,7 @@ mod tests {
         let cpl = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
         let mut ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
         assert_eq!((cpl.curriculum.start_stage, ablation.curriculum.start_stage), (1, 3));
-        let shipped = crate::run_dir::LearnerState::of(
-            &cpl_common::checkpoint::read_sidecar(&root.join("models/cpl-8.safetensors")).unwrap(),
-            &root.join("models/cpl-8.safetensors"),
-        )
-        .unwrap();
+        let (_, shipped) = learner_state("models/cpl-8.safetensors");
         assert_eq!(ablation.curriculum.stage3_episodes, shipped.progress.episodes);
         ablation.curriculum.start_stage = cpl.curriculum.start_stage;
         ablation.curriculum.stage3_episodes = cpl.curriculum.stage3_episodes;
@@ -885,18 +881,24 @@ mod tests {
         assert_eq!(ablation, cpl);
     }
 
-    /// The config in `model`'s sidecar (under the repository root), with the
-    /// run's folder and end-of-run evaluation taken from `committed`: the
-    /// chunks ran without the evaluation, a run setting a resume may change
-    /// as it may the folder. Returns the checkpoint's stage too.
-    fn made_with(model: &str, committed: &TrainConfig) -> (u8, TrainConfig) {
+    /// The stage and learner state in `model`'s sidecar (a path under the
+    /// repository root).
+    fn learner_state(model: &str) -> (u8, crate::run_dir::LearnerState) {
         let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(model);
         let sidecar = cpl_common::checkpoint::read_sidecar(&path).unwrap();
-        let state = crate::run_dir::LearnerState::of(&sidecar, &path).unwrap();
+        (sidecar.stage, crate::run_dir::LearnerState::of(&sidecar, &path).unwrap())
+    }
+
+    /// The config in `model`'s sidecar, with the run's folder and end-of-run
+    /// evaluation taken from `committed`: the chunks ran without the
+    /// evaluation, a run setting a resume may change as it may the folder.
+    /// Returns the checkpoint's stage too.
+    fn made_with(model: &str, committed: &TrainConfig) -> (u8, TrainConfig) {
+        let (stage, state) = learner_state(model);
         let mut cfg: TrainConfig = toml::from_str(&state.config).unwrap();
         cfg.run.out_dir = committed.run.out_dir.clone();
         cfg.run.final_eval_worlds = committed.run.final_eval_worlds;
-        (sidecar.stage, cfg)
+        (stage, cfg)
     }
 
     /// The shipped model was made with the committed config: the run's own
