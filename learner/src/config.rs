@@ -905,7 +905,8 @@ mod tests {
     /// config in its sidecar is configs/cpl-8.toml but for the run's folder
     /// and its end-of-run evaluation. Its stage-2 network is the same
     /// run's, saved at the end of stage 2. The ablation's model was made
-    /// with configs/non-cpl-8.toml in the same way.
+    /// with configs/non-cpl-8.toml in the same way, and its second seed with
+    /// that file and `--set train.seed=1`.
     #[test]
     fn the_shipped_models_were_trained_with_the_committed_configs() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
@@ -913,7 +914,10 @@ mod tests {
         assert_eq!(made_with("models/cpl-8.safetensors", &committed), (3, committed.clone()));
         assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed));
         let ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
-        assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation));
+        assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation.clone()));
+        let mut seed_1 = ablation;
+        seed_1.train.seed = 1;
+        assert_eq!(made_with("models/non-cpl-8-s1.safetensors", &seed_1), (3, seed_1));
     }
 
     #[test]
