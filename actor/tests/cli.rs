@@ -222,7 +222,7 @@ fn checker_self_tests_pass() {
 
 /// The shipped model still loads and acts as measured with today's code (a
 /// change to the observation or the network would break it): greedy on the
-/// 100 8-agent worlds at 0 % of the benchmark, where it solved 99 %
+/// 100 8-agent worlds at 0 % of the benchmark, where it solved 96 %
 /// (docs/learning.md). Greedy evaluation is deterministic: here it gives
 /// the recorded figure exactly.
 #[test]
@@ -241,13 +241,14 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     // all but at random, and random legal moves solve none of the 1,600
     // benchmark worlds (docs/baselines.md).
     assert!(sr >= 50.0 && ms <= 150.0, "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}, below the floor");
-    // The recorded figure is 99 % and MS 29.36, exactly, on this machine.
+    // The recorded figure is 96 % and MS 37.60, exactly, on this machine.
     // Another CPU's matrix kernels (other SIMD widths, FMA or not) round
     // differently, and a near-tie between two actions may then flip in a
-    // few of the 100 episodes: the pin allows 2 episodes either way.
+    // few of the 100 episodes: the pin allows 2 episodes either way (an
+    // episode that flips to or from the step cap moves MS by up to 2.3).
     assert!(
-        (sr - 99.0).abs() <= 2.0 && (ms - 29.36).abs() <= 2.5,
-        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 99 and 29.36"
+        (sr - 96.0).abs() <= 2.0 && (ms - 37.60).abs() <= 5.0,
+        "models/cpl-8 greedy at 8 agents, 0 %: SR {sr}, MS {ms}; recorded 96 and 37.60"
     );
 }
 

@@ -862,10 +862,11 @@ mod tests {
     }
 
     /// The ablation is the default run with the curriculum taken away: the
-    /// two files may differ in nothing else, so a change to cpl-8 that is
+    /// two files may differ in nothing else (but stage 2's budget, which a
+    /// start at stage 3 does not use), so a change to cpl-8 that is
     /// not made to its ablation fails here. Its stage 3 runs as many
-    /// episodes as the shipped model's run took in all (its sidecar's
-    /// count): the paper's ablation compares "the same total number of
+    /// episodes as cpl-8's three stages (and the shipped run's sidecar
+    /// counted): the paper's ablation compares "the same total number of
     /// episodes".
     #[test]
     fn the_non_cpl_ablation_is_cpl_8_without_the_curriculum() {
@@ -873,10 +874,17 @@ mod tests {
         let cpl = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
         let mut ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
         assert_eq!((cpl.curriculum.start_stage, ablation.curriculum.start_stage), (1, 3));
+        let c = &cpl.curriculum;
+        assert_eq!(ablation.curriculum.stage3_episodes, c.stage1_episodes + c.stage2_episodes + c.stage3_episodes);
+        // The shipped run counted as many, but for the few episodes in flight
+        // when its curriculum ended.
         let (_, shipped) = learner_state("models/cpl-8.safetensors");
-        assert_eq!(ablation.curriculum.stage3_episodes, shipped.progress.episodes);
+        let budget = ablation.curriculum.stage3_episodes;
+        assert!((budget..budget + 10).contains(&shipped.progress.episodes), "{}", shipped.progress.episodes);
         ablation.curriculum.start_stage = cpl.curriculum.start_stage;
         ablation.curriculum.stage3_episodes = cpl.curriculum.stage3_episodes;
+        // Unused from stage 3 on; the ablation's models ran with cpl-8's earlier count.
+        ablation.curriculum.stage2_episodes = cpl.curriculum.stage2_episodes;
         ablation.run.out_dir = cpl.run.out_dir.clone();
         assert_eq!(ablation, cpl);
     }
@@ -904,7 +912,8 @@ mod tests {
     /// The shipped model was made with the committed config: the run's own
     /// config in its sidecar is configs/cpl-8.toml but for the run's folder
     /// and its end-of-run evaluation. Its stage-2 network is the same
-    /// run's, saved at the end of stage 2. The ablation's model was made
+    /// run's, saved at the end of stage 2; the pair shipped before it, with
+    /// the file's earlier stage budgets. The ablation's model was made
     /// with configs/non-cpl-8.toml in the same way, and its second seed with
     /// that file and `--set train.seed=1`.
     #[test]
@@ -912,7 +921,12 @@ mod tests {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
         let committed = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/cpl-8.safetensors", &committed), (3, committed.clone()));
-        assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed));
+        assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed.clone()));
+        // The networks shipped before, made with this file's earlier stage budgets.
+        let mut late = committed;
+        (late.curriculum.stage2_episodes, late.curriculum.stage3_episodes) = (26673, 2954);
+        assert_eq!(made_with("models/late-hand-over/cpl-8.safetensors", &late), (3, late.clone()));
+        assert_eq!(made_with("models/late-hand-over/cpl-8-stage2.safetensors", &late), (2, late));
         let ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation.clone()));
         let mut seed_1 = ablation;
