@@ -851,7 +851,7 @@ mod tests {
 
     #[test]
     fn every_shipped_config_loads_and_validates() {
-        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let dir = repo_file("configs");
         let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().path()).collect();
         files.retain(|p| p.extension().is_some_and(|e| e == "toml"));
         assert!(files.len() >= 4, "{files:?}");
@@ -870,9 +870,8 @@ mod tests {
     /// episodes".
     #[test]
     fn the_non_cpl_ablation_is_cpl_8_without_the_curriculum() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        let cpl = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
-        let mut ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
+        let cpl = TrainConfig::load(&repo_file("configs/cpl-8.toml")).unwrap();
+        let mut ablation = TrainConfig::load(&repo_file("configs/non-cpl-8.toml")).unwrap();
         assert_eq!((cpl.curriculum.start_stage, ablation.curriculum.start_stage), (1, 3));
         let c = &cpl.curriculum;
         assert_eq!(ablation.curriculum.stage3_episodes, c.stage1_episodes + c.stage2_episodes + c.stage3_episodes);
@@ -889,10 +888,15 @@ mod tests {
         assert_eq!(ablation, cpl);
     }
 
+    /// `path` under the repository root.
+    fn repo_file(path: &str) -> std::path::PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(path)
+    }
+
     /// The stage and learner state in `model`'s sidecar (a path under the
     /// repository root).
     fn learner_state(model: &str) -> (u8, crate::run_dir::LearnerState) {
-        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(model);
+        let path = repo_file(model);
         let sidecar = cpl_common::checkpoint::read_sidecar(&path).unwrap();
         (sidecar.stage, crate::run_dir::LearnerState::of(&sidecar, &path).unwrap())
     }
@@ -918,8 +922,7 @@ mod tests {
     /// that file and `--set train.seed=1`.
     #[test]
     fn the_shipped_models_were_trained_with_the_committed_configs() {
-        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-        let committed = TrainConfig::load(&root.join("configs/cpl-8.toml")).unwrap();
+        let committed = TrainConfig::load(&repo_file("configs/cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/cpl-8.safetensors", &committed), (3, committed.clone()));
         assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed.clone()));
         // The networks shipped before, made with this file's earlier stage budgets.
@@ -927,7 +930,7 @@ mod tests {
         (late.curriculum.stage2_episodes, late.curriculum.stage3_episodes) = (26673, 2954);
         assert_eq!(made_with("models/late-hand-over/cpl-8.safetensors", &late), (3, late.clone()));
         assert_eq!(made_with("models/late-hand-over/cpl-8-stage2.safetensors", &late), (2, late));
-        let ablation = TrainConfig::load(&root.join("configs/non-cpl-8.toml")).unwrap();
+        let ablation = TrainConfig::load(&repo_file("configs/non-cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation.clone()));
         let mut seed_1 = ablation;
         seed_1.train.seed = 1;
