@@ -291,8 +291,19 @@ impl Default for LearnConfig {
 #[serde(deny_unknown_fields, default)]
 pub struct CurriculumConfig {
     /// Stage to start in: 1 for CPL, 3 for the non-CPL ablation (QMIX from
-    /// scratch).
+    /// scratch), or 2 with `init_from` (a larger team's stages 2 and 3
+    /// after a smaller team's curriculum).
     pub start_stage: u8,
+    /// A trained checkpoint (safetensors with its sidecar) whose agent
+    /// network this run starts from instead of random weights: the
+    /// agent-count curriculum, not the paper's. Its one-hot index may be
+    /// narrower than `env.agents`; the new inputs' weights start at zero
+    /// (agents past the old width then see no index, as in stage 1). Its
+    /// window, vector entries and model must be this config's. The mixer and
+    /// Adam start fresh. Needs `start_stage` 2 or 3; a relative path is read
+    /// from the working directory, as `run.out_dir` is.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<PathBuf>,
     /// Stage after which the run ends (3 runs the whole curriculum; 1 or 2
     /// stop early, for pre-training or tests).
     pub last_stage: u8,
@@ -345,6 +356,7 @@ impl Default for CurriculumConfig {
     fn default() -> Self {
         CurriculumConfig {
             start_stage: 1,
+            init_from: None,
             last_stage: 3,
             stage1_episodes: 5000,
             stage2_episodes: 5000,
@@ -672,11 +684,24 @@ impl TrainConfig {
             ));
         }
         let c = &self.curriculum;
-        if !matches!(c.start_stage, 1 | 3) {
-            return bad(format!(
-                "curriculum.start_stage = {}: expected 1 (CPL) or 3 (the non-CPL ablation)",
-                c.start_stage
-            ));
+        match (c.start_stage, &c.init_from) {
+            (1, None) | (2, Some(_)) | (3, _) => {}
+            (1, Some(path)) => {
+                return bad(format!(
+                    "curriculum.init_from = {:?} with start_stage = 1: a run that starts from a trained network \
+                     starts in stage 2 or 3",
+                    path.display().to_string()
+                ));
+            }
+            (2, None) => {
+                return bad("curriculum.start_stage = 2 needs curriculum.init_from (the network stage 2 inherits)".into());
+            }
+            _ => {
+                return bad(format!(
+                    "curriculum.start_stage = {}: expected 1 (CPL), 3 (the non-CPL ablation) or 2 with init_from",
+                    c.start_stage
+                ));
+            }
         }
         if !(c.start_stage..=3).contains(&c.last_stage) {
             return bad(format!(
@@ -937,6 +962,32 @@ mod tests {
         assert_eq!(made_with("models/non-cpl-8-s1.safetensors", &seed_1), (3, seed_1));
     }
 
+    /// The larger teams' configs are configs/cpl-8.toml but for the team,
+    /// where their stage 2 starts (a shipped smaller team's network, which
+    /// exists and is narrower), their exploration start, update batch and
+    /// budgets, and their folder: the lines their comments explain.
+    #[test]
+    fn the_larger_teams_configs_are_cpl_8s_but_for_the_team() {
+        let cpl8 = TrainConfig::load(&repo_file("configs/cpl-8.toml")).unwrap();
+        for (file, agents) in [("configs/cpl-16.toml", 16)] {
+            let mut cfg = TrainConfig::load(&repo_file(file)).unwrap();
+            assert_eq!((cfg.env.agents, cfg.curriculum.start_stage), (agents, 2), "{file}");
+            let init = cfg.curriculum.init_from.clone().unwrap_or_else(|| panic!("{file}: no init_from"));
+            let sidecar = cpl_common::checkpoint::read_sidecar(&repo_file(&init.to_string_lossy())).unwrap();
+            assert!(sidecar.agents < agents && sidecar.stage == 3, "{file}: starts from {init:?}, {sidecar:?}");
+            cfg.env.agents = cpl8.env.agents;
+            cfg.replay.team_batch = cpl8.replay.team_batch;
+            (cfg.train.epsilon_start, cfg.train.epsilon_anneal_episodes) =
+                (cpl8.train.epsilon_start, cpl8.train.epsilon_anneal_episodes);
+            let c = &mut cfg.curriculum;
+            (c.start_stage, c.init_from) = (1, None);
+            (c.stage1_episodes, c.stage2_episodes, c.stage3_episodes) =
+                (cpl8.curriculum.stage1_episodes, cpl8.curriculum.stage2_episodes, cpl8.curriculum.stage3_episodes);
+            cfg.run.out_dir = cpl8.run.out_dir.clone();
+            assert_eq!(cfg, cpl8, "{file}");
+        }
+    }
+
     #[test]
     fn defaults_are_valid_and_round_trip() {
         let cfg = TrainConfig::default();
@@ -985,7 +1036,9 @@ mod tests {
         };
         assert!(err(|c| c.env.fov = 10).contains("env.fov = 10"));
         assert!(err(|c| c.train.gamma = 1.0).contains("train.gamma = 1"));
-        assert!(err(|c| c.curriculum.start_stage = 2).contains("expected 1 (CPL) or 3"));
+        assert!(err(|c| c.curriculum.start_stage = 2).contains("needs curriculum.init_from"));
+        assert!(err(|c| c.curriculum.start_stage = 4).contains("expected 1 (CPL), 3"));
+        assert!(err(|c| c.curriculum.init_from = Some("m.safetensors".into())).contains("starts in stage 2 or 3"));
         assert!(err(|c| c.env.density_max = 1.0).contains("env.density_max = 1"));
         // Stage 1's own range is checked with the env range filling in.
         let s1 = err(|c| c.curriculum.stage1_density_min = Some(0.35));

@@ -423,6 +423,10 @@ impl Run {
                 tracing::warn!(path = %saved.display(), "no replay file beside the checkpoint: resuming with an empty replay");
             }
         } else {
+            if let Some(init) = &cfg.curriculum.init_from {
+                let widened = start_from(&mut trainer, init, lay, &cfg)?;
+                tracing::info!(from = %init.display(), agents = cfg.env.agents, widened, "starting from a trained network");
+            }
             trainer.begin_stage(curriculum.stage())?;
         }
         // A run that crashed before its first checkpoint left only its log:
@@ -465,6 +469,33 @@ impl Run {
         }
         Ok(run)
     }
+}
+
+/// Loads the agent network of the checkpoint at `init` into `trainer`, its
+/// one-hot index widened to `lay`'s (`curriculum.init_from`); returns how
+/// many tensors were widened.
+fn start_from(trainer: &mut Trainer, init: &Path, lay: ObsLayout, cfg: &TrainConfig) -> Result<usize> {
+    let what = || format!("curriculum.init_from = {}", init.display());
+    let (sidecar, bytes) = cpl_common::checkpoint::read_checkpoint(init).with_context(what)?;
+    let from = sidecar.layout();
+    if from.index_width > lay.index_width || (ObsLayout { index_width: lay.index_width, ..from }) != lay {
+        bail!(
+            "{}: the network was trained for {from:?}, this config's input is {lay:?}; only the agent index may \
+             differ, and only by widening ({} agents cannot start from a network of {})",
+            what(),
+            lay.index_width,
+            from.index_width
+        );
+    }
+    if sidecar.model != cfg.model {
+        bail!("{}: its model section differs from this config's [model] ({:?} against {:?})", what(), sidecar.model, cfg.model);
+    }
+    let mut tensors: HashMap<_, _> = candle_core::safetensors::load_buffer(&bytes, &candle_core::Device::Cpu)
+        .with_context(|| format!("{}: not a safetensors file", what()))?;
+    tensors.retain(|k, _| k.starts_with(&format!("{}.", crate::trainer::AGENT)));
+    let widened = crate::trainer::widen_index(&mut tensors, from, lay).with_context(what)?;
+    trainer.start_from(&tensors).with_context(what)?;
+    Ok(widened)
 }
 
 /// Trains per `cfg` until the curriculum ends, the time limit passes or

@@ -137,6 +137,34 @@ pub fn add_stopped_entry(tensors: &mut HashMap<String, Tensor>, from: ObsLayout,
     Ok(widened)
 }
 
+/// Fits an agent network trained with a one-hot index of `from.index_width`
+/// to `to`, the same layout with a wider index (an agent-count curriculum:
+/// a larger team starting from a smaller team's network). The index comes
+/// last in the first layer's inputs, so zero columns go at the end of
+/// `agent.fc.weight`: the widened network computes what it did for the
+/// agents it knew, and an agent past them sees no index at all, as a lone
+/// agent did in stage 1. Returns how many tensors were widened.
+pub fn widen_index(tensors: &mut HashMap<String, Tensor>, from: ObsLayout, to: ObsLayout) -> Result<usize> {
+    if to.index_width < from.index_width || (ObsLayout { index_width: to.index_width, ..from }) != to {
+        candle_core::bail!("widening the agent index: layout {from:?} does not become {to:?} by a wider index alone");
+    }
+    let name = format!("{AGENT}.fc.weight");
+    let extra = to.index_width - from.index_width;
+    let mut widened = 0;
+    for (key, t) in tensors.iter_mut().filter(|(key, t)| key.ends_with(&name) && t.rank() == 2) {
+        let (rows, cols) = t.dims2()?;
+        if cols < from.vector_len() {
+            candle_core::bail!("checkpoint tensor '{key}' has {cols} inputs, fewer than the vector's {}", from.vector_len());
+        }
+        if extra > 0 {
+            let zeros = Tensor::zeros((rows, extra), t.dtype(), t.device())?;
+            *t = Tensor::cat(&[&*t, &zeros], 1)?;
+            widened += 1;
+        }
+    }
+    Ok(widened)
+}
+
 /// Copies every variable of `from` into the same-named one of `to`.
 fn copy_vars(from: &VarMap, to: &VarMap) -> Result<()> {
     let src = from.data().lock().expect("var map");
@@ -353,6 +381,28 @@ impl Trainer {
         out
     }
 
+    /// Starts from another run's agent network (`agent.*` in `tensors`,
+    /// already fitted to this layout): online and target agent networks
+    /// both take it; the mixers and Adam stay fresh, as at a new stage.
+    pub fn start_from(&mut self, tensors: &HashMap<String, Tensor>) -> Result<()> {
+        for (prefix, map) in [(AGENT, &self.agent.vars), (TARGET_AGENT, &self.target_agent.vars)] {
+            for (name, var) in sorted_vars(map) {
+                let t = tensors.get(&name).ok_or_else(|| {
+                    candle_core::Error::Msg(format!("the network to start from has no tensor '{name}' (for {prefix})"))
+                })?;
+                if t.dims() != var.dims() {
+                    candle_core::bail!(
+                        "the network to start from has '{name}' of {:?}, this run's is {:?}: another model or window",
+                        t.dims(),
+                        var.dims()
+                    );
+                }
+                var.set(t)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Every tensor a resume needs, named by prefix.
     pub fn checkpoint_tensors(&self) -> Result<Vec<(String, Tensor)>> {
         let mut out: Vec<(String, Tensor)> =
@@ -412,6 +462,61 @@ mod tests {
         let saved: HashMap<String, Tensor> = trainer(8).checkpoint_tensors().unwrap().into_iter().collect();
         let err = trainer(3).restore(&saved, 2, 0).unwrap_err().to_string();
         assert!(err.contains("checkpoint tensor '") && err.contains("another agent count"), "{err}");
+    }
+
+    /// A network started from a narrower team's (`widen_index` then
+    /// `start_from`) gives every agent the narrow network knew its Q-values
+    /// exactly, and an agent past them the Q-values of no index at all;
+    /// its target network starts equal to it.
+    #[test]
+    fn a_widened_network_acts_as_the_narrow_one_did() {
+        let model = AgentNetConfig { fc: 16, lstm: 8, ..AgentNetConfig::cpu() };
+        let layout = |agents| ObsLayout { stopped_vector: true, heuristic_vector: true, ..ObsLayout::new(5, agents) };
+        let learn = LearnConfig { zero_unseen_inputs: false, ..LearnConfig::default() };
+        let trainer = |agents, seed| {
+            let learn = LearnConfig { seed, ..learn.clone() };
+            Trainer::new(&model, &MixerConfig::default(), layout(agents), (6, 6), learn).unwrap()
+        };
+        let narrow = trainer(3, 1);
+        let mut tensors: HashMap<String, Tensor> = narrow.checkpoint_tensors().unwrap().into_iter().collect();
+        tensors.retain(|k, _| k.starts_with(&format!("{AGENT}.")));
+        assert_eq!(widen_index(&mut tensors, layout(3), layout(5)).unwrap(), 1, "agent.fc.weight alone widens");
+        let mut wide = trainer(5, 7);
+        wide.start_from(&tensors).unwrap();
+
+        let dev = Device::Cpu;
+        let n = 4;
+        let windows: Vec<f32> = (0..n * layout(3).window_len()).map(|i| ((i * 7919) % 13) as f32 / 13.0).collect();
+        let windows = Tensor::from_vec(windows, (n, OBS_CHANNELS, 5, 5), &dev).unwrap();
+        // Row a's vector: the same entries for both, index a in the narrow
+        // one (none for a = 3, past its width) and in the wide one.
+        let q = |net: &AgentNet, lay: ObsLayout, index: &dyn Fn(usize) -> Option<usize>| {
+            let len = lay.vector_len();
+            let mut v = vec![0.0f32; n * len];
+            for (a, v) in v.chunks_mut(len).enumerate() {
+                for (i, x) in v[..lay.vector_base()].iter_mut().enumerate() {
+                    *x = ((a * 31 + i * 17) % 11) as f32 / 11.0;
+                }
+                if let Some(i) = index(a) {
+                    v[lay.vector_base() + i] = 1.0;
+                }
+            }
+            let v = Tensor::from_vec(v, (n, len), &dev).unwrap();
+            let state = net.initial_state(n, &dev).unwrap();
+            net.step(&windows, &v, &state).unwrap().0.to_vec2::<f32>().unwrap()
+        };
+        let narrow_q = q(&narrow.agent.net, layout(3), &|a| (a < 3).then_some(a));
+        let wide_q = q(&wide.agent.net, layout(5), &|a| Some(a));
+        // Equal up to the matrix kernel's summation order over the longer input.
+        let close = |a: &[Vec<f32>], b: &[Vec<f32>]| a.iter().flatten().zip(b.iter().flatten()).all(|(x, y)| (x - y).abs() <= 1e-5);
+        assert!(close(&wide_q, &narrow_q), "agents 0-2 as before, agent 3 as with no index: {wide_q:?} against {narrow_q:?}");
+        assert_eq!(q(&wide.target_agent.net, layout(5), &|a| Some(a)), wide_q, "the target starts as a copy");
+
+        // Only the index may change, and only by widening.
+        let mut t = tensors.clone();
+        let other = ObsLayout { heuristic_channels: true, ..layout(5) };
+        assert!(widen_index(&mut t, layout(3), other).unwrap_err().to_string().contains("wider index alone"));
+        assert!(widen_index(&mut t, layout(5), layout(3)).is_err(), "narrowing drops inputs the network reads");
     }
 
     #[test]

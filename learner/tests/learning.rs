@@ -211,3 +211,59 @@ fn stage_three_beats_stage_two(seed: u64) {
 fn stage_three_beats_stage_two_seed_2() {
     stage_three_beats_stage_two(2);
 }
+
+/// The agent-count curriculum (`curriculum.init_from`): a 12-agent stage 2
+/// of 150 episodes on 12x12 worlds, started from the shipped 8-agent
+/// network (its one-hot index widened), beats the same run started from a
+/// fresh 8-agent network widened the same way, on the same fresh worlds:
+/// greedy SR by 20 points. Everything but the start is configs/cpl-8.toml's
+/// network and inputs, so the shipped model fits.
+fn a_larger_team_learns_from_a_smaller_teams_network(seed: u64) {
+    cpl_common::nets::single_threaded_candle_pool();
+    let name = format!("transfer-seed{seed}");
+    let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/cpl-8.toml");
+    let base = TrainConfig::load(&file).unwrap();
+    let shrink = |c: &mut TrainConfig, out: PathBuf| {
+        (c.env.size, c.env.density_max, c.env.max_steps) = (12, 0.2, 48);
+        (c.replay.capacity, c.replay.warmup_steps) = (1000, 400);
+        c.train.updates_per_step = 0.05;
+        (c.train.epsilon_start, c.train.epsilon_anneal_episodes) = (c.train.epsilon, 0);
+        c.train.seed = seed;
+        c.run = cpl_learner::config::RunConfig { out_dir: out, checkpoint_every: 10_000, time_limit_secs: 0, final_eval_worlds: 0, lockstep: true, actors: 1 };
+    };
+    // The fresh 8-agent network: a non-cpl run that stops after one episode, before any update.
+    let mut fresh = base.clone();
+    shrink(&mut fresh, dir(&format!("{name}-fresh-net")));
+    (fresh.curriculum.start_stage, fresh.curriculum.stage3_episodes) = (3, 1);
+    fresh.replay.warmup_steps = usize::MAX / 2;
+    let fresh = train(fresh, &TrainOptions::default(), Shutdown::new()).unwrap().checkpoint;
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/cpl-8.safetensors");
+    let worlds = dir(&format!("{name}-worlds"));
+    let spec = WorldSpec { width: 12, height: 12, density: 0.1, agents: 12 };
+    generate(&spec, 100, 0x7A5F, &worlds).unwrap();
+    let [from_shipped, from_fresh] = [("shipped", shipped), ("fresh", fresh)].map(|(label, init)| {
+        let mut cfg = base.clone();
+        shrink(&mut cfg, dir(&format!("{name}-{label}")));
+        cfg.env.agents = 12;
+        cfg.curriculum.start_stage = 2;
+        cfg.curriculum.init_from = Some(init);
+        (cfg.curriculum.stage2_episodes, cfg.curriculum.last_stage) = (150, 2);
+        let summary = train(cfg, &TrainOptions::default(), Shutdown::new()).unwrap();
+        assert!(summary.progress.updates > 100, "{label}: {summary:?}");
+        evaluate_logged(&name, seed, &format!("12 agents from the {label} 8-agent network"), &summary.checkpoint, &worlds, 48, 0.0).sr
+    });
+    assert!(
+        from_shipped >= from_fresh + 20.0,
+        "12-agent stage 2 from the shipped 8-agent network {from_shipped:.0} %, from a fresh one {from_fresh:.0} %"
+    );
+}
+
+#[test]
+fn a_larger_team_learns_from_a_smaller_teams_network_seed_1() {
+    a_larger_team_learns_from_a_smaller_teams_network(1);
+}
+
+#[test]
+fn a_larger_team_learns_from_a_smaller_teams_network_seed_2() {
+    a_larger_team_learns_from_a_smaller_teams_network(2);
+}
