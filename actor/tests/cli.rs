@@ -252,6 +252,20 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     );
 }
 
+/// A network asked to drive a team wider than its one-hot index refuses
+/// before any episode, naming the model, its widest team and the first
+/// world it cannot drive; the render command says the same.
+#[test]
+fn a_network_refuses_a_team_wider_than_it_was_built_for() {
+    let instances = shared_benchmarks().join("pico-20x20");
+    let model = repo().join("models/cpl-8.safetensors");
+    let policy = format!("checkpoint:{}", s(&model));
+    let out = tmp("too-wide");
+    let err = fails(&["eval", "--policy", &policy, "--instances", s(&instances), "--agents", "16", "--out", s(&out), "--quiet"]);
+    assert!(err.contains(s(&model)) && err.contains("at most 8 agents") && err.contains("has 16"), "{err}");
+    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "nothing written: {err}");
+}
+
 /// Evaluates the shipped model on `worlds` into a fresh `tmp(name)` with
 /// `extra` flags; returns each result file without its timing line, and
 /// the folder.
