@@ -21,7 +21,7 @@
 //! Episodes arrive from other processes: [`Episode::validate`] is the
 //! boundary check, and the learner's replay runs it on every push.
 
-use crate::env::Env;
+use crate::env::{Env, VertexRule};
 use crate::grid::{Action, Cell, Grid, UNREACHABLE};
 use crate::world::{Instance, MAX_SIDE};
 
@@ -114,6 +114,14 @@ pub enum EpisodeError {
          {stage} and {solved}"
     )]
     Linger { stage: u8, solved: &'static str },
+    #[error("the episode has no steps: an episode solved at reset holds nothing to learn from")]
+    Empty,
+    #[error(
+        "{field} at step {step}{}: the episode says {claimed}, the rules give {derived} \
+         (replayed from its starts with its actions under the {rule} vertex rule)",
+        agent.map_or(String::new(), |a| format!(", agent {a}"))
+    )]
+    Rules { field: &'static str, step: usize, agent: Option<usize>, claimed: String, derived: String, rule: VertexRule },
 }
 
 const NONE: u32 = u32::MAX;
@@ -238,6 +246,48 @@ impl Episode {
         self.actions.shrink_to_fit();
         self.rewards.shrink_to_fit();
         self.team_rewards.shrink_to_fit();
+    }
+
+    /// Replays the episode through the environment's rules (Table I and the
+    /// team reward, collisions settled by `rule`) from its starts with its
+    /// chosen actions, and checks that every position, individual reward
+    /// and team reward it claims is what the rules give, bit for bit: the
+    /// learner trusts no number an actor can make up (DESIGN invariant 7).
+    /// An episode with no steps is refused too. Call after
+    /// [`Episode::validate`], which checks the shapes this relies on.
+    pub fn check_rules(&self, rule: VertexRule) -> Result<(), EpisodeError> {
+        let steps = self.len();
+        if steps == 0 {
+            return Err(EpisodeError::Empty);
+        }
+        let instance = Instance { grid: self.grid.clone(), starts: self.positions_at(0).to_vec(), goals: self.goals.clone() };
+        let mut env = Env::new(&instance, steps as u32).with_vertex_rule(rule);
+        let differs = |field, step, agent, claimed: String, derived: String| {
+            Err(EpisodeError::Rules { field, step, agent, claimed, derived, rule })
+        };
+        for t in 0..steps {
+            if env.is_done() {
+                // Solved before its last step: only a lingering episode gets
+                // here (`validate` refuses an early end otherwise).
+                env.linger((steps - t) as u32);
+            }
+            let step = env.step(self.actions_at(t));
+            let (claimed, derived) = (self.positions_at(t + 1), env.positions());
+            if let Some(a) = (0..claimed.len()).find(|&a| claimed[a] != derived[a]) {
+                return differs("positions", t, Some(a), format!("cell {}", claimed[a]), format!("cell {}", derived[a]));
+            }
+            let (claimed, derived) = (self.rewards_at(t), env.rewards());
+            if let Some(a) = (0..claimed.len()).find(|&a| claimed[a].to_bits() != derived[a].to_bits()) {
+                return differs("rewards", t, Some(a), claimed[a].to_string(), derived[a].to_string());
+            }
+            if self.team_rewards[t].to_bits() != step.team_reward.to_bits() {
+                return differs("team_rewards", t, None, self.team_rewards[t].to_string(), step.team_reward.to_string());
+            }
+        }
+        if env.solved() != self.success {
+            return differs("success", steps, None, self.success.to_string(), env.solved().to_string());
+        }
+        Ok(())
     }
 
     /// Checks everything the learner relies on: lengths agree, every cell is

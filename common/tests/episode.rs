@@ -427,3 +427,60 @@ fn hindsight_episodes_of_random_rollouts_are_valid_and_solved() {
         assert_eq!(copy.rewards.last(), Some(&20.0), "the copy ends on its first arrival");
     }
 }
+
+/// The rules check replays an episode from its starts with its actions:
+/// what the environment recorded passes, under the rule it was played with,
+/// lingering included; any position, reward, team reward or outcome the
+/// rules do not give is refused, naming the field, the step and the agent;
+/// so is an episode with no steps.
+#[test]
+fn check_rules_episode_replay_refuses_made_up_numbers() {
+    use cpl_common::VertexRule;
+    let good = small_episode();
+    assert_eq!(good.check_rules(VertexRule::StopAll), Ok(()));
+    for seed in 0..20 {
+        let inst = WorldSpec { width: 8, height: 8, density: 0.2, agents: 6 }.generate(&mut Rng::new(seed)).unwrap();
+        let (episode, _) = rollout(&inst, 30, 0.8, seed);
+        assert_eq!(episode.check_rules(VertexRule::StopAll), Ok(()), "seed {seed}");
+    }
+    let check = |f: &dyn Fn(&mut Episode), words: &[&str]| {
+        let mut e = good.clone();
+        f(&mut e);
+        let msg = e.check_rules(VertexRule::StopAll).expect_err("made-up numbers must be refused").to_string();
+        for w in words {
+            assert!(msg.contains(w), "message {msg:?} should mention {w:?}");
+        }
+    };
+    // A huge but finite reward: what `validate` cannot see.
+    check(&|e| e.rewards[1] = 3e38, &["rewards at step 0, agent 1", "3", "-0.5", "stop-all"]);
+    check(&|e| e.team_rewards[1] = 1e20, &["team_rewards at step 1", "says 100000000000000000000", "give 40"]);
+    // The arrival bonus claimed a step early.
+    check(&|e| e.rewards[0] = 20.0, &["rewards at step 0, agent 0", "says 20", "give -0.3"]);
+    let mut empty = good.clone();
+    (empty.positions, empty.actions, empty.rewards, empty.team_rewards) = (good.positions[..2].to_vec(), vec![], vec![], vec![]);
+    assert_eq!(empty.check_rules(VertexRule::StopAll), Err(EpisodeError::Empty));
+
+    // A lingering stage-1 episode, as `a_lingering_stage_one_episode_is_valid...` builds it.
+    let inst = Instance::from_xy(Grid::open(3, 1), &[(0, 0)], &[(1, 0)]);
+    let mut env = Env::new(&inst, 10);
+    let mut rec = EpisodeRecorder::new(&env, 0, 1);
+    for (i, a) in [Action::Right, Action::Right, Action::Left].into_iter().enumerate() {
+        if i == 1 {
+            env.linger(2);
+        }
+        let step = env.step(&[a]);
+        rec.record(&[a], &env, step.team_reward);
+    }
+    assert_eq!(rec.finish(&env).check_rules(VertexRule::StopAll), Ok(()));
+
+    // Two agents asking for one cell: who enters is the rule's.
+    let inst = Instance::from_xy(Grid::open(3, 1), &[(0, 0), (2, 0)], &[(1, 0), (0, 0)]);
+    let mut env = Env::new(&inst, 1).with_vertex_rule(VertexRule::LowestIndex);
+    let mut rec = EpisodeRecorder::new(&env, 0, 2);
+    let step = env.step(&[Action::Right, Action::Left]);
+    rec.record(&[Action::Right, Action::Left], &env, step.team_reward);
+    let e = rec.finish(&env);
+    assert_eq!(e.check_rules(VertexRule::LowestIndex), Ok(()));
+    let msg = e.check_rules(VertexRule::StopAll).unwrap_err().to_string();
+    assert!(msg.contains("positions at step 0, agent 0") && msg.contains("stop-all"), "{msg}");
+}

@@ -240,6 +240,11 @@ impl LearnerIngest {
             let detail = format!("{} steps, this run's episodes have at most {}", ep.len(), r.max_len);
             return Some(Verdict::rejected(RejectReason::Mismatch, detail));
         }
+        // The rewards (and positions, and outcome) are the rules', not the
+        // actor's word: replayed once the episode is known to fit the run.
+        if let Err(err) = ep.check_rules(r.spec.vertex_rule) {
+            return Some(Verdict::rejected(RejectReason::Malformed, err.to_string()));
+        }
         // A version above the newest is no fault: a learner resumed from
         // its last checkpoint counts again from there, while its actors
         // still hold weights it broadcast after that checkpoint. Such an

@@ -136,6 +136,15 @@ pub struct Progress {
     /// at least this many records.
     #[serde(default)]
     pub acknowledged: u64,
+    /// Updates whose loss or gradient was not finite: skipped, the
+    /// networks and Adam left as they were (counted in `updates` too, so
+    /// the update-to-data ratio and the sampling stream go on).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub skipped_updates: u64,
+}
+
+fn is_zero(n: &u64) -> bool {
+    *n == 0
 }
 
 /// The learner part of a checkpoint sidecar.

@@ -276,10 +276,18 @@ impl Run {
         let mut rng = Rng::derive(self.cfg.train.seed, self.progress.updates.wrapping_add(0xC0FFEE));
         self.replay.sample(&spec, &mut rng, &mut self.batch)?;
         let warming_up = self.progress.updates - self.progress.stage_start_update < self.cfg.train.mixer_warmup_updates;
-        self.last = self.trainer.update(&self.batch, stage, stage == 3 && warming_up)?;
+        let stats = self.trainer.update(&self.batch, stage, stage == 3 && warming_up)?;
         self.progress.updates += 1;
-        if !self.last.loss.is_finite() {
-            bail!("the loss diverged (update {}, loss {})", self.progress.updates, self.last.loss);
+        if stats.skipped {
+            self.progress.skipped_updates += 1;
+            tracing::warn!(
+                update = self.progress.updates,
+                loss = stats.loss,
+                skipped = self.progress.skipped_updates,
+                "skipped an update whose loss or gradient was not finite; the networks are as they were"
+            );
+        } else {
+            self.last = stats;
         }
         Ok(())
     }
@@ -759,6 +767,28 @@ mod tests {
         assert_ne!(one[0], three[0], "stage 1");
         assert_ne!(one[1], three[1], "stage 2");
         assert_ne!(one[3], three[3], "stage 3");
+    }
+
+    /// An update whose loss is not finite (huge but finite rewards, which
+    /// only an episode that skipped the ingest's rules check could carry)
+    /// changes nothing, is counted, and the run goes on; its checkpoint
+    /// holds only finite numbers and resumes.
+    #[test]
+    fn a_non_finite_loss_skips_its_update_and_never_reaches_a_checkpoint() {
+        let mut run = Run::open(config("non-finite"), Start::New).unwrap();
+        let mut ep = episode(1, 1, 1);
+        ep.rewards.iter_mut().for_each(|r| *r = 3e38);
+        run.accept(ep).unwrap();
+        let before = tensors(&run, "");
+        run.update().unwrap();
+        assert_eq!((run.progress.updates, run.progress.skipped_updates), (1, 1));
+        assert_eq!(tensors(&run, ""), before, "the networks and Adam are as they were");
+        let ckpt = run.checkpoint().unwrap();
+        let cfg = run.cfg.clone();
+        drop(run);
+        let resumed = Run::open(cfg, Start::Resume).unwrap();
+        assert_eq!(resumed.progress.skipped_updates, 1);
+        assert!(tensors(&resumed, "").iter().all(|(_, v)| v.iter().all(|x| x.is_finite())), "{}", ckpt.display());
     }
 
     /// A run taken through its 2 stage-1 and 3 stage-2 episodes, with one

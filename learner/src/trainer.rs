@@ -64,6 +64,8 @@ pub struct UpdateStats {
     pub grad_norm: f32,
     /// Mean Q-value of the chosen actions.
     pub q_mean: f32,
+    /// The loss or the gradient norm was not finite: nothing was changed.
+    pub skipped: bool,
 }
 
 fn agent_net(cfg: &AgentNetConfig, layout: ObsLayout, seed: u64, device: &Device) -> Result<Net<AgentNet>> {
@@ -319,6 +321,16 @@ impl Trainer {
             if w > 0.0 { (qmix + (individual()? * w)?)? } else { qmix }
         };
 
+        let loss_value = loss.to_scalar::<f32>()?;
+        // A non-finite loss (or gradient, below) must never reach the
+        // weights or Adam's moments, and so never a checkpoint.
+        let skip = |updates: &mut u64| {
+            *updates += 1;
+            Ok(UpdateStats { loss: loss_value, grad_norm: f32::NAN, q_mean: f32::NAN, skipped: true })
+        };
+        if !loss_value.is_finite() {
+            return skip(&mut self.updates);
+        }
         let mut grads = loss.backward()?;
         if freeze_agent {
             // Adam leaves variables without a gradient (and their moments) alone.
@@ -328,6 +340,9 @@ impl Trainer {
         }
         let vars = self.adam.vars();
         let grad_norm = clip_grad_norm(&mut grads, &vars, self.learn.grad_clip)?;
+        if !grad_norm.is_finite() {
+            return skip(&mut self.updates);
+        }
         self.adam.step(&grads)?;
         self.updates += 1;
         if self.updates.is_multiple_of(self.learn.target_update_every) {
@@ -336,7 +351,7 @@ impl Trainer {
         let mask_bk = loss_mask.unsqueeze(1)?.broadcast_as((b, k, t))?.reshape((b * k, t))?;
         let q_mean = ((q_taken.detach() * &mask_bk)?.sum_all()?.to_scalar::<f32>()? as f64
             / (steps_counted * k as f64).max(1.0)) as f32;
-        Ok(UpdateStats { loss: loss.to_scalar::<f32>()?, grad_norm, q_mean })
+        Ok(UpdateStats { loss: loss_value, grad_norm, q_mean, skipped: false })
     }
 
     /// The TD targets of `[rows, t]` steps: one-step (the paper's) or, with

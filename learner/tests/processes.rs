@@ -310,13 +310,36 @@ fn bad_messages_and_mismatched_actors_are_refused_with_reasons_and_the_learner_g
         let s = status(vec![push(body, 1)]).await;
         assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
         assert!(s.message().contains("agents"), "{}", s.message());
+        // Episodes that fit this run (8x8, one agent in stage 1) but claim
+        // what the rules do not give: a huge finite reward (which once
+        // made the next loss NaN and killed the run), and no steps at all
+        // (which once counted toward the stage budget).
+        let lone = |starts: (u32, u32), goals: (u32, u32)| {
+            let inst = cpl_common::Instance::from_xy(cpl_common::Grid::open(8, 8), &[starts], &[goals]);
+            let mut env = cpl_common::Env::new(&inst, 16);
+            let mut rec = cpl_common::episode::EpisodeRecorder::new(&env, 0, 1);
+            while !env.is_done() {
+                let step = env.step(&[cpl_common::Action::Stay]);
+                rec.record(&[cpl_common::Action::Stay], &env, step.team_reward);
+            }
+            rec.finish(&env)
+        };
+        let mut huge = lone((0, 0), (5, 5));
+        huge.rewards[3] = 3e38;
+        for (episode, seq, words) in [(huge, 3, "rewards at step 3"), (lone((2, 2), (2, 2)), 4, "no steps")] {
+            let mut body = Vec::new();
+            cpl_common::codec::encode_episode(&episode, &mut body);
+            let s = status(vec![push(body, seq)]).await;
+            assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+            assert!(s.message().contains(words), "{}", s.message());
+        }
         // Far over the learner's size limit.
         let s = status(vec![push(vec![0; 20 << 20], 2)]).await;
         assert_eq!(s.code(), tonic::Code::ResourceExhausted, "{s:?}");
     });
     let before = stats(&url);
     let by = |r: RejectReason| before.rejected.iter().find(|x| x.0 == r).map_or(0, |x| x.1);
-    assert!(by(RejectReason::Malformed) >= 1 && by(RejectReason::Mismatch) >= 1, "{:?}", before.rejected);
+    assert!(by(RejectReason::Malformed) >= 3 && by(RejectReason::Mismatch) >= 1, "{:?}", before.rejected);
     assert!(by(RejectReason::Oversized) >= 1, "{:?}", before.rejected);
     wait_for(&url, "the learner to go on", &learner, |s| accepted(s) > accepted(&before) && s.updates > before.updates);
 }

@@ -315,7 +315,8 @@ pub enum JoinError {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RejectReason {
-    /// Did not decode, or fails [`Episode::validate`].
+    /// Did not decode, fails [`Episode::validate`], has no steps, or claims
+    /// positions or rewards the rules do not give ([`Episode::check_rules`]).
     Malformed,
     /// Decodes and is consistent, but not for this run: wrong agent count,
     /// grid size, stage.
