@@ -322,9 +322,9 @@ fn episode_bytes_for_the_replay_docs() {
     }
 }
 
-#[test]
-fn a_lingering_stage_one_episode_is_valid_and_nothing_else_lingers() {
-    // Walk onto the goal at x = 1, linger two steps: off it and back.
+/// One agent walks onto its goal at x = 1 and lingers two steps: off it
+/// and back.
+fn lingering_episode() -> Episode {
     let inst = Instance::from_xy(Grid::open(3, 1), &[(0, 0)], &[(1, 0)]);
     let mut env = Env::new(&inst, 10);
     let mut rec = EpisodeRecorder::new(&env, 0, 1);
@@ -335,7 +335,12 @@ fn a_lingering_stage_one_episode_is_valid_and_nothing_else_lingers() {
         let step = env.step(&[a]);
         rec.record(&[a], &env, step.team_reward);
     }
-    let e = rec.finish(&env);
+    rec.finish(&env)
+}
+
+#[test]
+fn a_lingering_stage_one_episode_is_valid_and_nothing_else_lingers() {
+    let e = lingering_episode();
     assert!(e.lingered && e.success && e.len() == 3);
     e.validate().unwrap();
     let mut bad = e.clone();
@@ -460,18 +465,7 @@ fn check_rules_episode_replay_refuses_made_up_numbers() {
     (empty.positions, empty.actions, empty.rewards, empty.team_rewards) = (good.positions[..2].to_vec(), vec![], vec![], vec![]);
     assert_eq!(empty.check_rules(VertexRule::StopAll), Err(EpisodeError::Empty));
 
-    // A lingering stage-1 episode, as `a_lingering_stage_one_episode_is_valid...` builds it.
-    let inst = Instance::from_xy(Grid::open(3, 1), &[(0, 0)], &[(1, 0)]);
-    let mut env = Env::new(&inst, 10);
-    let mut rec = EpisodeRecorder::new(&env, 0, 1);
-    for (i, a) in [Action::Right, Action::Right, Action::Left].into_iter().enumerate() {
-        if i == 1 {
-            env.linger(2);
-        }
-        let step = env.step(&[a]);
-        rec.record(&[a], &env, step.team_reward);
-    }
-    assert_eq!(rec.finish(&env).check_rules(VertexRule::StopAll), Ok(()));
+    assert_eq!(lingering_episode().check_rules(VertexRule::StopAll), Ok(()));
 
     // Two agents asking for one cell: who enters is the rule's.
     let inst = Instance::from_xy(Grid::open(3, 1), &[(0, 0), (2, 0)], &[(1, 0), (0, 0)]);
