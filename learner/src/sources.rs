@@ -413,26 +413,25 @@ impl Acting {
         Ok(())
     }
 
-    /// Stops every actor and server, taking in on the way what the ingest
-    /// had already acknowledged, so the final checkpoint holds it all.
-    pub(crate) fn stop(&mut self, run: &mut Run) -> Result<()> {
+    /// Stops every actor and server. What the ingest acknowledges
+    /// meanwhile stays in the replay log for the run's resume.
+    pub(crate) fn stop(&mut self) -> Result<()> {
         let Acting::Fleet(f) = self else { return Ok(()) };
         f.shutdown.trigger();
         for c in &mut f.children {
             c.terminate();
         }
         // Drain while they wind down: an ingest blocked on the full queue
-        // finishes its submit, and actors flush their spools.
+        // finishes its submit, and actors flush their spools. What arrives
+        // now is logged and acknowledged but not taken in: the loop makes no
+        // more updates, so an episode taken now would count toward the
+        // stage budgets without the updates it implies. The checkpoint's log
+        // mark stays before them, and a resume trains on them.
         let deadline = Instant::now() + Duration::from_secs(10);
-        let mut result = Ok(());
+        let mut left = 0u64;
         while Instant::now() < deadline {
             match f.queue.as_mut().and_then(|q| q.recv(Duration::from_millis(100))) {
-                Some(a) => {
-                    if let Err(e) = run.arrive(a) {
-                        result = Err(e);
-                        break;
-                    }
-                }
+                Some(_) => left += 1,
                 None => {
                     let children_done = f.children.iter_mut().all(|c| c.exited());
                     let threads_done = f.threads.iter().all(|h| h.is_finished());
@@ -444,6 +443,9 @@ impl Acting {
         }
         // What is still queued is in the log for the next session.
         f.queue = None;
+        if left > 0 {
+            tracing::info!(episodes = left, "arrived while stopping: in the replay log, trained on when the run resumes");
+        }
         for c in &mut f.children {
             c.stop();
         }
@@ -456,6 +458,6 @@ impl Acting {
         }
         f.servers.trigger();
         f.endpoints.stop();
-        result
+        Ok(())
     }
 }

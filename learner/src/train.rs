@@ -577,7 +577,7 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
     })();
     progress::finish();
     acting.tick(&run)?;
-    let stopped = acting.stop(&mut run);
+    let stopped = acting.stop();
     // Checkpoint even after an error: whatever was learned is kept.
     let path = checkpoint(&mut run, &acting)?;
     result?;

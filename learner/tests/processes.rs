@@ -21,6 +21,11 @@ const PATIENCE: Duration = Duration::from_secs(90);
 /// Tiny worlds, stage 1 only, frequent checkpoints: a run that keeps
 /// going for as long as a test needs.
 fn config(root: &Path) -> PathBuf {
+    config_with(root, |_| {})
+}
+
+/// [`config`] with `adjust` applied.
+fn config_with(root: &Path, adjust: impl FnOnce(&mut TrainConfig)) -> PathBuf {
     let mut c = TrainConfig::default();
     c.env.size = 8;
     c.env.agents = 2;
@@ -38,6 +43,7 @@ fn config(root: &Path) -> PathBuf {
     c.run.time_limit_secs = 0;
     c.run.final_eval_worlds = 0;
     c.transport.actor_timeout_secs = 2.0;
+    adjust(&mut c);
     let path = root.join("config.toml");
     std::fs::write(&path, toml::to_string(&c).unwrap()).unwrap();
     path
@@ -96,7 +102,11 @@ impl Drop for Proc {
 /// `cpl-learner serve` on a free port (and iceoryx2 under `shm`, if
 /// given); returns it with its URL once it listens.
 fn serve(root: &Path, extra: &[&str], envs: &[(&str, &str)], session: &str) -> (Proc, String) {
-    let cfg = config(root);
+    serve_config(root, &config(root), extra, envs, session)
+}
+
+/// [`serve`] with the config file `cfg`.
+fn serve_config(root: &Path, cfg: &Path, extra: &[&str], envs: &[(&str, &str)], session: &str) -> (Proc, String) {
     let url_file = root.join("run").join("learner.url");
     let _ = std::fs::remove_file(&url_file);
     let mut args = vec!["serve", "--config", cfg.to_str().unwrap(), "--grpc", "127.0.0.1:0"];
@@ -243,6 +253,36 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     let seqs: std::collections::HashSet<_> =
         logged(&root).iter().map(|e| (e.origin.incarnation, e.origin.seq)).collect();
     assert_eq!(seqs.len(), logged(&root).len(), "no episode was logged twice (resends were deduplicated)");
+}
+
+/// A stop is a stop: SIGTERM while three actors keep delivering to a
+/// learner that is behind on its updates (one per step owed) ends the run
+/// with no episode taken in without the updates it implies, and what they
+/// delivered meanwhile is in the log, trained on when the run resumes.
+#[test]
+fn after_sigterm_no_episode_counts_without_the_updates_it_implies() {
+    let root = tmp("sigterm");
+    let per_step = 1.0;
+    let cfg = config_with(&root, |c| {
+        c.train.updates_per_step = per_step;
+        c.run.checkpoint_every = 1_000_000;
+    });
+    let (mut learner, url) = serve_config(&root, &cfg, &[], &[], "1");
+    let _actors: Vec<Proc> = (0..3).map(|i| actor(&root, &format!("a{i}"), &["--learner", &url], &[])).collect();
+    wait_for(&url, "updates and a full queue", &learner, |s| s.updates >= 100 && accepted(s) >= 20);
+    unsafe { libc::kill(learner.child.id() as i32, libc::SIGTERM) };
+    assert!(learner.wait().success(), "{}", learner.log());
+    let ckpt = root.join("run").join("checkpoint.safetensors");
+    let sidecar = cpl_common::checkpoint::read_sidecar(&ckpt).unwrap();
+    let state = cpl_learner::run_dir::LearnerState::of(&sidecar, &ckpt).unwrap();
+    let p = &state.progress;
+    // The loop takes an episode only when it owes no update, so at most the
+    // last episode's steps (16) are not yet paid for.
+    let owed = per_step * p.env_steps as f64 - p.updates as f64;
+    assert!(owed <= 16.0 * per_step, "{} episodes, {} steps, {} updates: {owed} owed\n{}", p.episodes, p.env_steps, p.updates, learner.log());
+    assert_eq!(state.curriculum.stage_episodes(), p.episodes, "stage 1 counts what was trained on");
+    let logged = logged(&root).len() as u64;
+    assert!(logged >= p.acknowledged && logged > p.episodes, "{logged} logged, {} acknowledged, {} taken in", p.acknowledged, p.episodes);
 }
 
 fn runtime() -> tokio::runtime::Runtime {
