@@ -153,6 +153,8 @@ pub struct LearnerIngest {
     books: Mutex<Ledger>,
     started: Instant,
     shutdown: Shutdown,
+    /// Set by [`LearnerIngest::close`]: episodes are refused for a retry.
+    closed: std::sync::atomic::AtomicBool,
 }
 
 /// The training loop's end of the queue.
@@ -193,8 +195,15 @@ impl LearnerIngest {
             books: Mutex::new(Ledger { next_id: 1, ..Ledger::default() }),
             started: Instant::now(),
             shutdown,
+            closed: Default::default(),
         };
         Ok((Arc::new(ingest), IngestQueue { rx }))
+    }
+
+    /// Stops taking episodes (the loop is stopping): each is answered
+    /// `Retry`, so its actor keeps it for the next learner.
+    pub fn close(&self) {
+        self.closed.store(true, Ordering::SeqCst);
     }
 
     /// The newest weights version broadcast: the reference for policy lag.
@@ -353,6 +362,12 @@ impl Ingest for LearnerIngest {
     }
 
     fn submit(&self, via: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict> {
+        if self.closed.load(Ordering::SeqCst) || self.shutdown.is_triggered() {
+            // The loop takes nothing in any more: what is acknowledged now
+            // waits in the log for a resume. Not acknowledging keeps it with
+            // the actor, which sends it again to the next learner.
+            return batch.iter().map(|_| Verdict::Retry("the learner is stopping".into())).collect();
+        }
         let mut verdicts: Vec<Option<Verdict>> = Vec::with_capacity(batch.len());
         {
             let b = lock(&self.books);

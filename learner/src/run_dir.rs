@@ -9,6 +9,7 @@
 //! <out_dir>/replay-log/*.log         every episode accepted (see replay_log)
 //! <out_dir>/stage{N}.safetensors     the network at the end of stage N
 //! <out_dir>/curve.csv                the learning curve
+//! <out_dir>/run.lock                 who owns the folder (see RunLock)
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -27,6 +28,20 @@ pub const CURVE_HEADER: &str = "episodes,stage,updates,env_steps,success_rate,me
 /// The header before `collisions` (CA per episode) was added: a resumed
 /// run's curve gets the new header, its old rows one field short.
 const CURVE_HEADER_V1: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";
+
+/// A run folder's lock ([`RunDir::lock`]), held while this lives.
+#[derive(Debug)]
+pub struct RunLock {
+    _file: std::fs::File,
+}
+
+fn hostname() -> String {
+    let mut buf = [0u8; 256];
+    // SAFETY: gethostname writes at most buf.len() bytes into buf.
+    let ok = unsafe { libc::gethostname(buf.as_mut_ptr().cast(), buf.len()) } == 0;
+    let end = buf.iter().position(|&b| b == 0).unwrap_or(buf.len());
+    if ok { String::from_utf8_lossy(&buf[..end]).into_owned() } else { "unknown".into() }
+}
 
 /// The run folder's paths.
 #[derive(Clone, Debug)]
@@ -59,6 +74,43 @@ impl RunDir {
 
     pub fn curve(&self) -> PathBuf {
         self.root.join("curve.csv")
+    }
+
+    /// Takes the folder for this process (DESIGN invariant 8): an advisory
+    /// lock on `run.lock` that every opening of a run (train, serve, resume,
+    /// fresh) takes before it reads or deletes anything, held until the
+    /// returned value drops, and released by the kernel however the process
+    /// ends. The file names the owner, so a refusal can say who it is.
+    pub fn lock(&self) -> anyhow::Result<RunLock> {
+        use std::io::Write as _;
+        use std::os::fd::AsRawFd;
+        std::fs::create_dir_all(&self.root).with_context(|| format!("creating {}", self.root.display()))?;
+        let path = self.root.join("run.lock");
+        let mut file = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .with_context(|| format!("opening {}", path.display()))?;
+        // SAFETY: flock on a descriptor this function owns.
+        if unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            let err = std::io::Error::last_os_error();
+            if err.raw_os_error() == Some(libc::EWOULDBLOCK) {
+                let owner = std::fs::read_to_string(&path).unwrap_or_default();
+                let owner = owner.trim();
+                anyhow::bail!(
+                    "{} is in use by another learner ({}): a run folder has one owner at a time; stop that one \
+                     first, or give this run another folder",
+                    self.root.display(),
+                    if owner.is_empty() { "its pid is not written yet" } else { owner }
+                );
+            }
+            return Err(err).with_context(|| format!("locking {}", path.display()));
+        }
+        let owner = format!("pid {} on host {}", std::process::id(), hostname());
+        file.set_len(0).and_then(|()| file.write_all(owner.as_bytes())).with_context(|| format!("writing {}", path.display()))?;
+        Ok(RunLock { _file: file })
     }
 
     /// The files of a run that are in the folder now: what `train` refuses

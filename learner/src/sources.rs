@@ -262,7 +262,7 @@ impl Acting {
             rules,
             &run.dir.replay_log(),
             t.queue,
-            run.seen.clone(),
+            run.seen_with_pending(),
             run.progress.acknowledged,
             run_shutdown,
         )?;
@@ -417,16 +417,17 @@ impl Acting {
     /// meanwhile stays in the replay log for the run's resume.
     pub(crate) fn stop(&mut self) -> Result<()> {
         let Acting::Fleet(f) = self else { return Ok(()) };
+        f.ingest.close();
         f.shutdown.trigger();
         for c in &mut f.children {
             c.terminate();
         }
-        // Drain while they wind down: an ingest blocked on the full queue
-        // finishes its submit, and actors flush their spools. What arrives
-        // now is logged and acknowledged but not taken in: the loop makes no
-        // more updates, so an episode taken now would count toward the
+        // Drain while they wind down, so an ingest blocked on the full
+        // queue finishes its submit; new submits are answered Retry. What
+        // was acknowledged is in the log but not taken in: the loop makes
+        // no more updates, so an episode taken now would count toward the
         // stage budgets without the updates it implies. The checkpoint's log
-        // mark stays before them, and a resume trains on them.
+        // mark stays before it, and a resume trains on it.
         let deadline = Instant::now() + Duration::from_secs(10);
         let mut left = 0u64;
         while Instant::now() < deadline {

@@ -100,6 +100,8 @@ fn epsilon(cfg: &TrainConfig, episodes: u64) -> f32 {
 
 /// The run in progress: everything the loop mutates.
 pub(crate) struct Run {
+    /// The folder is this run's while it is open.
+    _lock: crate::run_dir::RunLock,
     pub(crate) cfg: TrainConfig,
     pub(crate) dir: RunDir,
     trainer: Trainer,
@@ -108,8 +110,12 @@ pub(crate) struct Run {
     pub(crate) progress: Progress,
     /// How far the loop has read the replay log.
     log_consumed: LogMark,
-    /// Accepted sequence numbers per actor incarnation.
+    /// Accepted sequence numbers per actor incarnation, of the episodes
+    /// taken in (what a checkpoint records).
     pub(crate) seen: Seen,
+    /// Logged episodes a resume found after the checkpoint's log mark, in
+    /// log order: taken in before anything new (see [`Run::next_pending`]).
+    pending: VecDeque<Arrival>,
     batch: Batch,
     last: UpdateStats,
     /// The latest episodes of the stage: success, length, CA.
@@ -137,6 +143,22 @@ impl Run {
             epsilon: epsilon(&self.cfg, self.progress.episodes),
             safetensors: Arc::new(self.trainer.agent_safetensors()?),
         })
+    }
+
+    /// The next logged episode a resume has yet to take in. They come
+    /// before any new arrival, so the log mark only moves forward.
+    pub(crate) fn next_pending(&mut self) -> Option<Arrival> {
+        self.pending.pop_front()
+    }
+
+    /// What the ingest must treat as seen: what was taken in and what is
+    /// pending, so a resend of either is a duplicate.
+    pub(crate) fn seen_with_pending(&self) -> Seen {
+        let mut seen = self.seen.clone();
+        for a in &self.pending {
+            seen.entry(a.envelope.origin.incarnation).or_default().insert(a.envelope.origin.seq);
+        }
+        seen
     }
 
     /// Takes an arrival in; true if the stage changed.
@@ -362,6 +384,7 @@ impl Run {
     pub(crate) fn open(mut cfg: TrainConfig, start: Start) -> Result<Run> {
         cfg.validate()?;
         let dir = RunDir::new(&cfg.run.out_dir);
+        let lock = dir.lock()?;
         let existing = dir.run_files();
         let resume = matches!(start, Start::Resume | Start::Branch);
         if !existing.is_empty() && start == Start::New {
@@ -442,6 +465,8 @@ impl Run {
         let replay_all = resume && !resuming && dir.replay_log().exists();
         std::fs::create_dir_all(&dir.root).with_context(|| format!("creating {}", dir.root.display()))?;
         let mut run = Run {
+            _lock: lock,
+            pending: VecDeque::new(),
             replay,
             batch: Batch::default(),
             last: UpdateStats::default(),
@@ -460,18 +485,18 @@ impl Run {
             seen,
         };
         if resuming || replay_all {
+            // The log's tail: acknowledged, not yet trained on. The loop
+            // takes it in before any new arrival, with the updates it owes
+            // in between, as if it were arriving now.
             let tail = replay_log::read_after(&run.dir.replay_log(), run.log_consumed)?;
-            let n = tail.len();
-            for (envelope, mark) in tail {
-                let via = cpl_common::transport::TransportKind::InProcess;
-                run.arrive(Arrival { envelope, via, logged: Some(mark) })?;
-            }
+            let via = cpl_common::transport::TransportKind::InProcess;
+            run.pending = tail.into_iter().map(|(envelope, mark)| Arrival { envelope, via, logged: Some(mark) }).collect();
             tracing::info!(
                 episodes = run.progress.episodes,
                 updates = run.progress.updates,
                 stage = run.curriculum.stage(),
                 replay_episodes = run.replay.len(),
-                from_log = n,
+                from_log = run.pending.len(),
                 "resumed"
             );
         }
@@ -567,7 +592,11 @@ pub fn train(cfg: TrainConfig, opts: &TrainOptions, shutdown: Shutdown) -> Resul
                 }
                 continue;
             }
-            if let Some(arrival) = acting.next_episode()?
+            let next = match run.next_pending() {
+                Some(a) => Some(a),
+                None => acting.next_episode()?,
+            };
+            if let Some(arrival) = next
                 && run.arrive(arrival)?
             {
                 acting.publish(run.weights()?)?;
@@ -1108,8 +1137,15 @@ mod tests {
         drop(log);
         let refused = Run::open(cfg.clone(), Start::New).err().expect("a folder with a log holds a run").to_string();
         assert!(refused.contains("replay-log"), "{refused}");
-        let run = Run::open(cfg, Start::Resume).unwrap();
+        let mut run = Run::open(cfg, Start::Resume).unwrap();
+        assert_eq!(run.progress.episodes, 0, "the log's tail waits for the loop, which pays its updates");
+        let seen = run.seen_with_pending();
+        assert!((0..3).all(|seq| seen[&9].contains(seq)), "a resend of a pending episode is a duplicate");
+        while let Some(a) = run.next_pending() {
+            run.arrive(a).unwrap();
+        }
         assert_eq!(run.progress.episodes, 3, "every acknowledged episode is taken in");
+        assert_eq!(run.seen, seen);
     }
 
     #[test]
@@ -1127,11 +1163,21 @@ mod tests {
         }
         run.checkpoint().unwrap();
         let saved = run.trainer.checkpoint_tensors().unwrap();
-        let back = Run::open(cfg.clone(), Start::Resume).unwrap();
+        let replay: Vec<_> = run.replay.iter().cloned().collect();
+        let (episodes, curriculum) = (run.progress.episodes, run.curriculum.clone());
+        // The folder is one open run's at a time: the resume goes on in a copy.
+        let err = Run::open(cfg.clone(), Start::Resume).err().expect("a second opening is refused").to_string();
+        assert!(err.contains("in use by another learner") && err.contains(&format!("pid {}", std::process::id())), "{err}");
+        let mut copy = cfg.clone();
+        copy.run.out_dir = cfg.run.out_dir.with_extension("copy");
+        let _ = std::fs::remove_dir_all(&copy.run.out_dir);
+        let status = std::process::Command::new("cp").arg("-r").arg(&cfg.run.out_dir).arg(&copy.run.out_dir).status();
+        assert!(status.unwrap().success());
+        let back = Run::open(copy, Start::Resume).unwrap();
         assert_eq!(back.progress.updates, 3);
-        assert!(run.replay.len() == 2 && back.replay.iter().eq(run.replay.iter()), "the replay comes back, in order");
-        assert_eq!(back.progress.episodes, run.progress.episodes);
-        assert_eq!(back.curriculum, run.curriculum);
+        assert!(replay.len() == 2 && back.replay.iter().eq(replay.iter()), "the replay comes back, in order");
+        assert_eq!(back.progress.episodes, episodes);
+        assert_eq!(back.curriculum, curriculum);
         let restored = back.trainer.checkpoint_tensors().unwrap();
         assert_eq!(saved.len(), restored.len());
         let mut compared = std::collections::BTreeSet::new();
@@ -1156,6 +1202,7 @@ mod tests {
             t.into_iter().filter(|(n, _)| n.starts_with("agent")).map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect::<Vec<_>>()
         };
         assert_eq!(agent(&back), agent(&run), "one update after the resume, bit for bit");
+        drop((run, back));
         // Without --resume the folder is refused, saying how to go on; with
         // --fresh it starts over.
         let refused = Run::open(cfg.clone(), Start::New).err().expect("a used folder is refused").to_string();

@@ -283,6 +283,42 @@ fn after_sigterm_no_episode_counts_without_the_updates_it_implies() {
     assert_eq!(state.curriculum.stage_episodes(), p.episodes, "stage 1 counts what was trained on");
     let logged = logged(&root).len() as u64;
     assert!(logged >= p.acknowledged && logged > p.episodes, "{logged} logged, {} acknowledged, {} taken in", p.acknowledged, p.episodes);
+    // Resumed with no actor, the learner takes the rest of the log in, its
+    // updates paid on the way.
+    drop(_actors);
+    let (mut learner, url) = serve_config(&root, &cfg, &["--resume"], &[], "2");
+    wait_for(&url, "the logged episodes taken in", &learner, |s| s.episodes >= logged);
+    unsafe { libc::kill(learner.child.id() as i32, libc::SIGTERM) };
+    assert!(learner.wait().success(), "{}", learner.log());
+    let sidecar = cpl_common::checkpoint::read_sidecar(&ckpt).unwrap();
+    let p = cpl_learner::run_dir::LearnerState::of(&sidecar, &ckpt).unwrap().progress;
+    let owed = per_step * p.env_steps as f64 - p.updates as f64;
+    assert!(p.episodes >= logged && owed <= 16.0 * per_step, "{} episodes of {logged}, {} steps, {} updates", p.episodes, p.env_steps, p.updates);
+}
+
+/// A run folder has one owner: while a learner serves it, a second
+/// `serve` on the same folder, to resume it or to start it over, is
+/// refused at once with the owner's pid and host, and deletes nothing: the
+/// first goes on and its log keeps every episode it acknowledged.
+#[test]
+fn a_second_learner_on_a_live_run_folder_is_refused_and_deletes_nothing() {
+    let root = tmp("lock");
+    let (learner, url) = serve(&root, &[], &[], "1");
+    let _a = actor(&root, "a", &["--learner", &url], &[]);
+    wait_for(&url, "episodes logged", &learner, |s| accepted(s) >= 10);
+    let pid = format!("pid {}", learner.child.id());
+    for (flag, session) in [("--resume", "2"), ("--fresh", "3")] {
+        let cfg = config(&root);
+        let args = ["serve", "--config", cfg.to_str().unwrap(), "--grpc", "127.0.0.1:0", flag];
+        let mut second = Proc::start("cpl-learner", &args, root.join(format!("learner-{session}.log")), &[]);
+        assert!(!second.wait().success(), "{flag}: {}", second.log());
+        let log = second.log();
+        assert!(log.contains("in use by another learner") && log.contains(&pid) && log.contains("on host"), "{flag}: {log}");
+    }
+    let before = accepted(&stats(&url));
+    let s = wait_for(&url, "the first learner to go on", &learner, |s| accepted(s) > before);
+    drop(learner);
+    assert!(logged(&root).len() as u64 >= accepted(&s), "the first learner's log is whole");
 }
 
 fn runtime() -> tokio::runtime::Runtime {
