@@ -43,8 +43,13 @@ pub fn encode_episode(e: &Episode, out: &mut Vec<u8>) {
 
 /// The exact size [`encode_episode`] writes.
 pub fn encoded_len(e: &Episode) -> usize {
-    let (k, t) = (e.num_agents(), e.len());
-    8 + 3 + 8 + e.grid.blocked_mask().len() + 4 + 4 * k + 4 + 4 * (t + 1) * k + t * k + 4 * t * k + 4 * t
+    encoded_len_of(e.grid.blocked_mask().len(), e.num_agents(), e.len())
+}
+
+/// The size [`encode_episode`] writes for an episode of `cells` grid cells,
+/// `k` agents and `t` steps: what a limit on encoded episodes must allow.
+pub fn encoded_len_of(cells: usize, k: usize, t: usize) -> usize {
+    8 + 3 + 8 + cells + 4 + 4 * k + 4 + 4 * (t + 1) * k + t * k + 4 * t * k + 4 * t
 }
 
 fn put_u32s(out: &mut Vec<u8>, v: &[u32]) {

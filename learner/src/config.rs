@@ -726,6 +726,16 @@ impl TrainConfig {
             return bad("run.checkpoint_every = 0: expected at least 1 (updates between checkpoints)".into());
         }
         let tr = &self.transport;
+        let longest = (self.env.max_steps + self.curriculum.stage1_linger_steps) as usize;
+        let size = self.env.size as usize;
+        let needed = cpl_common::codec::encoded_len_of(size * size, self.env.agents, longest);
+        if tr.max_episode_bytes < needed {
+            return bad(format!(
+                "transport.max_episode_bytes = {}: expected at least {needed}, the encoded size of this run's longest \
+                 episode ({} agents, {longest} steps on {size}x{size}), or every such episode would be refused",
+                tr.max_episode_bytes, self.env.agents
+            ));
+        }
         for (name, v) in [("transport.queue", tr.queue), ("transport.spool", tr.spool)] {
             if v == 0 {
                 return bad(format!("{name} = 0: expected at least 1"));
@@ -1037,6 +1047,7 @@ mod tests {
         assert!(err(|c| c.env.fov = 10).contains("env.fov = 10"));
         assert!(err(|c| c.train.gamma = 1.0).contains("train.gamma = 1"));
         assert!(err(|c| c.curriculum.start_stage = 2).contains("needs curriculum.init_from"));
+        assert!(err(|c| c.transport.max_episode_bytes = 0).contains("expected at least 19947"));
         assert!(err(|c| c.curriculum.start_stage = 4).contains("expected 1 (CPL), 3"));
         assert!(err(|c| c.curriculum.init_from = Some("m.safetensors".into())).contains("starts in stage 2 or 3"));
         assert!(err(|c| c.env.density_max = 1.0).contains("env.density_max = 1"));

@@ -72,7 +72,22 @@ fn train_with(cfg: TrainConfig, opts: TrainOptions) -> Result<()> {
     Ok(())
 }
 
+/// A command that only prints ends quietly when its reader goes away
+/// (`cpl-learner stats | head`), as other Unix tools do, instead of
+/// panicking on the broken pipe. Only for those: a server keeps Rust's
+/// ignored SIGPIPE, so a peer that hangs up is an error on that socket.
+fn quiet_on_broken_pipe() {
+    // SAFETY: restoring a signal's default disposition before any thread
+    // that could be writing is started.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn run(cli: Cli) -> Result<()> {
+    if matches!(cli.command, Command::Stats { .. } | Command::Log { .. } | Command::DefaultConfig) {
+        quiet_on_broken_pipe();
+    }
     match cli.command {
         Command::Train { run } => {
             let cfg = load(&run)?;

@@ -51,6 +51,9 @@ fn bad_configs_are_refused_with_the_field_named() {
     assert!(e.contains("--set train.nstep=2: ") && e.contains("unknown field `nstep`"), "{e}");
     let e = stderr_of(&["serve", "--set", "train.n_step=0"]);
     assert!(e.contains("train.n_step = 0: expected 1 to 8"), "{e}");
+    // A limit no episode of the run fits under: refused up front, not every episode later.
+    let e = stderr_of(&["serve", "--set", "transport.max_episode_bytes=0"]);
+    assert!(e.contains("transport.max_episode_bytes = 0: expected at least 19947"), "{e}");
 }
 
 #[test]
@@ -229,4 +232,27 @@ fn sigterm_stops_the_run_with_a_checkpoint() {
     let sidecar: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("checkpoint.json")).unwrap()).unwrap();
     assert_eq!(sidecar["stage"], 1, "{sidecar}");
+}
+
+/// A printing command whose reader has gone (`cpl-learner stats | head`)
+/// ends quietly, as other Unix tools do, instead of panicking on the
+/// broken pipe.
+#[test]
+fn a_printing_command_ends_quietly_on_a_closed_pipe() {
+    use std::os::unix::process::ExitStatusExt;
+    let d = tmp("pipe");
+    for args in [vec!["default-config"], vec!["log", "--run", d.to_str().unwrap()]] {
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_cpl-learner"))
+            .args(&args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        // The reader goes away before the command has printed a line.
+        drop(child.stdout.take());
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!err.contains("panicked") && out.status.code() != Some(101), "{args:?}: {:?}\n{err}", out.status);
+        assert!(out.status.success() || out.status.signal() == Some(libc::SIGPIPE) || !err.is_empty(), "{args:?}: {:?}", out.status);
+    }
 }

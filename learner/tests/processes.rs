@@ -409,13 +409,37 @@ fn bad_messages_and_mismatched_actors_are_refused_with_reasons_and_the_learner_g
             assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
             assert!(s.message().contains(words), "{}", s.message());
         }
+        // A message that is no PushRequest at all: field 1 (the episode)
+        // holding bytes that do not decode. Refused and counted, not a
+        // quiet end of the stream.
+        #[derive(Clone, PartialEq, prost::Message)]
+        struct Junk {
+            #[prost(bytes = "vec", tag = "1")]
+            episode: Vec<u8>,
+        }
+        let channel = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().connect().await.unwrap();
+        let mut raw = tonic::client::Grpc::new(channel);
+        raw.ready().await.unwrap();
+        let path = tonic::codegen::http::uri::PathAndQuery::from_static("/cpl.v1.Learner/PushEpisodes");
+        let junk = tokio_stream::iter(vec![Junk { episode: vec![0xff; 7] }]);
+        let codec = tonic_prost::ProstCodec::<Junk, pb::Ack>::default();
+        let mut acks = raw.streaming(tonic::Request::new(junk), path, codec).await.unwrap().into_inner();
+        let s = loop {
+            match acks.message().await {
+                Ok(Some(_)) => continue,
+                Ok(None) => panic!("an undecodable message ended the stream without an error"),
+                Err(s) => break s,
+            }
+        };
+        assert_eq!(s.code(), tonic::Code::InvalidArgument, "{s:?}");
+        assert!(s.message().contains("does not decode"), "{}", s.message());
         // Far over the learner's size limit.
         let s = status(vec![push(vec![0; 20 << 20], 2)]).await;
         assert_eq!(s.code(), tonic::Code::ResourceExhausted, "{s:?}");
     });
     let before = stats(&url);
     let by = |r: RejectReason| before.rejected.iter().find(|x| x.0 == r).map_or(0, |x| x.1);
-    assert!(by(RejectReason::Malformed) >= 3 && by(RejectReason::Mismatch) >= 1, "{:?}", before.rejected);
+    assert!(by(RejectReason::Malformed) >= 4 && by(RejectReason::Mismatch) >= 1, "{:?}", before.rejected);
     assert!(by(RejectReason::Oversized) >= 1, "{:?}", before.rejected);
     wait_for(&url, "the learner to go on", &learner, |s| accepted(s) > accepted(&before) && s.updates > before.updates);
 }

@@ -263,6 +263,20 @@ async fn read(
                 let _ = tx.send(Incoming::Fault(Status::resource_exhausted(detail))).await;
                 return;
             }
+            Ok(Err(status)) if status.code() == Code::Internal && status.message().contains("decode") => {
+                // Bytes that are no PushRequest: the sender's fault, counted
+                // and answered as one, not a quiet end of the stream.
+                let detail = format!("a push message that does not decode: {}", status.message());
+                let who = actor.get().copied();
+                let _ = blocking("refuse", {
+                    let ingest = ingest.clone();
+                    let detail = detail.clone();
+                    move || ingest.refuse(TransportKind::Grpc, who, RejectReason::Malformed, &detail)
+                })
+                .await;
+                let _ = tx.send(Incoming::Fault(Status::invalid_argument(format!("malformed: {detail}")))).await;
+                return;
+            }
             Ok(Err(_)) => return, // the connection broke; nobody is left to answer
             Err(_) => {
                 let silent = format!("no episode nor heartbeat for {:?}", limits.idle_timeout);
