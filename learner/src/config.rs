@@ -458,6 +458,13 @@ pub struct TransportConfig {
     pub max_episode_bytes: usize,
     /// An actor not heard from for this long is shown as gone.
     pub actor_timeout_secs: f64,
+    /// Actors connected at once, over both transports (at most 64): a
+    /// Join beyond it is refused with the reason, and the iceoryx2
+    /// services are sized for it.
+    pub max_actors: usize,
+    /// An actor gone for this long leaves the actor table (and the stats),
+    /// so the table stays as small as the fleet.
+    pub actor_forget_secs: f64,
 }
 
 impl Default for TransportConfig {
@@ -471,6 +478,8 @@ impl Default for TransportConfig {
             spool: 2,
             max_episode_bytes: 16 << 20,
             actor_timeout_secs: 3.0,
+            max_actors: MAX_ACTORS,
+            actor_forget_secs: 600.0,
         }
     }
 }
@@ -740,6 +749,19 @@ impl TrainConfig {
             if v == 0 {
                 return bad(format!("{name} = 0: expected at least 1"));
             }
+        }
+        if !(1..=MAX_ACTORS).contains(&tr.max_actors) || tr.max_actors < self.run.actors {
+            return bad(format!(
+                "transport.max_actors = {}: expected {} to {MAX_ACTORS} (at least run.actors, at most what the \
+                 iceoryx2 services are built for)",
+                tr.max_actors, self.run.actors
+            ));
+        }
+        if !(tr.actor_forget_secs >= tr.actor_timeout_secs && tr.actor_forget_secs.is_finite()) {
+            return bad(format!(
+                "transport.actor_forget_secs = {}: expected a number of seconds at least transport.actor_timeout_secs ({})",
+                tr.actor_forget_secs, tr.actor_timeout_secs
+            ));
         }
         if tr.actor_timeout_secs.is_nan() || tr.actor_timeout_secs <= 0.0 {
             return bad(format!(

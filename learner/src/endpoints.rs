@@ -83,6 +83,7 @@ impl Endpoints {
         if let Some(run) = shm {
             let mut c = ShmConfig::new(run.clone());
             c.max_episode_bytes = cfg.transport.max_episode_bytes;
+            c.max_actors = cfg.transport.max_actors;
             c.max_in_flight = c.max_in_flight.max(cfg.transport.spool);
             let server = ShmServer::start(c, ingest.clone(), shutdown.clone())
                 .with_context(|| format!("serving iceoryx2 actors of run {run:?}"))?;

@@ -140,6 +140,10 @@ pub struct IngestRules {
     /// linger).
     pub max_len: usize,
     pub actor_timeout: Duration,
+    /// Actors connected at once (`transport.max_actors`).
+    pub max_actors: usize,
+    /// How long a gone actor stays in the table (`transport.actor_forget_secs`).
+    pub actor_forget: Duration,
 }
 
 /// The learner's [`Ingest`].
@@ -335,8 +339,31 @@ impl Ingest for LearnerIngest {
         if request.obs_encoding != ENCODING_VERSION {
             return Err(JoinError::ObsEncoding { actor: request.obs_encoding, learner: ENCODING_VERSION });
         }
+        cpl_common::transport::check_actor_name(&request.name)?;
         let now = Instant::now();
         let mut b = lock(&self.books);
+        // The table keeps actors gone for up to actor_forget, no longer.
+        let forget = self.rules.actor_forget;
+        let forgotten: Vec<(u32, u64)> = b
+            .actors
+            .iter()
+            .filter(|(_, a)| now.duration_since(a.last_seen) > forget)
+            .map(|(&id, a)| (id, a.info.incarnation))
+            .collect();
+        for (id, incarnation) in forgotten {
+            b.actors.remove(&id);
+            b.by_incarnation.remove(&incarnation);
+        }
+        let timeout = self.rules.actor_timeout;
+        let live = b
+            .actors
+            .values()
+            .filter(|a| a.info.incarnation != request.incarnation)
+            .filter(|a| a.connected && now.duration_since(a.last_seen) <= timeout)
+            .count();
+        if live >= self.rules.max_actors {
+            return Err(JoinError::Full { max: self.rules.max_actors });
+        }
         let id = match b.by_incarnation.get(&request.incarnation) {
             Some(&id) => id,
             None => {
@@ -507,7 +534,14 @@ mod tests {
             yield_after: 0,
             yield_radius: 1,
         };
-        IngestRules { spec, agents: 2, max_len: 5, actor_timeout: Duration::from_secs(3) }
+        IngestRules {
+            spec,
+            agents: 2,
+            max_len: 5,
+            actor_timeout: Duration::from_secs(3),
+            max_actors: 64,
+            actor_forget: Duration::from_secs(600),
+        }
     }
 
     fn episode(agents: usize, size: u32, version: u64, seed: u64) -> Episode {

@@ -257,6 +257,8 @@ impl Acting {
             agents: run.cfg.env.agents,
             max_len: (run.cfg.env.max_steps + run.cfg.curriculum.stage1_linger_steps) as usize,
             actor_timeout: Duration::from_secs_f64(t.actor_timeout_secs),
+            max_actors: t.max_actors,
+            actor_forget: Duration::from_secs_f64(t.actor_forget_secs),
         };
         let (ingest, queue) = LearnerIngest::new(
             rules,

@@ -321,6 +321,49 @@ fn a_second_learner_on_a_live_run_folder_is_refused_and_deletes_nothing() {
     assert!(logged(&root).len() as u64 >= accepted(&s), "the first learner's log is whole");
 }
 
+/// Actors beyond `transport.max_actors` are refused at once, with the
+/// reason, over either transport, and the actors in go on; names that are
+/// too long or unprintable are refused at Join.
+#[test]
+fn actors_beyond_the_limit_and_bad_names_are_refused_with_the_reason() {
+    let root = tmp("max-actors");
+    let shm = shm_name("max-actors");
+    let cfg = config_with(&root, |c| {
+        c.transport.max_actors = 2;
+        c.transport.actor_forget_secs = 3.0;
+    });
+    let (learner, url) = serve_config(&root, &cfg, &["--shm", &shm], &[], "1");
+    let mut inside = [actor(&root, "in-shm", &["--shm", &shm], &[]), actor(&root, "in-grpc", &["--learner", &url], &[])];
+    wait_for(&url, "two actors delivering", &learner, |s| s.actors.iter().filter(|a| a.alive && a.episodes > 0).count() == 2);
+    for (name, target) in [("over-shm", ["--shm", shm.as_str()]), ("over-grpc", ["--learner", url.as_str()])] {
+        let mut over = actor(&root, name, &target, &[]);
+        let started = Instant::now();
+        assert!(!over.wait().success(), "{name}: {}", over.log());
+        let log = over.log();
+        assert!(log.contains("at most 2") && log.contains("transport.max_actors"), "{name}: {log}");
+        assert!(started.elapsed() < Duration::from_secs(30), "{name} took {:?}", started.elapsed());
+    }
+    let s = stats(&url);
+    assert_eq!(s.actors.iter().filter(|a| a.alive).count(), 2, "{:?}", s.actors);
+    runtime().block_on(async {
+        let mut client = pb::learner_client::LearnerClient::connect(url.clone()).await.unwrap();
+        for name in ["x".repeat(5 << 20), "bell\u{7}".to_string()] {
+            let request = pb::JoinRequest { name, ..join_request(PROTOCOL_VERSION) };
+            let refused = client.join(request).await.unwrap_err();
+            assert_eq!(refused.code(), tonic::Code::InvalidArgument, "{refused:?}");
+            assert!(refused.message().contains("actor name"), "{}", refused.message());
+        }
+    });
+    // An actor gone for longer than actor_forget_secs leaves the table at
+    // the next Join, so the table (and the stats) stay as small as the fleet.
+    inside[1].kill();
+    std::thread::sleep(Duration::from_secs(4));
+    let _next = actor(&root, "next", &["--learner", &url], &[]);
+    let s = wait_for(&url, "the next actor in", &learner, |s| actor_named(s, "next").is_some());
+    let names: Vec<_> = s.actors.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(names, ["in-shm", "next"], "the killed actor is forgotten");
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }

@@ -309,6 +309,26 @@ pub enum JoinError {
     ObsEncoding { actor: u32, learner: u32 },
     #[error("the learner is shutting down")]
     ShuttingDown,
+    #[error("the learner takes at most {max} actors at once (transport.max_actors), and that many are connected")]
+    Full { max: usize },
+    #[error("actor name {name:?}: {why}")]
+    Name { name: String, why: &'static str },
+}
+
+/// The longest actor name a learner takes, in bytes.
+pub const MAX_ACTOR_NAME: usize = 128;
+
+/// Why `name` is no actor name, if it is not: at most [`MAX_ACTOR_NAME`]
+/// bytes of printable characters.
+pub fn check_actor_name(name: &str) -> Result<(), JoinError> {
+    let bad = |why| Err(JoinError::Name { name: name.chars().take(40).collect(), why });
+    if name.len() > MAX_ACTOR_NAME {
+        return bad("longer than 128 bytes");
+    }
+    if name.chars().any(char::is_control) {
+        return bad("holds control characters");
+    }
+    Ok(())
 }
 
 /// Why an episode was not taken into the replay.

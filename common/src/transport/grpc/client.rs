@@ -101,6 +101,9 @@ impl ClientError {
     fn is_transient(&self) -> bool {
         match self {
             ClientError::Connect { .. } | ClientError::Timeout { .. } => true,
+            // A Join refused for a full learner is final too: the actor
+            // says why and stops, rather than queueing silently for a slot.
+            ClientError::Call { call: "Join", status, .. } if status.code() == Code::ResourceExhausted => false,
             ClientError::Call { status, .. } => !matches!(
                 status.code(),
                 Code::FailedPrecondition

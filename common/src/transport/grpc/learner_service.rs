@@ -81,6 +81,8 @@ impl pb::learner_server::Learner for LearnerService {
                 Ok(Response::new(reply))
             }
             Err(e @ JoinError::ShuttingDown) => Err(Status::unavailable(e.to_string())),
+            Err(e @ JoinError::Full { .. }) => Err(Status::resource_exhausted(e.to_string())),
+            Err(e @ JoinError::Name { .. }) => Err(Status::invalid_argument(e.to_string())),
             Err(e) => Err(Status::failed_precondition(e.to_string())),
         }
     }

@@ -89,6 +89,8 @@ impl Link {
         };
         let mut first = Some(joined);
         let mut backoff = BACKOFF_MIN;
+        // Since when there has been no learner, and when that was last said.
+        let mut waiting_since: Option<(Instant, Instant)> = None;
         loop {
             let ended = self.session(&node, &mut first);
             match ended {
@@ -105,10 +107,21 @@ impl Link {
                     break;
                 }
                 Ended::NoLearner(why) => {
-                    tracing::debug!("shm: no learner for run {} yet: {why}", self.cfg.run);
+                    // Said at once and then every 10 s: a typo in the run's
+                    // name must not look like a learner that is slow to start.
+                    if waiting_since.is_none_or(|(_, said): (Instant, Instant)| said.elapsed() >= Duration::from_secs(10)) {
+                        let since = waiting_since.map_or(Instant::now(), |(t, _)| t);
+                        tracing::info!(
+                            "shm: no learner serves run {:?} yet ({why}); waiting ({:.0} s so far)",
+                            self.cfg.run,
+                            since.elapsed().as_secs_f64()
+                        );
+                        waiting_since = Some((since, Instant::now()));
+                    }
                     backoff = (backoff * 2).min(BACKOFF_MAX);
                 }
                 Ended::Lost(why) => {
+                    waiting_since = None;
                     tracing::warn!("shm: lost the learner of run {}: {why}; reconnecting", self.cfg.run);
                     backoff = BACKOFF_MIN;
                 }
@@ -137,7 +150,19 @@ impl Link {
                 self.cfg.spool_capacity
             )));
         }
-        self.open_ports(join_s, episodes_s, heartbeat_s, node).map_err(Ended::NoLearner)
+        let max = join_s.static_config().max_clients();
+        self.open_ports(join_s, episodes_s, heartbeat_s, node).map_err(|why| {
+            if why.contains("ExceedsMaxSupported") {
+                // Every port the learner's services have room for is taken.
+                Ended::Refused(format!(
+                    "the learner of run {} takes at most {max} shared-memory actors at once (transport.max_actors), \
+                     and that many are connected ({why})",
+                    self.cfg.run
+                ))
+            } else {
+                Ended::NoLearner(why)
+            }
+        })
     }
 
     fn open_ports(
