@@ -82,6 +82,8 @@ impl Rate {
 
 struct ActorEntry {
     info: ActorInfo,
+    /// The actor's secret: what its episodes carry, never published.
+    incarnation: u64,
     connected: bool,
     last_seen: Instant,
     joined: Instant,
@@ -348,7 +350,7 @@ impl Ingest for LearnerIngest {
             .actors
             .iter()
             .filter(|(_, a)| now.duration_since(a.last_seen) > forget)
-            .map(|(&id, a)| (id, a.info.incarnation))
+            .map(|(&id, a)| (id, a.incarnation))
             .collect();
         for (id, incarnation) in forgotten {
             b.actors.remove(&id);
@@ -358,7 +360,7 @@ impl Ingest for LearnerIngest {
         let live = b
             .actors
             .values()
-            .filter(|a| a.info.incarnation != request.incarnation)
+            .filter(|a| a.incarnation != request.incarnation)
             .filter(|a| a.connected && now.duration_since(a.last_seen) <= timeout)
             .count();
         if live >= self.rules.max_actors {
@@ -374,7 +376,8 @@ impl Ingest for LearnerIngest {
             }
         };
         let entry = b.actors.entry(id).or_insert_with(|| ActorEntry {
-            info: ActorInfo { id, incarnation: request.incarnation, ..ActorInfo::default() },
+            info: ActorInfo { id, ..ActorInfo::default() },
+            incarnation: request.incarnation,
             connected: true,
             last_seen: now,
             joined: now,
@@ -399,7 +402,7 @@ impl Ingest for LearnerIngest {
         {
             let b = lock(&self.books);
             for e in &batch {
-                let known = b.actors.get(&e.origin.actor).is_some_and(|a| a.info.incarnation == e.origin.incarnation);
+                let known = b.actors.get(&e.origin.actor).is_some_and(|a| a.incarnation == e.origin.incarnation);
                 verdicts.push((!known).then(|| {
                     let detail =
                         format!("actor {} (incarnation {}) never joined", e.origin.actor, e.origin.incarnation);

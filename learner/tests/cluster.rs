@@ -314,14 +314,14 @@ fn the_compose_cluster_survives_killed_actors_a_restarted_learner_and_a_cut_netw
     // process just as abruptly and leaves the policy on.
     let (shm1, grpc1) = (cl.containers("shm-actor")[0].clone(), cl.containers("grpc-actor")[0].clone());
     let before = s.episodes;
-    let incarnations: Vec<u64> =
-        actors_of(&s, &shm1).chain(actors_of(&s, &grpc1)).filter(|a| a.alive).map(|a| a.incarnation).collect();
+    // A new incarnation joins under a new id (incarnations are not published).
+    let ids: Vec<u32> = actors_of(&s, &shm1).chain(actors_of(&s, &grpc1)).filter(|a| a.alive).map(|a| a.id).collect();
     docker(&["kill", "-s", "SIGQUIT", &shm1.id, &grpc1.id]);
     let (s, gone) = cl.wait("both killed actors marked gone", |s| {
-        s.actors.iter().filter(|a| incarnations.contains(&a.incarnation)).all(|a| !a.alive)
+        s.actors.iter().filter(|a| ids.contains(&a.id)).all(|a| !a.alive)
     });
     let (_, back) = cl.wait("both killed actors back, as new incarnations", |s| {
-        [&shm1, &grpc1].iter().all(|c| actors_of(s, c).any(|a| a.alive && !incarnations.contains(&a.incarnation)))
+        [&shm1, &grpc1].iter().all(|c| actors_of(s, c).any(|a| a.alive && !ids.contains(&a.id)))
     });
     let (s2, _) = cl.wait("training to go on", |x| x.episodes > s.episodes);
     let node_gone = cl.logs_of(&cl.learner()).contains("left (its node is gone)");

@@ -364,6 +364,23 @@ fn actors_beyond_the_limit_and_bad_names_are_refused_with_the_reason() {
     assert_eq!(names, ["in-shm", "next"], "the killed actor is forgotten");
 }
 
+/// Stats are open to anyone, so they never carry what would let a client
+/// join as another actor: its incarnation appears nowhere in the reply.
+#[test]
+fn stats_never_publish_an_actors_incarnation() {
+    let root = tmp("incarnation");
+    let (learner, url) = serve(&root, &[], &[], "1");
+    let _a = actor(&root, "a", &["--learner", &url], &[]);
+    wait_for(&url, "an actor delivering", &learner, |s| accepted(s) >= 2);
+    let incarnation = logged(&root)[0].origin.incarnation;
+    let reply = runtime().block_on(async {
+        let mut client = pb::stats_client::StatsClient::connect(url.clone()).await.unwrap();
+        client.get_stats(pb::GetStatsRequest::default()).await.unwrap().into_inner()
+    });
+    let text = format!("{reply:?}");
+    assert!(text.contains("name: \"a\"") && !text.contains(&incarnation.to_string()), "{incarnation} in {text}");
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }
@@ -563,7 +580,9 @@ fn bad_episodes_over_shared_memory_are_dropped_and_counted_and_the_learner_goes_
     let mut ep = rec.finish(&env);
     let start = ep.positions[0];
     ep.positions[1] = if start % 8 < 6 { start + 2 } else { start - 2 };
-    let incarnation = s.actors[0].incarnation;
+    // Its incarnation is no one's to know but the actor's and the learner's:
+    // the test reads it from the learner's own log.
+    let incarnation = logged(&root).iter().find(|e| e.origin.actor == id).unwrap().origin.incarnation;
     let e = cpl_common::transport::Envelope {
         origin: cpl_common::transport::Origin { actor: id, incarnation, seq: 1 << 40 },
         episode: ep,

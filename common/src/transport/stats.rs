@@ -65,7 +65,6 @@ pub struct LagBucket {
 pub struct ActorInfo {
     pub id: u32,
     pub name: String,
-    pub incarnation: u64,
     pub transport: Option<TransportKind>,
     /// Heard from recently (a heartbeat or an episode within the timeout)
     /// and not disconnected.

@@ -344,7 +344,7 @@ impl From<&StatsSnapshot> for pb::StatsReply {
             policy_lag: s.policy_lag.iter().map(|b| mirror!(pb::LagBucket { b.[max_lag, count] })).collect(),
             rejected: s.rejected.iter().map(|(r, n)| pb::RejectedCount { reason: r.name().to_string(), count: *n }).collect(),
             actors: s.actors.iter().map(|a| mirror!(pb::ActorInfo {
-                a.[id, incarnation, alive, last_seen_secs_ago, episodes, episodes_per_sec, playing_version];
+                a.[id, alive, last_seen_secs_ago, episodes, episodes_per_sec, playing_version];
                 name: a.name.clone(),
                 transport: transport_to_pb(a.transport).into() })).collect(),
         })
@@ -364,7 +364,7 @@ impl TryFrom<pb::StatsReply> for StatsSnapshot {
             policy_lag: s.policy_lag.into_iter().map(|b| mirror!(LagBucket { b.[max_lag, count] })).collect(),
             rejected: s.rejected.into_iter().filter_map(|r| Some((reason_from_name(&r.reason)?, r.count))).collect(),
             actors: s.actors.into_iter().map(|a| mirror!(ActorInfo {
-                a.[id, name, incarnation, alive, last_seen_secs_ago, episodes, episodes_per_sec, playing_version];
+                a.[id, name, alive, last_seen_secs_ago, episodes, episodes_per_sec, playing_version];
                 transport: transport_from_pb(a.transport) })).collect(),
         }))
     }
