@@ -210,7 +210,6 @@ fn full_snapshot() -> StatsSnapshot {
         actors: vec![ActorInfo {
             id: 1,
             name: "box-1".into(),
-            incarnation: 99,
             transport: Some(TransportKind::Grpc),
             alive: true,
             last_seen_secs_ago: 0.25,

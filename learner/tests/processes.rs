@@ -381,6 +381,33 @@ fn stats_never_publish_an_actors_incarnation() {
     assert!(text.contains("name: \"a\"") && !text.contains(&incarnation.to_string()), "{incarnation} in {text}");
 }
 
+/// Raw connections that never speak cannot starve the learner: each is
+/// closed after the handshake timeout (5 s), at most 1,024 are held at
+/// once, and stats and joins answer throughout (within the timeout, while
+/// the slots are full).
+#[test]
+fn silent_connections_are_closed_and_the_learner_keeps_answering() {
+    use std::io::Read;
+    let root = tmp("silent");
+    let (learner, url) = serve(&root, &[], &[], "1");
+    let addr = url.trim_start_matches("http://").to_string();
+    let mut silent: Vec<std::net::TcpStream> = (0..1500).filter_map(|_| std::net::TcpStream::connect(&addr).ok()).collect();
+    assert!(silent.len() >= 1400, "{} connected", silent.len());
+    let opened = Instant::now();
+    // Meanwhile a real actor joins and delivers, and stats answer.
+    let _a = actor(&root, "a", &["--learner", &url], &[]);
+    wait_for(&url, "an actor delivering beside the silent sockets", &learner, |s| accepted(s) >= 2);
+    assert!(opened.elapsed() < Duration::from_secs(30), "took {:?}", opened.elapsed());
+    // Every silent one is closed by the server within the timeout and a little.
+    for s in &mut silent {
+        s.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+        let mut b = [0u8; 1];
+        let closed = matches!(s.read(&mut b), Ok(0) | Err(_)) && opened.elapsed() < Duration::from_secs(15);
+        assert!(closed, "a silent connection was still open after {:?}", opened.elapsed());
+    }
+    stats(&url);
+}
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap()
 }

@@ -34,11 +34,13 @@
 
 mod client;
 pub mod convert;
+mod incoming;
 mod learner_service;
 pub mod proto;
 mod server;
 mod stats_service;
 
 pub use client::{ClientError, GrpcActor, GrpcClientOptions, check_health, get_stats, get_stats_async, watch_stats};
+pub use incoming::ConnectionLimits;
 pub use learner_service::{REJECT_REASON, REJECTED_SEQ};
 pub use server::{GrpcError, GrpcPublisher, GrpcServer, GrpcServerConfig, SERVICES, TlsFiles, serve};

@@ -15,11 +15,11 @@ use std::time::Duration;
 
 use tokio::sync::watch;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 use tonic::transport::{Identity, Server, ServerTlsConfig};
 use tonic::{Request, Status};
 use tonic_health::ServingStatus;
 
+use super::incoming::{ConnectionLimits, guarded};
 use super::learner_service::{LearnerService, Limits};
 use super::proto::learner_server::LearnerServer;
 use super::proto::stats_server::StatsServer;
@@ -60,6 +60,8 @@ pub struct GrpcServerConfig {
     pub idle_timeout: Duration,
     /// Deadline of the unary calls (Join, GetStats) on the server's side.
     pub request_timeout: Duration,
+    /// Connections open at once, and how soon a new one must speak.
+    pub connections: ConnectionLimits,
 }
 
 impl GrpcServerConfig {
@@ -74,6 +76,7 @@ impl GrpcServerConfig {
             max_episode_bytes: Self::DEFAULT_MAX_EPISODE_BYTES,
             idle_timeout: Duration::from_secs(30),
             request_timeout: Duration::from_secs(30),
+            connections: ConnectionLimits::default(),
         }
     }
 }
@@ -179,7 +182,7 @@ pub fn serve(
     let incoming = {
         let _in_runtime = runtime.enter();
         let listener = tokio::net::TcpListener::from_std(listener).map_err(io("registering the listener"))?;
-        TcpIncoming::from(listener).with_nodelay(Some(true))
+        guarded(listener, cfg.connections)
     };
 
     let stop = Shutdown::new();
