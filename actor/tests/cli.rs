@@ -266,6 +266,24 @@ fn a_network_refuses_a_team_wider_than_it_was_built_for() {
     assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "nothing written: {err}");
 }
 
+/// A model whose sidecar lost its checksum is refused before any episode,
+/// saying which field is missing.
+#[test]
+fn a_model_without_its_checksum_is_refused() {
+    let dir = tmp("no-crc");
+    let model = dir.join("cpl-8.safetensors");
+    std::fs::copy(repo().join("models/cpl-8.safetensors"), &model).unwrap();
+    let json = std::fs::read_to_string(repo().join("models/cpl-8.json")).unwrap();
+    let mut sidecar: serde_json::Value = serde_json::from_str(&json).unwrap();
+    sidecar.as_object_mut().unwrap().remove("weights_crc32");
+    std::fs::write(dir.join("cpl-8.json"), serde_json::to_vec(&sidecar).unwrap()).unwrap();
+    let policy = format!("checkpoint:{}", s(&model));
+    let instances = shared_benchmarks().join("pico-20x20");
+    let out = dir.join("out");
+    let err = fails(&["eval", "--policy", &policy, "--instances", s(&instances), "--agents", "8", "--out", s(&out), "--quiet"]);
+    assert!(err.contains("no weights_crc32") && err.contains("cpl-8.json"), "{err}");
+}
+
 /// Evaluates the shipped model on `worlds` into a fresh `tmp(name)` with
 /// `extra` flags; returns each result file without its timing line, and
 /// the folder.

@@ -78,6 +78,11 @@ pub enum CheckpointError {
          {recorded:08x}): the file is damaged, or is not the one that sidecar was written with"
     )]
     Checksum { path: PathBuf, sidecar: PathBuf, actual: u32, recorded: u32 },
+    #[error(
+        "{sidecar}: no weights_crc32, so nothing says {path} is the file it was written with; every checkpoint \
+         this program writes records it (restore the field, or the sidecar the weights came with)"
+    )]
+    NoChecksum { path: PathBuf, sidecar: PathBuf },
     #[error("{path}: not a safetensors file: {message}")]
     Safetensors { path: PathBuf, message: String },
     #[error(
@@ -132,11 +137,13 @@ pub fn read_checkpoint(weights: &Path) -> Result<(Sidecar, Vec<u8>), CheckpointE
         Ok(pending) if pending.weights_crc32 == Some(actual) => pending,
         _ => {
             let sidecar = read_sidecar(weights)?;
-            if let Some(recorded) = sidecar.weights_crc32
-                && actual != recorded
-            {
-                let (path, sidecar) = (weights.to_path_buf(), sidecar_path(weights));
-                return Err(CheckpointError::Checksum { path, sidecar, actual, recorded });
+            let (path, sidecar_file) = (weights.to_path_buf(), sidecar_path(weights));
+            match sidecar.weights_crc32 {
+                None => return Err(CheckpointError::NoChecksum { path, sidecar: sidecar_file }),
+                Some(recorded) if recorded != actual => {
+                    return Err(CheckpointError::Checksum { path, sidecar: sidecar_file, actual, recorded });
+                }
+                Some(_) => {}
             }
             sidecar
         }
@@ -263,6 +270,19 @@ mod tests {
         std::fs::write(&path, bytes).unwrap();
         let err = read_checkpoint(&path).unwrap_err().to_string();
         assert!(err.contains("run.safetensors") && err.contains("checksum"), "{err}");
+    }
+
+    /// A sidecar whose checksum was taken out vouches for nothing: refused,
+    /// naming the field.
+    #[test]
+    fn a_sidecar_without_its_checksum_is_refused() {
+        let path = checkpoint("no-crc", &[1.0]);
+        let side = sidecar_path(&path);
+        let mut json: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&side).unwrap()).unwrap();
+        json.as_object_mut().unwrap().remove("weights_crc32");
+        std::fs::write(&side, serde_json::to_vec(&json).unwrap()).unwrap();
+        let err = read_checkpoint(&path).unwrap_err().to_string();
+        assert!(err.contains("no weights_crc32") && err.contains("run.json"), "{err}");
     }
 
     /// A writer killed between its two renames: the weights are the new

@@ -32,6 +32,11 @@ pub enum ReplayLogError {
     Io { path: PathBuf, source: std::io::Error },
     #[error("replay log {path}, record at byte {offset}: {what}")]
     Corrupt { path: PathBuf, offset: u64, what: String },
+    #[error(
+        "replay log {path}: the checkpoint says the loop had read it to segment {segment}, byte {offset}, past its \
+         end ({end}): the checkpoint is not this log's"
+    )]
+    MarkPastEnd { path: PathBuf, segment: u64, offset: u64, end: String },
 }
 
 /// The appending end, owned by the learner's ingest.
@@ -154,7 +159,11 @@ fn read_retired(dir: &Path) -> Result<std::collections::BTreeMap<String, Segment
 /// records it ever took. (A free function, so a checkpoint need not wait
 /// for an append blocked on a full queue.)
 pub fn retire_before(dir: &Path, mark: LogMark) -> Result<(), ReplayLogError> {
-    let old: Vec<u64> = segments(dir)?.into_iter().filter(|&s| s < mark.segment).collect();
+    let all = segments(dir)?;
+    // The newest segment is the one being appended to: never retired,
+    // whatever the mark says.
+    let newest = all.last().copied();
+    let old: Vec<u64> = all.into_iter().filter(|&s| s < mark.segment && Some(s) != newest).collect();
     if old.is_empty() {
         return Ok(());
     }
@@ -232,8 +241,24 @@ fn decode(dir: &Path, end: LogMark, body: &[u8]) -> Result<Envelope, ReplayLogEr
     })
 }
 
-/// Every record after `from`, in order, with the end of each.
+/// The end of the log (its newest segment's length), or `None` if it has
+/// no segment.
+pub fn end(dir: &Path) -> Result<Option<LogMark>, ReplayLogError> {
+    let Some(&last) = segments(dir)?.last() else { return Ok(None) };
+    let path = segment_path(dir, last);
+    let len = std::fs::metadata(&path).map_err(|source| ReplayLogError::Io { path, source })?.len();
+    Ok(Some(LogMark { segment: last, offset: len }))
+}
+
+/// Every record after `from`, in order, with the end of each. A mark past
+/// the log's end is an error: a checkpoint never reads further than its log.
 pub fn read_after(dir: &Path, from: LogMark) -> Result<Vec<(Envelope, LogMark)>, ReplayLogError> {
+    if let Some(end) = end(dir)?
+        && from > end
+    {
+        let end = format!("segment {}, byte {}", end.segment, end.offset);
+        return Err(ReplayLogError::MarkPastEnd { path: dir.to_path_buf(), segment: from.segment, offset: from.offset, end });
+    }
     let mut out = Vec::new();
     for segment in segments(dir)?.into_iter().filter(|&s| s >= from.segment) {
         scan_segment(dir, segment, |mark, body| {

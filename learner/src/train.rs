@@ -434,6 +434,26 @@ impl Run {
             dir.truncate_curve(progress.episodes)?;
             log_consumed = state.log_consumed;
             seen = state.seen;
+            match replay_log::end(&dir.replay_log())? {
+                // A checkpoint copied into a folder of its own (a stage
+                // snapshot, a shipped model): its mark is another log's.
+                None if log_consumed != LogMark::default() => {
+                    tracing::info!("the checkpoint's replay-log mark is another folder's: this folder's log starts afresh");
+                    log_consumed = LogMark::default();
+                }
+                Some(end) if log_consumed > end => {
+                    bail!(
+                        "{}: the checkpoint says the loop had read the replay log to segment {}, byte {}, past its end \
+                         (segment {}, byte {}): the checkpoint is not this folder's log's",
+                        ckpt.display(),
+                        log_consumed.segment,
+                        log_consumed.offset,
+                        end.segment,
+                        end.offset
+                    );
+                }
+                _ => {}
+            }
             // The optimizer state is that of the stage the sidecar names.
             trainer
                 .restore(&tensors, sidecar.stage, progress.updates)
@@ -1146,6 +1166,37 @@ mod tests {
         }
         assert_eq!(run.progress.episodes, 3, "every acknowledged episode is taken in");
         assert_eq!(run.seen, seen);
+    }
+
+    /// A checkpoint whose replay-log mark lies past this folder's log is
+    /// refused, naming both (such a mark once retired the open segment); one
+    /// copied into a folder with no log starts that folder's log afresh.
+    #[test]
+    fn a_log_mark_past_the_log_is_refused_and_a_copied_checkpoint_starts_afresh() {
+        let cfg = config("mark");
+        let mut run = Run::open(cfg.clone(), Start::New).unwrap();
+        let mut log = replay_log::ReplayLog::open(&run.dir.replay_log()).unwrap();
+        let e = Envelope { origin: Origin { actor: 1, incarnation: 4, seq: 0 }, episode: episode(1, 1, 0) };
+        run.log_consumed = log.append(&[&e]).unwrap()[0];
+        drop(log);
+        let ckpt = run.checkpoint().unwrap();
+        drop(run);
+        let side = cpl_common::checkpoint::sidecar_path(&ckpt);
+        let text = std::fs::read_to_string(&side).unwrap();
+        let mut json: serde_json::Value = serde_json::from_str(&text).unwrap();
+        json["learner"]["log_consumed"]["segment"] = 999.into();
+        let weights = std::fs::read(&ckpt).unwrap();
+        let sidecar: cpl_common::checkpoint::Sidecar = serde_json::from_value(json).unwrap();
+        write_checkpoint(&ckpt, &weights, &sidecar).unwrap();
+        let err = Run::open(cfg.clone(), Start::Resume).err().expect("refused").to_string();
+        assert!(err.contains("segment 999") && err.contains("past its end (segment 1"), "{err}");
+        // The same checkpoint alone in a new folder resumes, its log afresh.
+        let mut fresh = cfg.clone();
+        fresh.run.out_dir = cfg.run.out_dir.with_extension("copied");
+        let _ = std::fs::remove_dir_all(&fresh.run.out_dir);
+        write_checkpoint(&RunDir::new(&fresh.run.out_dir).checkpoint(), &weights, &sidecar).unwrap();
+        let run = Run::open(fresh, Start::Resume).unwrap();
+        assert_eq!(run.log_consumed, LogMark::default());
     }
 
     #[test]
