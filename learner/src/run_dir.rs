@@ -10,6 +10,7 @@
 //! <out_dir>/stage{N}.safetensors     the network at the end of stage N
 //! <out_dir>/curve.csv                the learning curve
 //! <out_dir>/run.lock                 who owns the folder (see RunLock)
+//! <out_dir>/weights.version          the newest weights version broadcast
 //! ```
 
 use std::path::{Path, PathBuf};
@@ -113,6 +114,26 @@ impl RunDir {
         Ok(RunLock { _file: file })
     }
 
+    /// The newest weights version broadcast, written before each broadcast
+    /// leaves: a resumed learner numbers its weights past it, so actors
+    /// holding weights from after the last checkpoint take the new ones.
+    pub fn weights_version(&self) -> PathBuf {
+        self.root.join("weights.version")
+    }
+
+    /// The version [`RunDir::weights_version`] holds, if the file is there.
+    pub fn read_weights_version(&self) -> anyhow::Result<Option<u64>> {
+        let path = self.weights_version();
+        match std::fs::read_to_string(&path) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+            read => {
+                let text = read.with_context(|| format!("reading {}", path.display()))?;
+                let v = text.trim().parse().with_context(|| format!("{}: {text:?} is no version", path.display()))?;
+                Ok(Some(v))
+            }
+        }
+    }
+
     /// The files of a run that are in the folder now: what `train` refuses
     /// to overwrite and `--fresh` deletes. Other files are left alone.
     pub fn run_files(&self) -> Vec<PathBuf> {
@@ -121,6 +142,7 @@ impl RunDir {
             paths.extend([sidecar_path(&weights), pending_sidecar_path(&weights), weights]);
         }
         paths.push(self.curve());
+        paths.push(self.weights_version());
         paths.push(self.root.join("learner.url"));
         paths.into_iter().filter(|p| p.exists()).collect()
     }

@@ -136,6 +136,9 @@ impl Run {
 
     fn weights(&mut self) -> Result<Weights> {
         self.progress.weights_version = self.progress.updates.max(self.progress.weights_version + 1);
+        // On disk before any actor can hold it (see RunDir::weights_version).
+        let version = self.progress.weights_version.to_string();
+        write_atomic(&self.dir.weights_version(), version.as_bytes())?;
         Ok(Weights {
             version: self.progress.weights_version,
             stage: self.curriculum.stage(),
@@ -504,6 +507,15 @@ impl Run {
             log_consumed,
             seen,
         };
+        if let Some(broadcast) = run.dir.read_weights_version()?
+            && (resuming || replay_all)
+            && broadcast > run.progress.weights_version
+        {
+            // Weights broadcast after the checkpoint: number past them, so
+            // the actors that hold them take this session's.
+            tracing::info!(checkpoint = run.progress.weights_version, broadcast, "weights versions go on past the last broadcast");
+            run.progress.weights_version = broadcast;
+        }
         if resuming || replay_all {
             // The log's tail: acknowledged, not yet trained on. The loop
             // takes it in before any new arrival, with the updates it owes

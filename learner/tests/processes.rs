@@ -229,6 +229,8 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     let _b = actor(&root, "b", &["--shm", &shm], &[]);
     let before = wait_for(&url, "checkpoints and episodes", &learner, |s| s.updates >= 15 && accepted(s) >= 20);
     learner.kill();
+    // The newest weights broadcast before the kill, past the checkpoint's.
+    let broadcast: u64 = std::fs::read_to_string(root.join("run").join("weights.version")).unwrap().trim().parse().unwrap();
     // The stats as of the kill may be a little behind; what was
     // acknowledged is at least what they counted.
     let acked_before = accepted(&before);
@@ -238,10 +240,19 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     let args = ["serve", "--config", cfg.to_str().unwrap(), "--grpc", &addr, "--shm", &shm, "--resume"];
     let _ = std::fs::remove_file(root.join("run").join("learner.url"));
     let learner = Proc::start("cpl-learner", &args, root.join("learner-2.log"), &[]);
+    // From its start on, never behind a version its actors already hold.
+    let first = wait_for(&url, "the resumed learner", &learner, |_| true);
+    assert!(first.weights_version >= broadcast, "v{} after v{broadcast} (updates {})", first.weights_version, first.updates);
     let s = wait_for(&url, "the actors back", &learner, |s| {
         ["a", "b"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.alive && a.episodes >= 2))
     });
     assert!(learner.log().contains("resumed"), "{}", learner.log());
+    // The resumed learner numbers its weights past what its actors hold,
+    // and they take them.
+    let s = wait_for(&url, "the actors on the new weights", &learner, |s| {
+        ["a", "b"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.playing_version > broadcast))
+    });
+    assert!(s.weights_version > broadcast, "{} after {broadcast}", s.weights_version);
     // What the actors resend after the restart was played with weights
     // the new session has not reached again yet: still welcome.
     let refused: u64 = s.rejected.iter().filter(|r| r.0 != RejectReason::Duplicate).map(|r| r.1).sum();
