@@ -235,6 +235,8 @@ impl Learner {
             agents,
             max_len: STEPS as usize,
             actor_timeout: Duration::from_secs(3),
+            max_actors: cfg.transport.max_actors,
+            actor_forget: Duration::from_secs_f64(cfg.transport.actor_forget_secs),
         };
         let log_dir = log_root.join(&run);
         let shutdown = Shutdown::new();

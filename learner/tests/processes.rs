@@ -243,7 +243,7 @@ fn a_killed_learner_resumes_from_its_checkpoint_and_log_and_its_actors_come_back
     // From its start on, never behind a version its actors already hold.
     let first = wait_for(&url, "the resumed learner", &learner, |_| true);
     assert!(first.weights_version >= broadcast, "v{} after v{broadcast} (updates {})", first.weights_version, first.updates);
-    let s = wait_for(&url, "the actors back", &learner, |s| {
+    wait_for(&url, "the actors back", &learner, |s| {
         ["a", "b"].iter().all(|n| actor_named(s, n).is_some_and(|a| a.alive && a.episodes >= 2))
     });
     assert!(learner.log().contains("resumed"), "{}", learner.log());
