@@ -419,17 +419,24 @@ impl Acting {
     /// meanwhile stays in the replay log for the run's resume.
     pub(crate) fn stop(&mut self) -> Result<()> {
         let Acting::Fleet(f) = self else { return Ok(()) };
-        f.ingest.close();
+        // Actors elsewhere (`serve`) are answered Retry from now on and keep
+        // what they send for the next learner. This learner's own actors
+        // flush their spools (bounded) before the ingest closes, so a normal
+        // end leaves none of them holding an unanswered episode.
+        let own_actors = !f.children.is_empty() || !f.threads.is_empty();
+        if !own_actors {
+            f.ingest.close();
+        }
         f.shutdown.trigger();
         for c in &mut f.children {
             c.terminate();
         }
         // Drain while they wind down, so an ingest blocked on the full
-        // queue finishes its submit; new submits are answered Retry. What
-        // was acknowledged is in the log but not taken in: the loop makes
-        // no more updates, so an episode taken now would count toward the
-        // stage budgets without the updates it implies. The checkpoint's log
-        // mark stays before it, and a resume trains on it.
+        // queue finishes its submit. What was acknowledged is in the log
+        // but not taken in: the loop makes no more updates, so an episode
+        // taken now would count toward the stage budgets without the
+        // updates it implies. The checkpoint's log mark stays before it,
+        // and a resume trains on it.
         let deadline = Instant::now() + Duration::from_secs(10);
         let mut left = 0u64;
         while Instant::now() < deadline {
@@ -444,6 +451,7 @@ impl Acting {
                 }
             }
         }
+        f.ingest.close();
         // What is still queued is in the log for the next session.
         f.queue = None;
         if left > 0 {
