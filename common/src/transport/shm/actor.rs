@@ -7,8 +7,8 @@ use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-use super::Names;
 use super::link::Link;
+use super::{Names, Wake, actor_node_name, create_node, ring, wake_service};
 use crate::codec;
 use crate::episode::Episode;
 use crate::transport::in_process::WeightsSlot;
@@ -59,6 +59,8 @@ pub struct ShmActor {
     outbox: Sender<Envelope>,
     shutdown: Shutdown,
     stop: Shutdown,
+    /// Wakes the link thread (an episode to send, the stop).
+    wake: Wake,
     reply: JoinReply,
     thread: Option<JoinHandle<()>>,
 }
@@ -79,6 +81,21 @@ impl ShmActor {
             actor: AtomicU32::new(0),
             max_episode_bytes: AtomicUsize::new(0),
         });
+        let closed = |e: super::ShmError| LinkError::Closed(e.to_string());
+        let node = create_node(&names, &actor_node_name(request.incarnation)).map_err(closed)?;
+        // Rung by the learner (its answers, broadcasts) and by this process.
+        let wake_name = names.actor_wake(request.incarnation).map_err(closed)?;
+        let wake_service = wake_service(&node, &names, &wake_name, 4).map_err(closed)?;
+        let listener = wake_service
+            .listener_builder()
+            .create()
+            .map_err(|e| LinkError::Closed(format!("shm: wake-up listener not created: {e:?}")))?;
+        let wake: Wake = Arc::new(
+            wake_service
+                .notifier_builder()
+                .create()
+                .map_err(|e| LinkError::Closed(format!("shm: wake-up notifier not created: {e:?}")))?,
+        );
         let stop = Shutdown::new();
         let (outbox, inbox) = mpsc::channel();
         let (joined_tx, joined_rx) = mpsc::channel();
@@ -91,14 +108,19 @@ impl ShmActor {
             shutdown: shutdown.clone(),
             stop: stop.clone(),
             buf: Vec::new(),
+            listener,
         };
         let thread = std::thread::Builder::new()
             .name("shm-actor".into())
-            .spawn(move || link.run(joined_tx))
+            .spawn(move || {
+                // The service outlives the session's ports; the node, all.
+                let _service = wake_service;
+                link.run(node, joined_tx)
+            })
             .map_err(|e| LinkError::Closed(format!("could not start the shm link thread: {e}")))?;
         match joined_rx.recv() {
             Ok(Ok(joined)) => {
-                Ok(ShmActor { shared, outbox, shutdown, stop, reply: joined.reply, thread: Some(thread) })
+                Ok(ShmActor { shared, outbox, shutdown, stop, wake, reply: joined.reply, thread: Some(thread) })
             }
             // The link thread has ended (refused, or stopped before joining).
             Ok(Err(e)) => {
@@ -150,7 +172,9 @@ impl EpisodeSink for ShmActor {
             )));
         }
         let envelope = self.shared.spool.push(episode, &self.shutdown)?;
-        self.outbox.send(envelope).map_err(|_| LinkError::Closed("the shm link thread has ended".into()))
+        self.outbox.send(envelope).map_err(|_| LinkError::Closed("the shm link thread has ended".into()))?;
+        ring(&self.wake);
+        Ok(())
     }
 
     fn flush(&mut self, timeout: Duration) -> usize {
@@ -174,6 +198,7 @@ impl WeightsSource for ShmActor {
 impl Drop for ShmActor {
     fn drop(&mut self) {
         self.stop.trigger();
+        ring(&self.wake);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }

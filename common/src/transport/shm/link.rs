@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use iceoryx2::pending_response::PendingResponse;
 use iceoryx2::port::client::Client;
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
@@ -17,15 +18,15 @@ use iceoryx2::service::port_factory::request_response::PortFactory as ReqResFact
 
 use super::actor::{Shared, ShmActorConfig};
 use super::wire::{self, Heartbeat, Joined};
-use super::{Idle, Names, POLL, actor_node_name, create_node, scan_nodes};
+use super::{Names, Svc, WAIT, Wake, ring, scan_nodes, wake_notifier};
 use crate::transport::{Envelope, JoinRequest, LinkError, Shutdown, Verdict};
 
 const BACKOFF_MIN: Duration = Duration::from_millis(100);
 const BACKOFF_MAX: Duration = Duration::from_secs(2);
 
-type Cli = Client<ipc::Service, [u8], (), [u8], ()>;
-type Pending = PendingResponse<ipc::Service, [u8], (), [u8], ()>;
-type ReqRes = ReqResFactory<ipc::Service, [u8], (), [u8], ()>;
+type Cli = Client<Svc, [u8], (), [u8], ()>;
+type Pending = PendingResponse<Svc, [u8], (), [u8], ()>;
+type ReqRes = ReqResFactory<Svc, [u8], (), [u8], ()>;
 
 /// How a session with one learner ended.
 enum Ended {
@@ -43,8 +44,10 @@ struct Ports {
     join: Cli,
     episodes: Cli,
     heartbeat: Cli,
-    weights: Subscriber<ipc::Service, [u8], ()>,
-    _services: (ReqRes, ReqRes, ReqRes, PubSubFactory<ipc::Service, [u8], ()>),
+    weights: Subscriber<Svc, [u8], ()>,
+    /// Rung after every request sent.
+    learner: Wake,
+    _services: (ReqRes, ReqRes, ReqRes, PubSubFactory<Svc, [u8], ()>),
 }
 
 /// The link thread: one per actor, living as long as the [`ShmActor`](super::ShmActor).
@@ -57,6 +60,10 @@ pub(super) struct Link {
     pub(super) shutdown: Shutdown,
     pub(super) stop: Shutdown,
     pub(super) buf: Vec<u8>,
+    /// This actor's wake-up events: the learner rings it after answering
+    /// and after a broadcast, the actor's loop after spooling an episode,
+    /// the drop after `stop`.
+    pub(super) listener: Listener<Svc>,
 }
 
 impl Link {
@@ -79,14 +86,16 @@ impl Link {
         }
     }
 
-    pub(super) fn run(mut self, joined: Sender<Result<Joined, LinkError>>) {
-        let node = match create_node(&self.names, &actor_node_name(self.request.incarnation)) {
-            Ok(n) => n,
-            Err(e) => {
-                let _ = joined.send(Err(LinkError::Closed(e.to_string())));
-                return;
-            }
-        };
+    /// Waits up to `d` for a wake-up (an answer, weights, an episode to
+    /// send, the stop).
+    fn wait(&self, d: Duration) {
+        if let Err(e) = self.listener.timed_wait(|_| {}, d) {
+            tracing::warn!("shm: waiting for events failed: {e:?}");
+            self.stop.wait_timeout(d);
+        }
+    }
+
+    pub(super) fn run(mut self, node: Node<Svc>, joined: Sender<Result<Joined, LinkError>>) {
         let mut first = Some(joined);
         let mut backoff = BACKOFF_MIN;
         // Since when there has been no learner, and when that was last said.
@@ -133,7 +142,7 @@ impl Link {
         // Dropping `first` unanswered tells `connect` we were stopped.
     }
 
-    fn open(&self, node: &Node<ipc::Service>) -> Result<Ports, Ended> {
+    fn open(&self, node: &Node<Svc>) -> Result<Ports, Ended> {
         let rr = |name: &ServiceName| {
             node.service_builder(name)
                 .request_response::<[u8], [u8]>()
@@ -170,7 +179,7 @@ impl Link {
         join_s: ReqRes,
         episodes_s: ReqRes,
         heartbeat_s: ReqRes,
-        node: &Node<ipc::Service>,
+        node: &Node<Svc>,
     ) -> Result<Ports, String> {
         let weights_s = node
             .service_builder(&self.names.weights)
@@ -196,6 +205,7 @@ impl Link {
                 .buffer_size(1)
                 .create()
                 .map_err(|e| format!("weights subscriber not created: {e:?}"))?,
+            learner: wake_notifier(node, &self.names.learner_wake)?,
             _services: (join_s, episodes_s, heartbeat_s, weights_s),
         })
     }
@@ -224,16 +234,18 @@ impl Link {
                 Ok(None) => {}
                 Err(e) => return Err(Ended::Lost(format!("{what} answer not received: {e:?}"))),
             }
-            if Instant::now() >= end {
+            let now = Instant::now();
+            if now >= end {
                 return Err(Ended::NoLearner(format!("no answer to the {what} in {:?}", self.cfg.learner_timeout)));
             }
-            if self.pause(POLL) {
+            if self.stopped() {
                 return Err(Ended::Stopped);
             }
+            self.wait((end - now).min(WAIT));
         }
     }
 
-    fn session(&mut self, node: &Node<ipc::Service>, first: &mut Option<Sender<Result<Joined, LinkError>>>) -> Ended {
+    fn session(&mut self, node: &Node<Svc>, first: &mut Option<Sender<Result<Joined, LinkError>>>) -> Ended {
         if self.stopped() {
             return Ended::Stopped;
         }
@@ -249,6 +261,7 @@ impl Link {
             Ok(p) => p,
             Err(why) => return Ended::NoLearner(why),
         };
+        ring(&ports.learner);
         let bytes = match self.answer(&pending, "join request") {
             Ok(b) => b,
             Err(ended) => return ended,
@@ -291,7 +304,9 @@ impl Link {
         let incarnation = self.request.incarnation;
         let mut heartbeat: Option<(Instant, Pending)> = None;
         let mut last_beat = Instant::now() - self.cfg.heartbeat;
-        let mut idle = Idle::new();
+        if !in_flight.is_empty() {
+            ring(&ports.learner);
+        }
         loop {
             // The run's shutdown (SIGTERM) does not end a joined session:
             // the actor's last episodes and its flush still need the
@@ -300,6 +315,7 @@ impl Link {
                 return Ended::Stopped;
             }
             let mut busy = false;
+            let mut sent = false;
             loop {
                 let mut e = match self.inbox.try_recv() {
                     Ok(e) => e,
@@ -316,6 +332,7 @@ impl Link {
                     Ok(p) => in_flight.push_back((e.origin.seq, p)),
                     Err(why) => return Ended::Lost(why),
                 }
+                sent = true;
             }
             let mut i = 0;
             while i < in_flight.len() {
@@ -369,17 +386,21 @@ impl Link {
                     Ok(p) => heartbeat = Some((last_beat, p)),
                     Err(why) => return Ended::Lost(why),
                 }
+                sent = true;
+            }
+            if sent {
+                ring(&ports.learner);
             }
             busy |= self.receive_weights(&ports.weights);
-            if busy {
-                idle.busy();
-            } else {
-                self.stop.wait_timeout(idle.sleep());
+            if !busy {
+                // Woken by whatever comes; the timeout is the next heartbeat's.
+                let beat_in = self.cfg.heartbeat.saturating_sub(last_beat.elapsed());
+                self.wait(beat_in.clamp(Duration::from_millis(1), WAIT));
             }
         }
     }
 
-    fn receive_weights(&self, sub: &Subscriber<ipc::Service, [u8], ()>) -> bool {
+    fn receive_weights(&self, sub: &Subscriber<Svc, [u8], ()>) -> bool {
         let mut any = false;
         loop {
             let sample = match sub.receive() {

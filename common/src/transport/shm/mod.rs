@@ -47,12 +47,22 @@
 //!
 //! # Waiting
 //!
-//! Each side runs one thread that owns its iceoryx2 node and ports (they
-//! are not `Send`) and polls them, sleeping on the [`Shutdown`] when
-//! nothing arrived: 20 µs after a busy pass, doubling up to [`POLL`] while
-//! idle ([`Idle`]); the learner's [`Ingest::submit`] runs on a second
-//! thread so a slow fsync never delays joins and heartbeats. (iceoryx2's
-//! WaitSet would wake on arrival instead; not done yet.)
+//! Each side runs one thread that owns its iceoryx2 node and ports and
+//! waits on an iceoryx2 event listener between passes over them, never
+//! sleeping on a timer while work waits:
+//!
+//! | event service | listener | rung by |
+//! | --- | --- | --- |
+//! | `wake/learner` | the learner's thread | every actor after it sends a request; the learner's submit thread after a batch's verdicts; [`ShmPublisher::publish`]; the server's drop |
+//! | `wake/cpl-actor-<incarnation>` | that actor's link thread | the learner after answering that actor and after every broadcast; the actor's loop after spooling an episode; the actor's drop |
+//!
+//! A wait's timeout only paces the timers (the learner's node scan, the
+//! actor's heartbeat) and the learner's look at the run's shutdown, which
+//! rings nothing: 100 ms at most ([`WAIT`]), so an idle side wakes ten
+//! times a second. The learner's [`Ingest::submit`] runs on a second
+//! thread so a slow fsync never delays joins and heartbeats. Both sides
+//! use the `ipc_threadsafe` service variant so these notifiers can be
+//! shared across threads (iceoryx2's plain `ipc` ports are not `Send`).
 //!
 //! [`Envelope::encode`]: super::Envelope::encode
 //! [`JoinReply`]: super::JoinReply
@@ -77,38 +87,31 @@ pub mod wire;
 pub use actor::{ShmActor, ShmActorConfig};
 pub use server::{ShmPublisher, ShmServer};
 
-/// The longest a transport thread sleeps when none of its ports had
-/// anything (see [`Idle`]).
-pub const POLL: Duration = Duration::from_millis(5);
+/// The iceoryx2 service variant both ends use: `ipc` with its ports behind
+/// a mutex, so a [`Wake`] notifier can be shared with the threads that
+/// hand the transport thread work (the ingest's submit thread, the weights
+/// publisher, the actor's loop). Same shared memory and files as `ipc`.
+pub(crate) type Svc = ipc_threadsafe::Service;
 
-/// How long a polling thread sleeps next: 20 µs after a pass that found
-/// work, doubling with every idle pass up to [`POLL`]. A steady 5 ms sleep
-/// bounded each actor to about 500 episodes/s whatever their size (one
-/// round trip costs two sleeps; docs/transport-figures.md), while an idle
-/// thread still wakes only 200 times a second.
-pub(crate) struct Idle {
-    next: Duration,
-}
+/// A notifier on a wake service, shared between threads.
+pub(crate) type Wake = std::sync::Arc<iceoryx2::port::notifier::Notifier<Svc>>;
 
-impl Idle {
-    const MIN: Duration = Duration::from_micros(20);
-
-    pub(crate) fn new() -> Idle {
-        Idle { next: Self::MIN }
-    }
-
-    /// The pass found work: poll again soon.
-    pub(crate) fn busy(&mut self) {
-        self.next = Self::MIN;
-    }
-
-    /// The pass found nothing: the sleep to take now.
-    pub(crate) fn sleep(&mut self) -> Duration {
-        let d = self.next;
-        self.next = (self.next * 2).min(POLL);
-        d
+/// Wakes the thread waiting on `wake`'s service; a failure (the listener's
+/// process died) is not worth more than a debug line, since every waiter
+/// also wakes on a timeout.
+pub(crate) fn ring(wake: &iceoryx2::port::notifier::Notifier<Svc>) {
+    if let Err(e) = wake.notify() {
+        tracing::debug!("shm: wake-up not delivered: {e:?}");
     }
 }
+
+/// The longest a transport thread waits for an event before it looks at
+/// its timers and the run's shutdown again.
+pub(crate) const WAIT: Duration = Duration::from_millis(100);
+
+/// How often the tests' and diagnostics' one-off clients look for an
+/// answer ([`send_raw_episode`]).
+const POLL: Duration = Duration::from_millis(5);
 
 /// The learner's end of the transport.
 #[derive(Clone, Debug)]
@@ -154,6 +157,8 @@ pub(crate) struct Names {
     pub episodes: ServiceName,
     pub heartbeat: ServiceName,
     pub weights: ServiceName,
+    /// The learner's wake-up events: actors notify after every request.
+    pub learner_wake: ServiceName,
 }
 
 impl Names {
@@ -168,7 +173,15 @@ impl Names {
             episodes: name("episodes")?,
             heartbeat: name("heartbeat")?,
             weights: name("weights")?,
+            learner_wake: name("wake/learner")?,
         })
+    }
+
+    /// An actor's wake-up events: the learner notifies after answering it
+    /// and after every weights broadcast.
+    pub fn actor_wake(&self, incarnation: u64) -> Result<ServiceName, ShmError> {
+        ServiceName::new(&format!("cpl/{}/wake/{}", self.run, actor_node_name(incarnation)))
+            .map_err(|e| ShmError::BadName { run: self.run.clone(), detail: format!("{e:?}") })
     }
 
     /// An [`ShmError::Iceoryx`] for this run.
@@ -210,7 +223,7 @@ fn quiet_iceoryx() {
     ONCE.call_once(|| set_log_level_from_env_or(LogLevel::Warn));
 }
 
-pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<ipc::Service>, ShmError> {
+pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<Svc>, ShmError> {
     quiet_iceoryx();
     let name = NodeName::new(node_name).map_err(|e| names.err("name the node")(&e))?;
     NodeBuilder::new()
@@ -218,8 +231,33 @@ pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<ipc::Se
         .name(&name)
         // The processes handle their own signals; the node must not eat SIGINT.
         .signal_handling_mode(SignalHandlingMode::Disabled)
-        .create::<ipc::Service>()
+        .create::<Svc>()
         .map_err(|e| names.err("create a node")(&e))
+}
+
+/// Creates the wake-up event service `name` (or opens it if it is there),
+/// with room for `notifiers` notifiers; its creator listens on it.
+pub(crate) fn wake_service(
+    node: &Node<Svc>,
+    names: &Names,
+    name: &ServiceName,
+    notifiers: usize,
+) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, ShmError> {
+    node.service_builder(name)
+        .event()
+        .max_notifiers(notifiers)
+        .max_listeners(2)
+        .max_nodes(notifiers + 2)
+        .open_or_create()
+        .map_err(|e| names.err("open a wake-up service")(&e))
+}
+
+/// A notifier on the other end's wake-up service `name`.
+pub(crate) fn wake_notifier(node: &Node<Svc>, name: &ServiceName) -> Result<Wake, String> {
+    let service =
+        node.service_builder(name).event().open().map_err(|e| format!("wake-up service {} does not open: {e:?}", name.as_str()))?;
+    let notifier = service.notifier_builder().create().map_err(|e| format!("wake-up notifier not created: {e:?}"))?;
+    Ok(std::sync::Arc::new(notifier))
 }
 
 /// What a look at the node list found.
@@ -242,7 +280,7 @@ pub(crate) fn scan_nodes() -> NodeScan {
     let mut scan = NodeScan::default();
     let config = iox_config();
     let mut dead = Vec::new();
-    let listed = Node::<ipc::Service>::list(&config, |state| {
+    let listed = Node::<Svc>::list(&config, |state| {
         match state {
             NodeState::Alive(view) => match view.details() {
                 Some(d) => scan.actors_alive.extend(incarnation_of(d.name().as_str())),
@@ -273,7 +311,7 @@ pub fn send_raw_episode(run: &str, bytes: &[u8], timeout: Duration) -> Result<su
     let names = Names::new(run)?;
     let node = NodeBuilder::new()
         .config(&iox_config())
-        .create::<ipc::Service>()
+        .create::<Svc>()
         .map_err(|e| names.err("create a node")(&e))?;
     let service = node
         .service_builder(&names.episodes)

@@ -10,14 +10,18 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use iceoryx2::active_request::ActiveRequest;
+use iceoryx2::port::listener::Listener;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::server::Server;
 use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use super::wire::{self, Heartbeat, Joined};
-use super::{Idle, LEARNER_NODE, Names, ShmConfig, ShmError, create_node, scan_nodes};
+use super::{
+    LEARNER_NODE, Names, ShmConfig, ShmError, Svc, WAIT, Wake, create_node, ring, scan_nodes, wake_notifier, wake_service,
+};
 use crate::transport::in_process::WeightsSlot;
 use crate::transport::{
     Envelope, Ingest, JoinRequest, LinkError, RejectReason, Shutdown, TransportKind, Verdict, Weights, WeightsPublisher,
@@ -30,14 +34,16 @@ const SCAN_EVERY: Duration = Duration::from_secs(1);
 /// (another user's node is unreadable) or still looks alive (hung).
 const SILENT_FOR: Duration = Duration::from_secs(10);
 
-type Srv = Server<ipc::Service, [u8], (), [u8], ()>;
-type Active = ActiveRequest<ipc::Service, [u8], (), [u8], ()>;
+type Srv = Server<Svc, [u8], (), [u8], ()>;
+type Active = ActiveRequest<Svc, [u8], (), [u8], ()>;
 
 /// The learner's end, running on its own threads until dropped or until
 /// the run's [`Shutdown`].
 pub struct ShmServer {
     stop: Shutdown,
     weights: Arc<WeightsSlot>,
+    /// Wakes the serving thread (new weights, the stop).
+    wake: Option<Wake>,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -55,7 +61,7 @@ impl ShmServer {
                 .name(format!("shm-learner-{}", cfg.run))
                 .spawn(move || match Serving::open(cfg, names, ingest, weights) {
                     Ok(mut s) => {
-                        let _ = ready_tx.send(Ok(()));
+                        let _ = ready_tx.send(Ok(s.wake.clone()));
                         s.run(&shutdown, &stop);
                         // Publishers learn that nobody publishes any more.
                         stop.trigger();
@@ -69,19 +75,23 @@ impl ShmServer {
         let started = ready_rx.recv().unwrap_or_else(|_| {
             Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up")))
         });
-        let server = ShmServer { stop, weights, thread: Some(thread) };
-        started.map(|()| server)
+        let mut server = ShmServer { stop, weights, wake: None, thread: Some(thread) };
+        server.wake = Some(started?);
+        Ok(server)
     }
 
     /// A handle that broadcasts weights to this server's actors.
     pub fn publisher(&self) -> ShmPublisher {
-        ShmPublisher { weights: self.weights.clone(), stop: self.stop.clone() }
+        ShmPublisher { weights: self.weights.clone(), stop: self.stop.clone(), wake: self.wake.clone() }
     }
 }
 
 impl Drop for ShmServer {
     fn drop(&mut self) {
         self.stop.trigger();
+        if let Some(w) = &self.wake {
+            ring(w);
+        }
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -93,6 +103,7 @@ impl Drop for ShmServer {
 pub struct ShmPublisher {
     weights: Arc<WeightsSlot>,
     stop: Shutdown,
+    wake: Option<Wake>,
 }
 
 impl WeightsPublisher for ShmPublisher {
@@ -101,12 +112,25 @@ impl WeightsPublisher for ShmPublisher {
             return Err(LinkError::Closed("the shm server has stopped".into()));
         }
         self.weights.set(weights);
+        if let Some(w) = &self.wake {
+            ring(w);
+        }
         Ok(())
     }
 }
 
-/// The episodes of one batch, with the requests to answer, in order.
-type Batch = (Vec<Envelope>, Vec<Active>);
+/// The episodes of one batch, with the requests to answer (and the actor
+/// each came from), in order.
+type Batch = (Vec<Envelope>, Vec<(Active, u32)>);
+
+/// A joined actor.
+struct Known {
+    actor: u32,
+    seen: Instant,
+    /// Its wake-up service's notifier: rung after answering it and after
+    /// every broadcast.
+    wake: Option<Wake>,
+}
 
 struct Serving {
     cfg: ShmConfig,
@@ -116,17 +140,25 @@ struct Serving {
     join: Srv,
     episodes: Srv,
     heartbeat: Srv,
-    publisher: Option<Publisher<ipc::Service, [u8], ()>>,
-    weights_service: PubSubFactory<ipc::Service, [u8], ()>,
-    _node: Node<ipc::Service>,
+    publisher: Option<Publisher<Svc, [u8], ()>>,
+    /// What the serving thread waits on: actors, the submit thread and the
+    /// weights publisher ring it.
+    listener: Listener<Svc>,
+    /// This process's notifier on `listener`'s service.
+    wake: Wake,
+    /// Joined actors by incarnation.
+    actors: HashMap<u64, Known>,
+    /// Actors answered in this pass, to wake at its end.
+    answered: Vec<u32>,
+    weights_service: PubSubFactory<Svc, [u8], ()>,
+    _wake_service: EventFactory<Svc>,
+    node: Node<Svc>,
     weights: Arc<WeightsSlot>,
     published: Option<u64>,
-    /// Joined actors by incarnation: their id and when last heard from.
-    actors: HashMap<u64, (u32, Instant)>,
     /// Valid episodes waiting for the submit thread.
     queued: Batch,
     /// Requests of the batch the submit thread is judging.
-    judging: Option<Vec<Active>>,
+    judging: Option<Vec<(Active, u32)>>,
     to_submit: Sender<Vec<Envelope>>,
     verdicts: Receiver<Vec<Verdict>>,
     last_scan: Instant,
@@ -193,11 +225,19 @@ impl Serving {
             .max_nodes(cfg.max_actors + 4)
             .open_or_create()
             .map_err(|e| names.err("open the weights service")(&e))?;
+        // Every actor rings it, and so do this process's submit thread and
+        // weights publisher.
+        let wake_service = wake_service(&node, &names, &names.learner_wake, cfg.max_actors + 4)?;
+        let listener =
+            wake_service.listener_builder().create().map_err(|e| names.err("create the wake-up listener")(&e))?;
+        let wake: Wake = Arc::new(
+            wake_service.notifier_builder().create().map_err(|e| names.err("create the wake-up notifier")(&e))?,
+        );
 
         let (to_submit, batches) = mpsc::channel::<Vec<Envelope>>();
         let (verdict_tx, verdicts) = mpsc::channel();
         {
-            let ingest = ingest.clone();
+            let (ingest, wake) = (ingest.clone(), wake.clone());
             std::thread::Builder::new()
                 .name(format!("shm-submit-{}", cfg.run))
                 .spawn(move || {
@@ -206,6 +246,7 @@ impl Serving {
                         if verdict_tx.send(ingest.submit(SHM, batch)).is_err() {
                             break;
                         }
+                        ring(&wake);
                     }
                 })
                 .map_err(|e| ShmError::Thread("submit", e))?;
@@ -218,11 +259,15 @@ impl Serving {
             episodes,
             heartbeat,
             publisher: None,
+            listener,
+            wake,
+            actors: HashMap::new(),
+            answered: Vec::new(),
             weights_service,
-            _node: node,
+            _wake_service: wake_service,
+            node,
             weights,
             published: None,
-            actors: HashMap::new(),
             queued: (Vec::new(), Vec::new()),
             judging: None,
             to_submit,
@@ -232,25 +277,49 @@ impl Serving {
         })
     }
 
+    /// Serves until the run's shutdown or the server's stop: a pass over
+    /// every port, then a wait on the wake-up listener, which every actor
+    /// rings after a request and this process after a verdict or new
+    /// weights. The wait's timeout only paces the node scan and the look
+    /// at `shutdown` (which rings nothing).
     fn run(&mut self, shutdown: &Shutdown, stop: &Shutdown) {
-        let mut idle = Idle::new();
         while !shutdown.is_triggered() && !stop.is_triggered() {
             let mut busy = self.serve_joins();
             busy |= self.serve_heartbeats();
             busy |= self.receive_episodes();
             busy |= self.collect_verdicts();
             self.dispatch();
-            self.publish_weights();
+            busy |= self.publish_weights();
             if self.last_scan.elapsed() >= SCAN_EVERY {
                 self.last_scan = Instant::now();
                 self.watch_actors();
             }
-            if busy {
-                idle.busy();
-            } else {
-                stop.wait_timeout(idle.sleep());
+            self.wake_answered();
+            if !busy {
+                let timeout = WAIT.min(SCAN_EVERY.saturating_sub(self.last_scan.elapsed()));
+                if let Err(e) = self.listener.timed_wait(|_| {}, timeout) {
+                    tracing::warn!("shm: waiting for events failed on run {}: {e:?}", self.cfg.run);
+                    stop.wait_timeout(timeout);
+                }
             }
         }
+    }
+
+    /// Rings every actor answered in this pass, once each.
+    fn wake_answered(&mut self) {
+        if self.answered.is_empty() {
+            return;
+        }
+        self.answered.sort_unstable();
+        self.answered.dedup();
+        for known in self.actors.values() {
+            if let Some(w) = &known.wake
+                && self.answered.binary_search(&known.actor).is_ok()
+            {
+                ring(w);
+            }
+        }
+        self.answered.clear();
     }
 
     /// Sends `bytes` as the response to `req`; a client that went away in
@@ -268,12 +337,25 @@ impl Serving {
         let mut any = false;
         while let Some(req) = self.receive(&self.join) {
             any = true;
-            let answer = match wire::decode_join_request(req.payload()) {
-                Ok(request) => self.admit(&request),
+            let request = wire::decode_join_request(req.payload());
+            let answer = match &request {
+                Ok(request) => self.admit(request),
                 Err(e) => Err(format!("malformed join request: {e}")),
             };
             wire::encode_join_reply(&answer, &mut self.buf);
             Self::respond(&req, &self.buf);
+            match (&answer, &request) {
+                (Ok(joined), _) => self.answered.push(joined.reply.actor),
+                // Refused: wake it once so it reads the reason now.
+                (Err(_), Ok(request)) => {
+                    if let Ok(name) = self.names.actor_wake(request.incarnation)
+                        && let Ok(w) = wake_notifier(&self.node, &name)
+                    {
+                        ring(&w);
+                    }
+                }
+                (Err(_), Err(_)) => {}
+            }
         }
         any
     }
@@ -281,7 +363,15 @@ impl Serving {
     fn admit(&mut self, request: &JoinRequest) -> Result<Joined, String> {
         let reply = self.ingest.join(request, SHM).map_err(|e| e.to_string())?;
         tracing::info!("shm: actor {} ({:?}) joined run {}", reply.actor, request.name, self.cfg.run);
-        self.actors.insert(request.incarnation, (reply.actor, Instant::now()));
+        let wake = match self.names.actor_wake(request.incarnation).map_err(|e| e.to_string()).and_then(|name| wake_notifier(&self.node, &name)) {
+            Ok(w) => Some(w),
+            Err(e) => {
+                // It still hears from the learner, at its own timeouts' pace.
+                tracing::warn!("shm: actor {} cannot be woken: {e}", reply.actor);
+                None
+            }
+        };
+        self.actors.insert(request.incarnation, Known { actor: reply.actor, seen: Instant::now(), wake });
         Ok(Joined { reply, max_episode_bytes: self.cfg.max_episode_bytes })
     }
 
@@ -291,9 +381,10 @@ impl Serving {
             any = true;
             let known = match Heartbeat::decode(req.payload()) {
                 Ok(hb) => match self.actors.get_mut(&hb.incarnation) {
-                    Some((actor, seen)) if *actor == hb.actor => {
-                        *seen = Instant::now();
+                    Some(known) if known.actor == hb.actor => {
+                        known.seen = Instant::now();
                         self.ingest.heartbeat(hb.actor, hb.version);
+                        self.answered.push(hb.actor);
                         true
                     }
                     _ => false,
@@ -327,7 +418,7 @@ impl Serving {
             let actor = bytes
                 .get(..4)
                 .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-                .filter(|a| self.actors.values().any(|(x, _)| x == a));
+                .filter(|a| self.actors.values().any(|k| k.actor == *a));
             let refusal = if bytes.len() > self.cfg.max_episode_bytes {
                 Some((
                     RejectReason::Oversized,
@@ -348,8 +439,12 @@ impl Serving {
                     self.ingest.refuse(SHM, actor, reason, &detail);
                     wire::encode_verdict(&Verdict::rejected(reason, detail), &mut self.buf);
                     Self::respond(&req, &self.buf);
+                    self.answered.extend(actor);
                 }
-                None => self.queued.1.push(req),
+                None => {
+                    let from = self.queued.0.last().map_or(0, |e| e.origin.actor);
+                    self.queued.1.push((req, from));
+                }
             }
         }
         any
@@ -375,23 +470,26 @@ impl Serving {
         if verdicts.len() != requests.len() {
             tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
         }
-        for (i, req) in requests.iter().enumerate() {
+        for (i, (req, actor)) in requests.iter().enumerate() {
             let v =
                 verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
             wire::encode_verdict(&v, &mut self.buf);
             Self::respond(req, &self.buf);
+            self.answered.push(*actor);
         }
         true
     }
 
-    fn publish_weights(&mut self) {
-        let Some(w) = self.weights.get() else { return };
+    /// Publishes the newest weights if they are new and wakes every actor;
+    /// true if it did.
+    fn publish_weights(&mut self) -> bool {
+        let Some(w) = self.weights.get() else { return false };
         if self.published == Some(w.version) {
             // Hands the history sample to subscribers that connected since.
             if let Some(p) = &self.publisher {
                 let _ = p.update_connections();
             }
-            return;
+            return false;
         }
         let len = wire::WEIGHTS_HEADER + w.safetensors.len();
         if self.publisher.is_none() {
@@ -407,11 +505,11 @@ impl Serving {
                 Err(e) => {
                     tracing::error!("shm: {}", self.names.err("create the weights publisher")(&e));
                     self.published = Some(w.version);
-                    return;
+                    return false;
                 }
             }
         }
-        let Some(p) = &self.publisher else { return };
+        let Some(p) = &self.publisher else { return false };
         // Weights are rare and large: one reused buffer, one copy into the loan.
         self.buf.clear();
         self.buf.extend_from_slice(&wire::weights_header(&w));
@@ -426,6 +524,8 @@ impl Serving {
         }
         // Not retried on failure: the next broadcast comes soon.
         self.published = Some(w.version);
+        self.answered.extend(self.actors.values().map(|k| k.actor));
+        true
     }
 
     /// Actors whose node is dead or gone, or that fell silent, have left; a
@@ -434,13 +534,13 @@ impl Serving {
     fn watch_actors(&mut self) {
         let scan = scan_nodes();
         let ingest = &self.ingest;
-        self.actors.retain(|incarnation, (actor, seen)| {
+        self.actors.retain(|incarnation, known| {
             // An unreadable node may be this actor's: then only silence counts.
             let gone = !scan.actors_alive.contains(incarnation) && scan.unreadable == 0;
-            let silent = seen.elapsed() > SILENT_FOR;
+            let silent = known.seen.elapsed() > SILENT_FOR;
             if gone || silent {
-                tracing::info!("shm: actor {actor} left ({})", if gone { "its node is gone" } else { "silent" });
-                ingest.left(*actor);
+                tracing::info!("shm: actor {} left ({})", known.actor, if gone { "its node is gone" } else { "silent" });
+                ingest.left(known.actor);
             }
             !(gone || silent)
         });
