@@ -1,5 +1,6 @@
 //! What the `cpl-learner` black-box tests share: a fresh scratch folder per
-//! test, and a config of tiny worlds. Each test binary uses what it needs.
+//! test, and a config of tiny worlds; [`procs`], the learner and its actors
+//! as processes. Each test binary uses what it needs.
 #![allow(dead_code)]
 
 use std::path::{Path, PathBuf};
@@ -23,3 +24,6 @@ pub fn tiny_config(d: &Path, name: &str, curriculum: &str, run: &str) -> (PathBu
     std::fs::write(&cfg, text).unwrap();
     (cfg, out)
 }
+
+/// What the real-process tests (`processes`, `fan_in`) share.
+pub mod procs;
