@@ -13,7 +13,10 @@
 //!   figure quoted is the median over rounds.
 //! - `CPL_BENCH_WINDOW_MS` (default 2000): the ingest measuring window.
 //! - `CPL_BENCH_BROADCASTS` (default 20): broadcasts per broadcast case.
-//! - `CPL_BENCH_ONLY` (`ingest` or `broadcast`): run one part.
+//! - `CPL_BENCH_ONLY` (`ingest`, `broadcast` or `bare`): run one part;
+//!   `bare` (only when asked) is the transports alone, shm and gRPC against
+//!   an ingest that only counts, with CPU per episode (getrusage for this
+//!   process, `/proc/<pid>/stat` for the actor processes).
 //! - `CPL_BENCH_SPOOL` (default `transport.spool`, 8): the actors' spool
 //!   (episodes in flight per actor), as `train` would set it.
 //!
@@ -44,7 +47,8 @@ use cpl_common::transport::grpc::{GrpcActor, GrpcClientOptions, GrpcServer, Grpc
 use cpl_common::transport::in_process::{InProcessActor, InProcessPublisher, WeightsSlot};
 use cpl_common::transport::shm::{ShmActor, ShmActorConfig, ShmConfig, ShmServer};
 use cpl_common::transport::{
-    ActorLink, EpisodeSource, Ingest, JoinRequest, Shutdown, Weights, WeightsPublisher,
+    ActorLink, Envelope, EpisodeSource, Ingest, JoinError, JoinReply, JoinRequest, RejectReason, RunSpec, Shutdown,
+    TransportKind, Verdict, Weights, WeightsPublisher,
 };
 use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
 use cpl_learner::config::{LearnConfig, TrainConfig};
@@ -204,10 +208,59 @@ struct Drained {
     firsts: Mutex<HashMap<(u64, u32), Instant>>,
 }
 
+/// An ingest that only counts and accepts: the transports alone, without
+/// the judge, the replay log or the queue (`CPL_BENCH_ONLY=bare`).
+struct Counting {
+    drained: Arc<Drained>,
+    joined: AtomicU64,
+    spec: RunSpec,
+}
+
+impl Ingest for Counting {
+    fn join(&self, _: &JoinRequest, _: TransportKind) -> Result<JoinReply, JoinError> {
+        let actor = self.joined.fetch_add(1, Ordering::Relaxed) as u32 + 1;
+        Ok(JoinReply { actor, spec: self.spec.clone() })
+    }
+
+    fn submit(&self, _: TransportKind, batch: Vec<Envelope>) -> Vec<Verdict> {
+        let bytes: usize = batch.iter().map(Envelope::encoded_len).sum();
+        self.drained.episodes.fetch_add(batch.len() as u64, Ordering::Relaxed);
+        self.drained.bytes.fetch_add(bytes as u64, Ordering::Relaxed);
+        vec![Verdict::Accepted; batch.len()]
+    }
+
+    fn refuse(&self, _: TransportKind, _: Option<u32>, _: RejectReason, _: &str) {}
+    fn heartbeat(&self, _: u32, _: u64) {}
+    fn left(&self, _: u32) {}
+}
+
+/// CPU seconds (user + system) this process has used, all threads.
+fn cpu_self() -> f64 {
+    // SAFETY: getrusage only writes the struct it is given.
+    let mut u: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut u) };
+    let t = |tv: libc::timeval| tv.tv_sec as f64 + tv.tv_usec as f64 * 1e-6;
+    t(u.ru_utime) + t(u.ru_stime)
+}
+
+/// CPU seconds (user + system) a live child has used, from /proc (a
+/// child's getrusage is only readable once it has been waited for).
+fn cpu_child(pid: u32) -> f64 {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+    // Fields after the command's closing parenthesis; utime and stime are the 12th and 13th.
+    let rest = stat.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<f64> = rest.split_whitespace().skip(11).take(2).filter_map(|x| x.parse().ok()).collect();
+    // SAFETY: sysconf has no preconditions.
+    let tick = unsafe { libc::sysconf(libc::_SC_CLK_TCK) } as f64;
+    f.iter().sum::<f64>() / tick
+}
+
 /// A learner side: ingest, drain thread, the transport's server, and the
 /// actors (processes or threads) of one case.
 struct Learner {
-    ingest: Arc<LearnerIngest>,
+    /// The real ingest; `None` in a bare case, which counts in `bare`.
+    ingest: Option<Arc<LearnerIngest>>,
+    bare: Option<Arc<Counting>>,
     drained: Arc<Drained>,
     publisher: Box<dyn WeightsPublisher>,
     stop: Arc<AtomicBool>,
@@ -224,6 +277,10 @@ static CASE: AtomicU64 = AtomicU64::new(0);
 
 impl Learner {
     fn start(kind: Kind, agents: usize, actors: usize, mode: &'static str, log_root: &Path) -> Learner {
+        Learner::start_with(kind, agents, actors, mode, log_root, false)
+    }
+
+    fn start_with(kind: Kind, agents: usize, actors: usize, mode: &'static str, log_root: &Path, bare: bool) -> Learner {
         let case = CASE.fetch_add(1, Ordering::Relaxed);
         let run = format!("bench-{}-{case}", std::process::id());
         let mut cfg = TrainConfig::default();
@@ -244,7 +301,9 @@ impl Learner {
             LearnerIngest::new(rules, &log_dir, 64, Default::default(), 0, shutdown.clone()).expect("ingest");
         let drained = Arc::new(Drained::default());
         let stop = Arc::new(AtomicBool::new(false));
-        let drain = {
+        let counting =
+            bare.then(|| Arc::new(Counting { drained: drained.clone(), joined: AtomicU64::new(0), spec: run_spec(&cfg) }));
+        let drain = (!bare).then(|| {
             let (drained, stop) = (drained.clone(), stop.clone());
             std::thread::spawn(move || {
                 while !stop.load(Ordering::Relaxed) {
@@ -259,8 +318,11 @@ impl Learner {
                     }
                 }
             })
+        });
+        let dyn_ingest: Arc<dyn Ingest> = match &counting {
+            Some(c) => c.clone(),
+            None => ingest.clone(),
         };
-        let dyn_ingest: Arc<dyn Ingest> = ingest.clone();
         let slot = WeightsSlot::new();
         let (mut grpc, mut shm, publisher, target): (_, _, Box<dyn WeightsPublisher>, String) = match kind {
             Kind::Grpc => {
@@ -283,12 +345,13 @@ impl Learner {
             Kind::InProcess => (None, None, Box::new(InProcessPublisher::new(slot.clone())), String::new()),
         };
         let mut learner = Learner {
-            ingest,
+            ingest: (!bare).then_some(ingest),
+            bare: counting,
             drained,
             publisher,
             stop,
             shutdown,
-            drain: Some(drain),
+            drain,
             children: Vec::new(),
             threads: Vec::new(),
             _grpc: grpc.take(),
@@ -312,9 +375,10 @@ impl Learner {
         spool: usize,
     ) {
         if kind == Kind::InProcess {
+            let real = self.ingest.clone().expect("in_process actors need the real ingest");
             for i in 0..actors {
                 let (ingest, slot, stop, shutdown) =
-                    (self.ingest.clone(), slot.clone(), self.stop.clone(), self.shutdown.clone());
+                    (real.clone(), slot.clone(), self.stop.clone(), self.shutdown.clone());
                 let mode = mode.to_string();
                 let mut link = InProcessActor::join(ingest, slot, &join_request("thread", 1000 + i as u64), shutdown)
                     .expect("in-process join");
@@ -341,10 +405,23 @@ impl Learner {
 
     fn wait_joined(&self, actors: usize) {
         let deadline = Instant::now() + Duration::from_secs(30);
-        while self.ingest.books().actors.len() < actors {
+        while self.joined() < actors {
             assert!(Instant::now() < deadline, "actors did not join within 30 s");
             std::thread::sleep(Duration::from_millis(10));
         }
+    }
+
+    fn joined(&self) -> usize {
+        match (&self.ingest, &self.bare) {
+            (Some(i), _) => i.books().actors.len(),
+            (None, Some(c)) => c.joined.load(Ordering::Relaxed) as usize,
+            (None, None) => 0,
+        }
+    }
+
+    /// CPU seconds used so far by this process and by the actor processes.
+    fn cpu(&self) -> (f64, f64) {
+        (cpu_self(), self.children.iter().map(|c| cpu_child(c.id())).sum())
     }
 
     fn counts(&self) -> (u64, u64) {
@@ -352,7 +429,7 @@ impl Learner {
     }
 
     fn actor_ids(&self) -> Vec<u32> {
-        self.ingest.books().actors.iter().map(|a| a.id).collect()
+        self.ingest.as_ref().expect("the real ingest").books().actors.iter().map(|a| a.id).collect()
     }
 
     /// Closes the actors' stdin (they stop and disconnect), waits a little,
@@ -400,17 +477,86 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
     v[((v.len() - 1) as f64 * q).round() as usize]
 }
 
-/// One ingest case: accepted episodes/s and MB/s over the window.
+/// One ingest case over the window: accepted episodes/s, MB/s, and CPU
+/// milliseconds per episode in the learner process and in the actors.
+#[derive(Clone, Copy)]
+struct Sample {
+    eps: f64,
+    mbs: f64,
+    learner_ms: f64,
+    actors_ms: f64,
+}
+
 fn measure_ingest(kind: Kind, agents: usize, actors: usize, log_root: &Path, window: Duration) -> (f64, f64) {
-    let learner = Learner::start(kind, agents, actors, "ingest", log_root);
+    let s = measure(kind, agents, actors, log_root, window, false);
+    (s.eps, s.mbs)
+}
+
+fn measure(kind: Kind, agents: usize, actors: usize, log_root: &Path, window: Duration, bare: bool) -> Sample {
+    let learner = Learner::start_with(kind, agents, actors, "ingest", log_root, bare);
     std::thread::sleep(Duration::from_millis(500));
     let (e0, b0) = learner.counts();
+    let (l0, a0) = learner.cpu();
     let t0 = Instant::now();
     std::thread::sleep(window);
     let (e1, b1) = learner.counts();
+    let (l1, a1) = learner.cpu();
     let secs = t0.elapsed().as_secs_f64();
     learner.finish();
-    ((e1 - e0) as f64 / secs, (b1 - b0) as f64 / secs / 1e6)
+    let n = (e1 - e0).max(1) as f64;
+    Sample {
+        eps: (e1 - e0) as f64 / secs,
+        mbs: (b1 - b0) as f64 / secs / 1e6,
+        learner_ms: (l1 - l0) * 1e3 / n,
+        actors_ms: (a1 - a0) * 1e3 / n,
+    }
+}
+
+/// The transports alone (`CPL_BENCH_ONLY=bare`): shm and gRPC against an
+/// ingest that only counts, with CPU per episode on each side.
+fn bare_section(rounds: usize, window: Duration) {
+    let root = PathBuf::from("/dev/shm/cpl-bench-transport-logs");
+    let kinds = [Kind::Shm, Kind::Grpc];
+    let mut results: HashMap<(Kind, usize, usize), Vec<Sample>> = HashMap::new();
+    println!("bare: the transports against an ingest that only counts, {rounds} rounds, window {window:?}");
+    for round in 0..rounds {
+        for agents in [8, 64] {
+            for actors in [1, 2, 4] {
+                for kind in kinds {
+                    let r = measure(kind, agents, actors, &root, window, true);
+                    eprintln!(
+                        "round {round} bare {:5} agents {agents:2} actors {actors}: {:8.1} eps/s {:8.2} MB/s, \
+                         cpu/episode learner {:.3} ms actors {:.3} ms",
+                        kind.name(),
+                        r.eps,
+                        r.mbs,
+                        r.learner_ms,
+                        r.actors_ms
+                    );
+                    results.entry((kind, agents, actors)).or_default().push(r);
+                }
+            }
+        }
+    }
+    println!(
+        "\n| agents | actors | shm eps/s | shm MB/s | shm cpu ms/ep (learner + actors) | grpc eps/s | grpc MB/s | grpc cpu ms/ep (learner + actors) | shm/grpc MB/s |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
+    for agents in [8, 64] {
+        for actors in [1, 2, 4] {
+            let mut row = format!("| {agents} | {actors} |");
+            let mut mbs = HashMap::new();
+            for kind in kinds {
+                let rs = &results[&(kind, agents, actors)];
+                let med = |f: fn(&Sample) -> f64| median(&mut rs.iter().map(f).collect::<Vec<_>>());
+                let (e, m, l, a) = (med(|r| r.eps), med(|r| r.mbs), med(|r| r.learner_ms), med(|r| r.actors_ms));
+                mbs.insert(kind.name(), m);
+                row += &format!(" {e:.0} | {m:.1} | {l:.3} + {a:.3} |");
+            }
+            row += &format!(" {:.2} |", mbs["shm"] / mbs["grpc"]);
+            println!("{row}");
+        }
+    }
 }
 
 /// Log medium (index into the log roots), transport, agents, actors.
@@ -487,7 +633,7 @@ fn measure_broadcast(kind: Kind, bytes: &Arc<Vec<u8>>, actors: usize, broadcasts
     // Version 1 is a warm-up (first connection, buffers sized).
     for v in 1..=broadcasts + 1 {
         let w = Weights { version: v, stage: 2, agents: 8, epsilon: 0.05, safetensors: bytes.clone() };
-        learner.ingest.set_version(v);
+        learner.ingest.as_ref().expect("the real ingest").set_version(v);
         let t0 = Instant::now();
         learner.publisher.publish(Arc::new(w)).expect("publish");
         let deadline = t0 + Duration::from_secs(20);
@@ -564,6 +710,10 @@ fn main() {
     let window = Duration::from_millis(env_or("CPL_BENCH_WINDOW_MS", 2000));
     let broadcasts: u64 = env_or("CPL_BENCH_BROADCASTS", 20);
     let only = std::env::var("CPL_BENCH_ONLY").unwrap_or_default();
+    if only == "bare" {
+        bare_section(rounds, window);
+        return;
+    }
     if only.is_empty() || only == "ingest" {
         ingest_section(rounds, window);
     }

@@ -510,13 +510,16 @@ impl Serving {
             }
         }
         let Some(p) = &self.publisher else { return false };
-        // Weights are rare and large: one reused buffer, one copy into the loan.
-        self.buf.clear();
-        self.buf.extend_from_slice(&wire::weights_header(&w));
-        self.buf.extend_from_slice(&w.safetensors);
         match p.loan_slice_uninit(len) {
-            Ok(s) => {
-                if let Err(e) = s.write_from_slice(&self.buf).send() {
+            Ok(mut s) => {
+                // Header and safetensors straight into the loan: one copy.
+                let (head, body) = s.payload_mut().split_at_mut(wire::WEIGHTS_HEADER);
+                head.write_copy_of_slice(&wire::weights_header(&w));
+                body.write_copy_of_slice(&w.safetensors);
+                // SAFETY: both parts were written, and header plus
+                // safetensors is exactly the loan's length.
+                let s = unsafe { s.assume_init() };
+                if let Err(e) = s.send() {
                     tracing::warn!("shm: weights {} not sent: {e:?}", w.version);
                 }
             }
