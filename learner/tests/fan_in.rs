@@ -548,3 +548,39 @@ fn a_learner_killed_under_load_keeps_exactly_what_it_acknowledged() {
         s2.episodes
     );
 }
+
+/// Every shared-memory seat taken (three, `transport.max_actors = 3`), one
+/// more shm actor tries to join, twice: it is refused with the reason, and
+/// none of the seated actors loses its learner meanwhile. (With all 64
+/// seats taken, a 65th once made all 64 reconnect, and a later storm of
+/// reconnects overflowed iceoryx2's buffer of gone connections in the
+/// learner's serving thread.)
+#[test]
+fn an_actor_over_a_full_shared_memory_service_is_refused_and_the_seated_ones_keep_their_learner() {
+    let root = tmp("full-shm");
+    let shm = shm_name("full-shm");
+    let cfg = config_with(&root, |c| c.transport.max_actors = 3);
+    let (learner, url) = serve_config(&root, &cfg, &["--shm", &shm], &[], "1");
+    let target = ["--shm", shm.as_str()];
+    let mut seated: Vec<Proc> = (0..3).map(|i| actor(&root, &format!("seat{i}"), &target, &[])).collect();
+    let s = wait_for(&url, "three actors delivering", &learner, |s| {
+        alive(s) == 3 && s.actors.iter().all(|a| a.episodes >= 1)
+    });
+    let before: HashMap<u32, u64> = s.actors.iter().map(|a| (a.id, a.episodes)).collect();
+    for round in 0..2 {
+        let mut over = actor(&root, &format!("over{round}"), &target, &[]);
+        assert!(!over.wait().success(), "a fourth shm actor was let in: {}", over.log());
+        assert!(over.log().contains("at most 3"), "{}", over.log());
+    }
+    // Longer than an actor's learner timeout (3 s): a stalled learner
+    // would have shown by now.
+    std::thread::sleep(Duration::from_secs(8));
+    let s = wait_for(&url, "the seated actors delivering on", &learner, |s| {
+        s.actors.iter().all(|a| a.alive && a.episodes > before[&a.id])
+    });
+    assert_eq!(s.actors.len(), 3, "{:?}", s.actors);
+    for a in &mut seated {
+        assert!(a.running(), "a seated actor ended: {}", a.log());
+        assert_eq!(reconnects(a), 0, "a seated actor lost its learner: {}", a.log());
+    }
+}

@@ -211,6 +211,12 @@ pub(crate) fn iox_config() -> Config {
     c.global.node.cleanup_dead_nodes_on_creation = true;
     c.global.node.cleanup_dead_nodes_on_destruction = true;
     c.global.service.cleanup_dead_nodes_on_open = true;
+    // A server keeps the connections of gone clients whose requests it
+    // still holds in a buffer of this many; iceoryx2 panics when it
+    // overflows. The default (128) fell to 64 actors reconnecting at once
+    // while the learner held their episodes for a busy ingest.
+    c.defaults.request_response.server_expired_connection_buffer = 1024;
+    c.defaults.request_response.client_expired_connection_buffer = 1024;
     c
 }
 

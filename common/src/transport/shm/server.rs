@@ -59,16 +59,10 @@ impl ShmServer {
             let (stop, weights) = (stop.clone(), weights.clone());
             std::thread::Builder::new()
                 .name(format!("shm-learner-{}", cfg.run))
-                .spawn(move || match Serving::open(cfg, names, ingest, weights) {
-                    Ok(mut s) => {
-                        let _ = ready_tx.send(Ok(s.wake.clone()));
-                        s.run(&shutdown, &stop);
-                        // Publishers learn that nobody publishes any more.
-                        stop.trigger();
-                    }
-                    Err(e) => {
-                        let _ = ready_tx.send(Err(e));
-                    }
+                .spawn(move || {
+                    serve_until_stopped(cfg, names, ingest, weights, ready_tx, &shutdown, &stop);
+                    // Publishers learn that nobody publishes any more.
+                    stop.trigger();
                 })
                 .map_err(|e| ShmError::Thread("learner", e))?
         };
@@ -98,6 +92,64 @@ impl Drop for ShmServer {
     }
 }
 
+/// The serving thread's life: opens the services, answers `ready`, serves.
+/// Should iceoryx2 panic inside a pass (it does on states it thinks can
+/// never happen), the services are reopened after a second, the panic
+/// logged as an error: the actors reconnect and resend what was not
+/// answered, instead of waiting on a learner whose shm side is dead.
+fn serve_until_stopped(
+    cfg: ShmConfig,
+    names: Names,
+    ingest: Arc<dyn Ingest>,
+    weights: Arc<WeightsSlot>,
+    ready: mpsc::Sender<Result<Wake, ShmError>>,
+    shutdown: &Shutdown,
+    stop: &Shutdown,
+) {
+    use std::panic::{AssertUnwindSafe, catch_unwind};
+    let mut ready = Some(ready);
+    let mut names = Some(names);
+    while !shutdown.is_triggered() && !stop.is_triggered() {
+        let names = match names.take() {
+            Some(n) => n,
+            None => match Names::new(&cfg.run) {
+                Ok(n) => n,
+                Err(e) => {
+                    tracing::error!("shm: {e}");
+                    return;
+                }
+            },
+        };
+        let mut serving = match Serving::open(cfg.clone(), names, ingest.clone(), weights.clone()) {
+            Ok(s) => s,
+            Err(e) => match ready.take() {
+                Some(tx) => {
+                    let _ = tx.send(Err(e));
+                    return;
+                }
+                None => {
+                    tracing::error!("shm: reopening the services failed: {e}; trying again in a second");
+                    stop.wait_timeout(Duration::from_secs(1));
+                    continue;
+                }
+            },
+        };
+        if let Some(tx) = ready.take() {
+            let _ = tx.send(Ok(serving.wake.clone()));
+        }
+        let ran = catch_unwind(AssertUnwindSafe(|| serving.run(shutdown, stop)));
+        let Err(panic) = ran else { return };
+        let what = panic
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| panic.downcast_ref::<&str>().copied())
+            .unwrap_or("no message");
+        tracing::error!("shm: the serving thread of run {} panicked ({what}); reopening its services", cfg.run);
+        let _ = catch_unwind(AssertUnwindSafe(move || drop(serving)));
+        stop.wait_timeout(Duration::from_secs(1));
+    }
+}
+
 /// Hands weights to the server thread, which publishes the newest.
 #[derive(Clone)]
 pub struct ShmPublisher {
@@ -120,8 +172,9 @@ impl WeightsPublisher for ShmPublisher {
 }
 
 /// The episodes of one batch, with the requests to answer (and the actor
-/// each came from), in order.
-type Batch = (Vec<Envelope>, Vec<(Active, u32)>);
+/// each came from), in order; a request is let go (`None`) once its client
+/// has disconnected, so it holds no shared memory of a gone connection.
+type Batch = (Vec<Envelope>, Vec<(Option<Active>, u32)>);
 
 /// A joined actor.
 struct Known {
@@ -158,7 +211,7 @@ struct Serving {
     /// Valid episodes waiting for the submit thread.
     queued: Batch,
     /// Requests of the batch the submit thread is judging.
-    judging: Option<Vec<(Active, u32)>>,
+    judging: Option<Vec<(Option<Active>, u32)>>,
     to_submit: Sender<Vec<Envelope>>,
     verdicts: Receiver<Vec<Verdict>>,
     last_scan: Instant,
@@ -293,6 +346,7 @@ impl Serving {
             if self.last_scan.elapsed() >= SCAN_EVERY {
                 self.last_scan = Instant::now();
                 self.watch_actors();
+                self.release_disconnected();
             }
             self.wake_answered();
             if !busy {
@@ -443,7 +497,7 @@ impl Serving {
                 }
                 None => {
                     let from = self.queued.0.last().map_or(0, |e| e.origin.actor);
-                    self.queued.1.push((req, from));
+                    self.queued.1.push((Some(req), from));
                 }
             }
         }
@@ -471,6 +525,7 @@ impl Serving {
             tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
         }
         for (i, (req, actor)) in requests.iter().enumerate() {
+            let Some(req) = req else { continue };
             let v =
                 verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
             wire::encode_verdict(&v, &mut self.buf);
@@ -478,6 +533,19 @@ impl Serving {
             self.answered.push(*actor);
         }
         true
+    }
+
+    /// Lets go of the requests whose client has disconnected (it resends
+    /// them after it reconnects): iceoryx2 keeps a gone connection's
+    /// borrowed requests in a bounded buffer, and a learner holding many
+    /// while the ingest is behind would overflow it when many actors
+    /// reconnect at once.
+    fn release_disconnected(&mut self) {
+        for (req, _) in self.queued.1.iter_mut().chain(self.judging.iter_mut().flatten()) {
+            if req.as_ref().is_some_and(|r| !r.is_connected()) {
+                *req = None;
+            }
+        }
     }
 
     /// Publishes the newest weights if they are new and wakes every actor;
