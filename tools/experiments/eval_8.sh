@@ -18,6 +18,7 @@
 # Needs cpl-actor on PATH.
 set -euo pipefail
 root=$1 label=$2 net=$3 set_name=$4 set_dir=$5
+agents=${AGENTS:-8} # the team size (AGENTS=16 ...)
 shift 5
 modes=("$@")
 [ ${#modes[@]} -gt 0 ] || modes=(greedy eps)
@@ -38,7 +39,7 @@ for mode in "${modes[@]}"; do
         *) echo "eval_8.sh: unknown mode '$mode' (greedy, eps, r24, eps-r24, unN, eps-unN, y4r5, each with or without -li)" >&2; exit 2 ;;
     esac
     out="$root/$label-$set_name-$mode"
-    cpl-actor eval --policy "checkpoint:$net" --instances "$set_dir" --agents 8 "${args[@]}" \
+    cpl-actor eval --policy "checkpoint:$net" --instances "$set_dir" --agents "$agents" "${args[@]}" \
         "${rule[@]}" --out "$out" --overwrite --quiet
     # summary.csv: agents,density,instances,CA,CO,SR,MS,CR,TM
     awk -F, -v l="$label" -v s="$set_name" -v m="$mode" \
