@@ -479,3 +479,31 @@ fn bad_episodes_over_shared_memory_are_dropped_and_counted_and_the_learner_goes_
     assert_eq!(malformed, 2, "{:?}", before.rejected);
     wait_for(&url, "the learner to go on", &learner, |s| accepted(s) > accepted(&before));
 }
+
+/// Garbage where the run's join and weights services keep their iceoryx2
+/// static config (as a crash or a full disk might leave it) is removed at
+/// the learner's start, each file named in a warning; the learner serves,
+/// and an actor joins over shared memory and delivers.
+#[test]
+fn damaged_iceoryx2_service_files_are_removed_at_start_and_reported() {
+    use cpl_common::transport::shm::{MessagingPattern, service_file};
+    use std::os::unix::fs::PermissionsExt;
+    let root = tmp("damaged-shm");
+    let shm = shm_name("damaged-shm");
+    let mut damaged = Vec::new();
+    for (service, pattern) in [("join", MessagingPattern::RequestResponse), ("weights", MessagingPattern::PublishSubscribe)] {
+        let file = service_file(&shm, service, pattern).unwrap();
+        std::fs::create_dir_all(file.parent().unwrap()).unwrap();
+        std::fs::write(&file, b"\x00not a service config\xff\xfe").unwrap();
+        // Finished-looking, as iceoryx2 leaves its own (read-only).
+        std::fs::set_permissions(&file, std::fs::Permissions::from_mode(0o400)).unwrap();
+        damaged.push(file);
+    }
+    let (learner, url) = serve(&root, &["--shm", &shm], &[], "1");
+    let _actor = actor(&root, "a", &["--shm", &shm], &[]);
+    wait_for(&url, "the shm actor delivering", &learner, |s| accepted(s) >= 3);
+    let log = learner.log();
+    for file in &damaged {
+        assert!(log.contains("was damaged") && log.contains(&format!("removed {}", file.display())), "{log}");
+    }
+}

@@ -85,6 +85,7 @@ mod server;
 pub mod wire;
 
 pub use actor::{ShmActor, ShmActorConfig};
+pub use iceoryx2::prelude::MessagingPattern;
 pub use server::{ShmPublisher, ShmServer};
 
 /// The iceoryx2 service variant both ends use: `ipc` with its ports behind
@@ -241,6 +242,58 @@ pub(crate) fn create_node(names: &Names, node_name: &str) -> Result<Node<Svc>, S
         .map_err(|e| names.err("create a node")(&e))
 }
 
+/// The file where iceoryx2 keeps the static config of run `run`'s service
+/// `service` (`join`, `episodes`, `heartbeat`, `weights`, `wake/learner`),
+/// whose messaging pattern is `pattern`. For the repair below, and for
+/// tests that damage it.
+pub fn service_file(run: &str, service: &str, pattern: MessagingPattern) -> Result<std::path::PathBuf, ShmError> {
+    let name = ServiceName::new(&format!("cpl/{run}/{service}"))
+        .map_err(|e| ShmError::BadName { run: run.to_string(), detail: format!("{e:?}") })?;
+    Ok(static_config_file(&name, pattern))
+}
+
+fn static_config_file(name: &ServiceName, pattern: MessagingPattern) -> std::path::PathBuf {
+    use iceoryx2::service::service_hash::ServiceHash;
+    let cfg = iox_config();
+    let hash = ServiceHash::new::<<Svc as iceoryx2::service::Service>::ServiceNameHasher>(name, pattern);
+    let file = format!("{}{}{}", cfg.global.prefix, hash.as_str(), cfg.global.service.static_config_storage_suffix);
+    std::path::PathBuf::from(cfg.global.service_dir().to_string()).join(file)
+}
+
+/// Runs `open` (a service builder's `open_or_create`); if iceoryx2 says the
+/// service's files are damaged (unreadable, of another iceoryx2 version, or
+/// left half-created), removes its static config, says so, and runs `open`
+/// once more. Only the learner, which creates the services, repairs them.
+pub(crate) fn open_repairing<T, E: std::fmt::Debug>(
+    name: &ServiceName,
+    pattern: MessagingPattern,
+    mut open: impl FnMut() -> Result<T, E>,
+) -> Result<T, E> {
+    let e = match open() {
+        Err(e) => e,
+        ok => return ok,
+    };
+    let detail = format!("{e:?}");
+    if !["ServiceInCorruptedState", "VersionMismatch", "HangsInCreation"].iter().any(|d| detail.contains(d)) {
+        return Err(e);
+    }
+    let file = static_config_file(name, pattern);
+    match std::fs::remove_file(&file) {
+        Ok(()) => {
+            tracing::warn!("shm: service {} was damaged ({detail}): removed {}", name.as_str(), file.display());
+            open()
+        }
+        Err(why) => {
+            tracing::error!(
+                "shm: service {} is damaged ({detail}) and {} cannot be removed: {why}",
+                name.as_str(),
+                file.display()
+            );
+            Err(e)
+        }
+    }
+}
+
 /// Creates the wake-up event service `name` (or opens it if it is there),
 /// with room for `notifiers` notifiers; its creator listens on it.
 pub(crate) fn wake_service(
@@ -249,13 +302,15 @@ pub(crate) fn wake_service(
     name: &ServiceName,
     notifiers: usize,
 ) -> Result<iceoryx2::service::port_factory::event::PortFactory<Svc>, ShmError> {
-    node.service_builder(name)
-        .event()
-        .max_notifiers(notifiers)
-        .max_listeners(2)
-        .max_nodes(notifiers + 2)
-        .open_or_create()
-        .map_err(|e| names.err("open a wake-up service")(&e))
+    open_repairing(name, MessagingPattern::Event, || {
+        node.service_builder(name)
+            .event()
+            .max_notifiers(notifiers)
+            .max_listeners(2)
+            .max_nodes(notifiers + 2)
+            .open_or_create()
+    })
+    .map_err(|e| names.err("open a wake-up service")(&e))
 }
 
 /// A notifier on the other end's wake-up service `name`.

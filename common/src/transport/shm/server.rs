@@ -20,7 +20,8 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 
 use super::wire::{self, Heartbeat, Joined};
 use super::{
-    LEARNER_NODE, Names, ShmConfig, ShmError, Svc, WAIT, Wake, create_node, ring, scan_nodes, wake_notifier, wake_service,
+    LEARNER_NODE, Names, ShmConfig, ShmError, Svc, WAIT, Wake, create_node, open_repairing, ring, scan_nodes,
+    wake_notifier, wake_service,
 };
 use crate::transport::in_process::WeightsSlot;
 use crate::transport::{
@@ -235,18 +236,19 @@ impl Serving {
         // bookkeeping for all segments a dynamic sender may ever have, which
         // made each response connection 800 MB of /dev/shm and slow to open.
         let rr = |name: &ServiceName, in_flight: usize, response_bytes: usize| -> Result<Srv, ShmError> {
-            let service = node
-                .service_builder(name)
-                .request_response::<[u8], [u8]>()
-                .max_active_requests_per_client(in_flight)
-                .max_clients(cfg.max_actors)
-                // Room for a restarted learner while a dead one's port is
-                // still being cleaned up by someone else.
-                .max_servers(2)
-                .max_nodes(cfg.max_actors + 4)
-                .max_response_buffer_size(2)
-                .open_or_create()
-                .map_err(|e| names.err("open the request-response services")(&e))?;
+            let service = open_repairing(name, MessagingPattern::RequestResponse, || {
+                node.service_builder(name)
+                    .request_response::<[u8], [u8]>()
+                    .max_active_requests_per_client(in_flight)
+                    .max_clients(cfg.max_actors)
+                    // Room for a restarted learner while a dead one's port is
+                    // still being cleaned up by someone else.
+                    .max_servers(2)
+                    .max_nodes(cfg.max_actors + 4)
+                    .max_response_buffer_size(2)
+                    .open_or_create()
+            })
+            .map_err(|e| names.err("open the request-response services")(&e))?;
             // Every server gets every request: a second live learner would
             // take the same episodes. Dead ones were removed above.
             let servers = service.dynamic_config().number_of_servers();
@@ -267,17 +269,18 @@ impl Serving {
         let join = rr(&names.join, 2, wire::MAX_JOIN_REPLY)?;
         let episodes = rr(&names.episodes, cfg.max_in_flight, wire::MAX_VERDICT)?;
         let heartbeat = rr(&names.heartbeat, 2, 1)?;
-        let weights_service = node
-            .service_builder(&names.weights)
-            .publish_subscribe::<[u8]>()
-            .history_size(1)
-            .subscriber_max_buffer_size(1)
-            .subscriber_max_borrowed_samples(1)
-            .max_subscribers(cfg.max_actors)
-            .max_publishers(2)
-            .max_nodes(cfg.max_actors + 4)
-            .open_or_create()
-            .map_err(|e| names.err("open the weights service")(&e))?;
+        let weights_service = open_repairing(&names.weights, MessagingPattern::PublishSubscribe, || {
+            node.service_builder(&names.weights)
+                .publish_subscribe::<[u8]>()
+                .history_size(1)
+                .subscriber_max_buffer_size(1)
+                .subscriber_max_borrowed_samples(1)
+                .max_subscribers(cfg.max_actors)
+                .max_publishers(2)
+                .max_nodes(cfg.max_actors + 4)
+                .open_or_create()
+        })
+        .map_err(|e| names.err("open the weights service")(&e))?;
         // Every actor rings it, and so do this process's submit thread and
         // weights publisher.
         let wake_service = wake_service(&node, &names, &names.learner_wake, cfg.max_actors + 4)?;
