@@ -252,6 +252,26 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
     );
 }
 
+/// The larger teams' shipped networks, each on 20 worlds of its own team
+/// size at 10 % made for this test (a fixed seed, not the validation sets,
+/// never the benchmark): a floor far under what each solved on its
+/// validation worlds (docs/learning.md), which a network loaded wrongly or
+/// driving the wrong team size falls through, and no conflict.
+#[test]
+fn the_larger_teams_shipped_networks_solve_their_own_teams() {
+    for (model, agents, floor) in [("models/cpl-16.safetensors", "16", 60.0)] {
+        let worlds = tmp(&format!("shipped-{agents}-worlds"));
+        ok(&["generate", "--agents", agents, "--density", "0.1", "--count", "20", "--seed", "7700", "--out", s(&worlds)]);
+        let out = tmp(&format!("shipped-{agents}"));
+        let policy = format!("checkpoint:{}", s(&repo().join(model)));
+        ok(&["eval", "--policy", &policy, "--instances", s(&worlds), "--agents", agents, "--out", s(&out), "--quiet"]);
+        assert_eq!(check(&worlds, &out, &[]), "checked 20 files: 0 violations", "{model}");
+        let cells = summary(&out);
+        let sr = cells[0].2[3];
+        assert!(sr >= floor, "{model} greedy on 20 fresh {agents}-agent worlds at 10 %: SR {sr}, under the floor {floor}");
+    }
+}
+
 /// A network asked to drive a team wider than its one-hot index refuses
 /// before any episode, naming the model, its widest team and the first
 /// world it cannot drive; the render command says the same.

@@ -989,6 +989,20 @@ mod tests {
         assert_eq!(made_with("models/late-hand-over/cpl-8-stage2.safetensors", &late), (2, late));
         let ablation = TrainConfig::load(&repo_file("configs/non-cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation.clone()));
+        // The larger teams: stage 3 run to its budget, the stage-2 network
+        // at the end of stage 2 (its counters say so; the CRC is checked on
+        // reading).
+        for (file, prefix) in [("configs/cpl-16.toml", "models/cpl-16")] {
+            let cfg = TrainConfig::load(&repo_file(file)).unwrap();
+            let (stage3, stage2) = (format!("{prefix}.safetensors"), format!("{prefix}-stage2.safetensors"));
+            assert_eq!(made_with(&stage3, &cfg), (3, cfg.clone()), "{stage3}");
+            assert_eq!(made_with(&stage2, &cfg), (2, cfg.clone()), "{stage2}");
+            let (_, s3) = learner_state(&stage3);
+            assert!(s3.curriculum.finished(), "{stage3}: the curriculum did not finish");
+            assert_eq!(s3.curriculum.stage_episodes(), cfg.curriculum.stage3_episodes, "{stage3}");
+            let (_, s2) = learner_state(&stage2);
+            assert_eq!(s2.progress.episodes, cfg.curriculum.stage2_episodes as u64, "{stage2}");
+        }
         let mut seed_1 = ablation;
         seed_1.train.seed = 1;
         assert_eq!(made_with("models/non-cpl-8-s1.safetensors", &seed_1), (3, seed_1));
