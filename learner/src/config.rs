@@ -1015,7 +1015,7 @@ mod tests {
     #[test]
     fn the_larger_teams_configs_are_cpl_8s_but_for_the_team() {
         let cpl8 = TrainConfig::load(&repo_file("configs/cpl-8.toml")).unwrap();
-        for (file, agents) in [("configs/cpl-16.toml", 16), ("configs/cpl-32.toml", 32)] {
+        for (file, agents) in [("configs/cpl-16.toml", 16), ("configs/cpl-32.toml", 32), ("configs/cpl-64.toml", 64)] {
             let mut cfg = TrainConfig::load(&repo_file(file)).unwrap();
             assert_eq!((cfg.env.agents, cfg.curriculum.start_stage), (agents, 2), "{file}");
             let init = cfg.curriculum.init_from.clone().unwrap_or_else(|| panic!("{file}: no init_from"));
