@@ -152,6 +152,7 @@ pub enum ShmError {
 }
 
 /// What the transport's services are called for `run`.
+#[derive(Clone)]
 pub(crate) struct Names {
     pub run: String,
     pub join: ServiceName,

@@ -44,7 +44,7 @@ pub struct ShmServer {
     stop: Shutdown,
     weights: Arc<WeightsSlot>,
     /// Wakes the serving thread (new weights, the stop).
-    wake: Option<Wake>,
+    wake: Wake,
     thread: Option<JoinHandle<()>>,
 }
 
@@ -70,9 +70,15 @@ impl ShmServer {
         let started = ready_rx.recv().unwrap_or_else(|_| {
             Err(ShmError::Thread("learner", std::io::Error::other("it ended before the services were up")))
         });
-        let mut server = ShmServer { stop, weights, wake: None, thread: Some(thread) };
-        server.wake = Some(started?);
-        Ok(server)
+        match started {
+            Ok(wake) => Ok(ShmServer { stop, weights, wake, thread: Some(thread) }),
+            Err(e) => {
+                // The thread has ended or is ending; nothing to serve.
+                stop.trigger();
+                let _ = thread.join();
+                Err(e)
+            }
+        }
     }
 
     /// A handle that broadcasts weights to this server's actors.
@@ -84,9 +90,7 @@ impl ShmServer {
 impl Drop for ShmServer {
     fn drop(&mut self) {
         self.stop.trigger();
-        if let Some(w) = &self.wake {
-            ring(w);
-        }
+        ring(&self.wake);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
         }
@@ -109,19 +113,8 @@ fn serve_until_stopped(
 ) {
     use std::panic::{AssertUnwindSafe, catch_unwind};
     let mut ready = Some(ready);
-    let mut names = Some(names);
     while !shutdown.is_triggered() && !stop.is_triggered() {
-        let names = match names.take() {
-            Some(n) => n,
-            None => match Names::new(&cfg.run) {
-                Ok(n) => n,
-                Err(e) => {
-                    tracing::error!("shm: {e}");
-                    return;
-                }
-            },
-        };
-        let mut serving = match Serving::open(cfg.clone(), names, ingest.clone(), weights.clone()) {
+        let mut serving = match Serving::open(cfg.clone(), names.clone(), ingest.clone(), weights.clone()) {
             Ok(s) => s,
             Err(e) => match ready.take() {
                 Some(tx) => {
@@ -156,7 +149,7 @@ fn serve_until_stopped(
 pub struct ShmPublisher {
     weights: Arc<WeightsSlot>,
     stop: Shutdown,
-    wake: Option<Wake>,
+    wake: Wake,
 }
 
 impl WeightsPublisher for ShmPublisher {
@@ -165,9 +158,7 @@ impl WeightsPublisher for ShmPublisher {
             return Err(LinkError::Closed("the shm server has stopped".into()));
         }
         self.weights.set(weights);
-        if let Some(w) = &self.wake {
-            ring(w);
-        }
+        ring(&self.wake);
         Ok(())
     }
 }
