@@ -973,20 +973,13 @@ mod tests {
     /// The shipped model was made with the committed config: the run's own
     /// config in its sidecar is configs/cpl-8.toml but for the run's folder
     /// and its end-of-run evaluation. Its stage-2 network is the same
-    /// run's, saved at the end of stage 2; the pair shipped before it, with
-    /// the file's earlier stage budgets. The ablation's model was made
-    /// with configs/non-cpl-8.toml in the same way, and its second seed with
-    /// that file and `--set train.seed=1`.
+    /// run's, saved at the end of stage 2. The ablation's model was made
+    /// with configs/non-cpl-8.toml in the same way.
     #[test]
     fn the_shipped_models_were_trained_with_the_committed_configs() {
         let committed = TrainConfig::load(&repo_file("configs/cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/cpl-8.safetensors", &committed), (3, committed.clone()));
-        assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed.clone()));
-        // The networks shipped before, made with this file's earlier stage budgets.
-        let mut late = committed;
-        (late.curriculum.stage2_episodes, late.curriculum.stage3_episodes) = (26673, 2954);
-        assert_eq!(made_with("models/late-hand-over/cpl-8.safetensors", &late), (3, late.clone()));
-        assert_eq!(made_with("models/late-hand-over/cpl-8-stage2.safetensors", &late), (2, late));
+        assert_eq!(made_with("models/cpl-8-stage2.safetensors", &committed), (2, committed));
         let ablation = TrainConfig::load(&repo_file("configs/non-cpl-8.toml")).unwrap();
         assert_eq!(made_with("models/non-cpl-8.safetensors", &ablation), (3, ablation.clone()));
         // The larger teams: stage 3 run to its budget, the stage-2 network
@@ -1003,9 +996,6 @@ mod tests {
             let (_, s2) = learner_state(&stage2);
             assert_eq!(s2.progress.episodes, cfg.curriculum.stage2_episodes as u64, "{stage2}");
         }
-        let mut seed_1 = ablation;
-        seed_1.train.seed = 1;
-        assert_eq!(made_with("models/non-cpl-8-s1.safetensors", &seed_1), (3, seed_1));
     }
 
     /// The larger teams' configs are configs/cpl-8.toml but for the team,
