@@ -4,7 +4,7 @@
 # episodes, no early stop), then the stage-1 network evaluated greedily,
 # alone, on fixed validation worlds (never the PICO test worlds).
 #
-#   tools/experiments/stage1_proxy.sh ROOT NAME SEED [--set KEY=VALUE ...]
+#   experiments/tools/stage1_proxy.sh ROOT NAME SEED [--set KEY=VALUE ...]
 #
 # Trains into ROOT/NAME-sSEED (resuming it if it is there), evaluates into
 # ROOT/NAME-sSEED/val-<density>, and appends one line per density to

@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
-# Each agent of a team world alone (docs/learning.md, "What stage 3 could
-# add"): evaluate one network on an 8-agent world set and on the same set
+# Each agent of a team world alone (experiments/2026-12-23-each-agent-alone/):
+# evaluate one network on an 8-agent world set and on the same set
 # split into one-agent worlds, in one acting mode, and append the join's
-# rows (tools/experiments/solo.py report) to ROOT/solo.csv.
+# rows (experiments/tools/solo.py report) to ROOT/solo.csv.
 #
-#   tools/experiments/run_solo.sh ROOT LABEL NET SET_NAME SET_DIR MODE
+#   experiments/tools/run_solo.sh ROOT LABEL NET SET_NAME SET_DIR MODE
 #
 # MODE is greedy, eps (epsilon 0.05), yN (greedy with --yield-after N),
 # yNrR (and --yield-radius R), eps-yN or eps-yNrR. The split set is written once to

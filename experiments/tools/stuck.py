@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""How the agents of failed episodes end up (docs/learning.md, "Greedy deadlocks").
+"""How the agents of failed episodes end up (experiments/2026-12-18-greedy-deadlocks-unstick/).
 
-    tools/experiments/stuck.py RESULTS_DIR [DENSITY ...]
+    experiments/tools/stuck.py RESULTS_DIR [DENSITY ...]
 
 For each density (the `{agents}_{density}_{id}.txt` result files of one
 `cpl-actor eval` in RESULTS_DIR; all densities there by default), over the

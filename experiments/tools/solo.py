@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
-"""Navigation or coordination: each agent of a team world alone (docs/learning.md, "What stage 3 could add").
+"""Navigation or coordination: each agent of a team world alone (experiments/2026-12-23-each-agent-alone/).
 
-    tools/experiments/solo.py split SET_DIR OUT_DIR
-    tools/experiments/solo.py report TEAM_DIR SOLO_DIR SET_DIR [LABEL]
+    experiments/tools/solo.py split SET_DIR OUT_DIR
+    experiments/tools/solo.py report TEAM_DIR SOLO_DIR SET_DIR [LABEL]
 
 `split` writes, for every `{n}_{density}_{id}.map/.scen` world in SET_DIR,
 n one-agent worlds `1_{density}_{id * n + a}` into OUT_DIR: the same map,

@@ -2,7 +2,7 @@
 """The share of agents standing on their goals at the last step, over an
 eval folder's per-world files (`cpl-actor eval --out DIR`).
 
-    tools/experiments/on_goal.py DIR [DIR ...]
+    experiments/tools/on_goal.py DIR [DIR ...]
 
 SR counts a world only when every agent is on its goal at once; where SR
 sits near 0 (crowded worlds, the 8-agent 10x10 proxy) it cannot tell two

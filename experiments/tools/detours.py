@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Single-agent results by the detour their world asks for.
 
-    tools/experiments/detours.py EVAL_DIR INSTANCES_DIR [LABEL]
+    experiments/tools/detours.py EVAL_DIR INSTANCES_DIR [LABEL]
 
 EVAL_DIR is what `cpl-actor eval --out` wrote for one-agent instances (one
 result file per instance, `solution=` listing the agent's cell per

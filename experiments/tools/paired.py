@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
-"""Two policies on the same worlds, world by world (docs/learning.md, "Stage 3 inheriting stage 2's replay, again").
+"""Two policies on the same worlds, world by world (experiments/2026-12-23-stage3-inherits-replay-again/).
 
-    tools/experiments/paired.py A_DIR B_DIR [LABEL_A LABEL_B]
+    experiments/tools/paired.py A_DIR B_DIR [LABEL_A LABEL_B]
 
 A_DIR and B_DIR are two `cpl-actor eval --out` folders over one instance
 set (eval_8.sh leaves them as ROOT/LABEL-SET-MODE). For each density and in
@@ -12,7 +12,7 @@ than the sqrt(2) * 9 worlds an unpaired comparison of two 400-world rows
 would carry, and the two-sided exact sign test on the discordant worlds
 says how often chance alone would give a split at least that uneven.
 This is the evaluation's noise only: two training runs of one arm differ
-by more (docs/learning.md says by how much). Standard library only.
+by more (experiments/2026-12-23-stage3-inherits-replay-again/ says by how much). Standard library only.
 """
 import glob
 import math

@@ -5,7 +5,7 @@
 # same stage-2 checkpoint of its seed; then each stage's network evaluated
 # on the same fixed validation worlds, greedy and at epsilon 0.05.
 #
-#   tools/experiments/stage3_small.sh ROOT NAME SEED [--set KEY=VALUE ...]
+#   experiments/tools/stage3_small.sh ROOT NAME SEED [--set KEY=VALUE ...]
 #
 # Stages 1-2 train once per seed into ROOT/base-sSEED (curriculum.last_stage
 # = 2). The variant copies that folder to ROOT/NAME-sSEED and resumes it
@@ -14,7 +14,7 @@
 # line per (network, epsilon) goes to ROOT/results.csv:
 # name,seed,network,epsilon,SR,MS,CA,on_goal (stage 1 and 2 under the name
 # "base"; on_goal is the mean share of agents on their goals at the last
-# step, tools/experiments/on_goal.py, graded where SR sits near 0).
+# step, experiments/tools/on_goal.py, graded where SR sits near 0).
 # The validation worlds are made once in ROOT/val (`cpl-actor generate
 # --size 10 --density 0.1 --agents 3 --count 200 --seed 31337`, a seed no
 # actor uses). With BASE=NAME in the environment, variants branch from

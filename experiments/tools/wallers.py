@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
-"""How far walled agents wait from the agents that wall them in (docs/learning.md, "Arrived agents that yield").
+"""How far walled agents wait from the agents that wall them in (experiments/2026-12-23-arrived-agents-yield/).
 
-    tools/experiments/wallers.py TEAM_DIR SET_DIR [DENSITY]
+    experiments/tools/wallers.py TEAM_DIR SET_DIR [DENSITY]
 
 For the failed worlds of one team evaluation (at DENSITY, 0.3 by default),
-takes each *walled* agent (tools/experiments/solo.py: off its goal at the
+takes each *walled* agent (experiments/tools/solo.py: off its goal at the
 last step, every free path to its goal cut by agents standing on their own
 goals) and asks whether one arrived agent alone walls it in (moving that
 one frees a path) or it takes several; for the first kind, how many grid

@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """How two policies play the same worlds, beyond which they solve
-(docs/learning.md, "Shipping the standoffs config").
+(experiments/2026-12-24-shipping-standoffs-config/).
 
-    tools/experiments/how_they_play.py A_DIR B_DIR
+    experiments/tools/how_they_play.py A_DIR B_DIR
 
 A_DIR and B_DIR are two `cpl-actor eval --out` folders over one instance
 set. Prints, first, B - A world by world (mean and standard error): agent

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Evaluate one network on one world set the way docs/learning.md's 8-agent
-# tables do, in several acting modes, and append one row per density to
+# Evaluate one network on one world set the way the experiments' 8-agent
+# tables do (experiments/README.md), in several acting modes, and append one
+# row per density to
 # ROOT/results.csv: label,set,mode,density,SR,MS,CA,TM.
 #
-#   tools/experiments/eval_8.sh ROOT LABEL NET SET_NAME SET_DIR [MODE ...]
+#   experiments/tools/eval_8.sh ROOT LABEL NET SET_NAME SET_DIR [MODE ...]
 #
 # MODE is greedy, eps (epsilon 0.05, the paper's acting epsilon), r24
 # (greedy, LSTM states afresh every 24 steps), eps-r24, unN (greedy with
