@@ -13,7 +13,7 @@
 # are made once in ROOT/val/ with `cpl-actor generate --agents 1 --seed 777`
 # (200 per density). Needs the release binaries on PATH.
 #
-# Since 139759e configs/cpl-8.toml holds the eighteenth session's `hdvp`
+# Since 139759e configs/cpl-8.toml holds the heuristic-vector experiment's `hdvp`
 # settings, so the proxy's plain run is `hdvp` now. Its earlier baseline
 # (`hd`) is `--set env.heuristic_vector=false --set train.progress_reward=0.0
 # --set train.progress_in_team_reward=false`.
