@@ -42,6 +42,11 @@ pub use optim::{Adam, AdamConfig, clip_grad_norm};
 pub use pool::max_pool_2x2;
 pub use stack::{ConvStack, Layer, Padding};
 
+/// The sources that define [`AgentNetConfig`] and [`MixerConfig`], for a
+/// config printer that shows each setting's `///` doc comment above it
+/// (`cpl-learner default-config`), so the docs are written once, here.
+pub const CONFIG_SOURCES: [&str; 2] = [include_str!("agent.rs"), include_str!("mixer.rs")];
+
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, Layout, Result};
 
