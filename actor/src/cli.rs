@@ -47,12 +47,20 @@ pub enum Command {
     // number rather than as an unknown flag.
     #[command(allow_negative_numbers = true)]
     Eval {
-        /// random, greedy, pibt or checkpoint:PATH (a learned policy).
+        /// random, greedy, pibt, checkpoint:PATH (a learned policy) or guided:PATH (a learned
+        /// policy's preferences inside PIBT).
         #[arg(long)]
         policy: String,
-        /// Exploration rate of a checkpoint: policy, in [0, 1] (default 0: greedy).
+        /// Exploration rate of a checkpoint: policy, in [0, 1] (default 0: greedy); for a guided:
+        /// policy, how often an agent's preferences are a random order.
         #[arg(long)]
         epsilon: Option<f64>,
+        /// How a guided: policy orders an agent's next cells: margin[=M] (by Q-value, but the cells
+        /// within M of the best in PIBT's order; the default, M = 5), q (by Q-value alone),
+        /// q-dist[=TIE] (Q minus TIE times the distance to the goal; 0.01), dist-q (PIBT's order,
+        /// Q-values breaking its ties).
+        #[arg(long, value_name = "ORDER")]
+        guide: Option<crate::policy::GuideOrder>,
         /// Start a checkpoint: policy's LSTM states afresh every N steps
         /// (training sees replay.seq_len-step sequences; this measures
         /// whether the network leans on longer memory).

@@ -45,6 +45,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval {
             policy,
             epsilon,
+            guide,
             lstm_reset,
             unstick,
             yield_after,
@@ -69,14 +70,19 @@ fn run(cli: Cli) -> Result<()> {
             }
             let epsilon = match epsilon {
                 None => 0.0,
-                Some(_) if !matches!(policy, PolicySpec::Checkpoint(_)) => bail!(
-                    "--epsilon applies only to checkpoint: policies (a learned network); {policy} does not explore"
+                Some(_) if policy.network().is_none() => bail!(
+                    "--epsilon applies only to checkpoint: and guided: policies (a learned network); {policy} does not explore"
                 ),
                 Some(e) if !(0.0..=1.0).contains(&e) => bail!("--epsilon {e}: expected a number in [0, 1]"),
                 Some(e) => e,
             };
-            if lstm_reset.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
-                bail!("--lstm-reset applies only to checkpoint: policies (a learned network); {policy} has no memory");
+            if lstm_reset.is_some() && policy.network().is_none() {
+                bail!(
+                    "--lstm-reset applies only to checkpoint: and guided: policies (a learned network); {policy} has no memory"
+                );
+            }
+            if guide.is_some() && !matches!(policy, PolicySpec::Guided(_)) {
+                bail!("--guide applies only to guided: policies; {policy} is not guided");
             }
             if unstick.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
                 bail!("--unstick applies only to checkpoint: policies (a learned network); {policy} has its own rules");
@@ -93,7 +99,8 @@ fn run(cli: Cli) -> Result<()> {
                 tracing::warn!("skipping an invalid instance: {e}");
             }
             tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
-            let learned = LearnedOptions { epsilon, lstm_reset, unstick, yield_after, yield_radius };
+            let guide = guide.unwrap_or_default();
+            let learned = LearnedOptions { epsilon, lstm_reset, unstick, yield_after, yield_radius, guide };
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet, vertex_rule };
             let started = std::time::Instant::now();
             let results = evaluate_into_fresh(&selection.instances, &opts, &out, overwrite)?;

@@ -89,6 +89,8 @@ pub struct CellSummary {
     pub agents: usize,
     pub density: f64,
     pub means: MetricMeans,
+    /// Mean sum of costs (see [`crate::rollout::sum_of_costs`]).
+    pub soc: f64,
     pub reference: Option<ReferenceSummary>,
 }
 
@@ -137,16 +139,17 @@ pub fn summarize(results: &[InstanceResult], reference: Option<&Reference>) -> V
                 }
                 s
             });
-            CellSummary { agents, density: f64::from_bits(density), means: MetricMeans::of(metrics), reference }
+            let soc = rs.iter().map(|r| r.soc as f64).sum::<f64>() / rs.len() as f64;
+            CellSummary { agents, density: f64::from_bits(density), means: MetricMeans::of(metrics), soc, reference }
         })
         .collect()
 }
 
-/// `summary.csv`: `agents,density,instances,CA,CO,SR,MS,CR,TM`, and with a
+/// `summary.csv`: `agents,density,instances,CA,CO,SR,MS,CR,TM,SoC`, and with a
 /// reference `ref_instances,ref_SR,both_solved,MS_gap`.
 pub fn summary_csv(cells: &[CellSummary]) -> String {
     let with_ref = cells.iter().any(|c| c.reference.is_some());
-    let mut s = String::from("agents,density,instances,CA,CO,SR,MS,CR,TM");
+    let mut s = String::from("agents,density,instances,CA,CO,SR,MS,CR,TM,SoC");
     if with_ref {
         s.push_str(",ref_instances,ref_SR,both_solved,MS_gap");
     }
@@ -155,8 +158,8 @@ pub fn summary_csv(cells: &[CellSummary]) -> String {
         let m = &c.means;
         let _ = write!(
             s,
-            "{},{:?},{},{:.3},{:.3},{:.1},{:.2},{:.4},{:.1}",
-            c.agents, c.density, m.episodes, m.ca, m.co, m.sr, m.ms, m.cr, m.tm
+            "{},{:?},{},{:.3},{:.3},{:.1},{:.2},{:.4},{:.1},{:.1}",
+            c.agents, c.density, m.episodes, m.ca, m.co, m.sr, m.ms, m.cr, m.tm, c.soc
         );
         if let Some(r) = &c.reference {
             let gap = r.ms_gap.map(|g| format!("{g:.2}")).unwrap_or_default();
@@ -172,13 +175,13 @@ pub fn summary_csv(cells: &[CellSummary]) -> String {
 pub fn summary_markdown(title: &str, cells: &[CellSummary], reference: Option<&Reference>) -> String {
     let mut s = format!("# {title}\n\n");
     let ref_name = reference.map(|r| r.name.as_str()).unwrap_or("reference");
-    s.push_str("| agents | density | instances | CA | CO | SR % | MS | CR | TM |");
+    s.push_str("| agents | density | instances | CA | CO | SR % | MS | CR | TM | SoC |");
     let with_ref = cells.iter().any(|c| c.reference.is_some());
     if with_ref {
         let _ = write!(s, " {ref_name} SR % | both solved | MS gap |");
     }
     s.push('\n');
-    s.push_str("|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
+    s.push_str("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     if with_ref {
         s.push_str("---:|---:|---:|");
     }
@@ -187,7 +190,7 @@ pub fn summary_markdown(title: &str, cells: &[CellSummary], reference: Option<&R
         let m = &c.means;
         let _ = write!(
             s,
-            "| {} | {:.0}% | {} | {:.1} | {:.1} | {:.0} | {:.1} | {:.2} | {:.0} |",
+            "| {} | {:.0}% | {} | {:.1} | {:.1} | {:.0} | {:.1} | {:.2} | {:.0} | {:.0} |",
             c.agents,
             c.density * 100.0,
             m.episodes,
@@ -196,7 +199,8 @@ pub fn summary_markdown(title: &str, cells: &[CellSummary], reference: Option<&R
             m.sr,
             m.ms,
             m.cr,
-            m.tm
+            m.tm,
+            c.soc
         );
         if let Some(r) = &c.reference {
             let gap = r.ms_gap.map(|g| format!("{g:+.1}")).unwrap_or_else(|| "-".into());
@@ -213,7 +217,7 @@ pub fn summary_markdown(title: &str, cells: &[CellSummary], reference: Option<&R
     let mut agents: Vec<usize> = cells.iter().map(|c| c.agents).collect();
     agents.dedup();
     let header: Vec<String> = densities.iter().map(|&d| format!("{:.0}%", f64::from_bits(d) * 100.0)).collect();
-    for (label, pick) in [("SR %", 0), ("MS", 1)] {
+    for (label, pick) in [("SR %", 0), ("MS", 1), ("SoC", 2)] {
         let _ = write!(s, "\n{label} by agents (rows) and obstacle density (columns):\n\n| agents | {} |\n|---:|", header.join(" | "));
         s.push_str(&"---:|".repeat(densities.len()));
         s.push('\n');
@@ -224,8 +228,11 @@ pub fn summary_markdown(title: &str, cells: &[CellSummary], reference: Option<&R
                     Some(c) if pick == 0 => {
                         let _ = write!(s, " {:.0} |", c.means.sr);
                     }
-                    Some(c) => {
+                    Some(c) if pick == 1 => {
                         let _ = write!(s, " {:.1} |", c.means.ms);
+                    }
+                    Some(c) => {
+                        let _ = write!(s, " {:.0} |", c.soc);
                     }
                     None => s.push_str(" - |"),
                 }
@@ -253,7 +260,8 @@ const LEGEND: &str = "\nColumns (means over the cell's instances):\n\n\
 - SR %: success rate, the share of instances in which every agent stood on its goal before the step cap.\n\
 - MS: makespan, the steps until success (the step cap when unsolved).\n\
 - CR: collision rate, CA / MS of each instance.\n\
-- TM: total moves, the moves (not time) the agents made, stays excluded.\n";
+- TM: total moves, the moves (not time) the agents made, stays excluded.\n\
+- SoC: sum of costs, per agent the timestep from which it stays on its goal (the step cap when it ends off it), summed.\n";
 
 /// The `summary.md` section on skipped files.
 fn skipped_markdown(skipped: &[InstanceError]) -> String {

@@ -513,13 +513,13 @@ fn eval_and_generate_flags_are_checked() {
     for policy in ["pibt", "greedy", "random"] {
         for eps in ["0.1", "0"] {
             let e = eval(&["--policy", policy, "--epsilon", eps]);
-            assert!(e.contains("--epsilon applies only to checkpoint: policies"), "{policy} {eps}: {e}");
+            assert!(e.contains("--epsilon applies only to checkpoint: and guided: policies"), "{policy} {eps}: {e}");
         }
     }
     let net = "checkpoint:models/cpl-8.safetensors";
     let cases: &[(&[&str], &str)] = &[
         (&["--policy", net, "--epsilon", "1.5"], "--epsilon 1.5: expected a number in [0, 1]"),
-        (&["--policy", "pibt", "--lstm-reset", "24"], "--lstm-reset applies only to checkpoint: policies"),
+        (&["--policy", "pibt", "--lstm-reset", "24"], "--lstm-reset applies only to checkpoint: and guided: policies"),
         (&["--policy", net, "--lstm-reset", "0"], "invalid value '0' for '--lstm-reset <N>'"),
         (&["--policy", "greedy", "--unstick", "4"], "--unstick applies only to checkpoint: policies"),
         (&["--policy", net, "--unstick", "0"], "invalid value '0' for '--unstick <N>'"),

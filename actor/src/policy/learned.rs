@@ -33,14 +33,20 @@ pub enum LearnedError {
 
 impl Learned {
     pub fn load(path: &Path, opts: LearnedOptions) -> Result<Learned, LearnedError> {
-        let (sidecar, bytes) = read_checkpoint(path)?;
-        let mut driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
-            .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
-        driver.set_lstm_reset(opts.lstm_reset);
-        let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
+        let (driver, index) = load_network(path, opts)?;
         Ok(Learned { driver, index, opts, rng: Rng::new(0), blocked: Vec::new(), yielder: None })
     }
+}
 
+/// The agent network of the checkpoint at `path`, ready to drive a team,
+/// and how it reads the agent index (a stage-1 network saw none).
+pub(super) fn load_network(path: &Path, opts: LearnedOptions) -> Result<(NetworkDriver, AgentIndex), LearnedError> {
+    let (sidecar, bytes) = read_checkpoint(path)?;
+    let mut driver = NetworkDriver::from_safetensors(&bytes, &sidecar.model, sidecar.layout())
+        .map_err(|source| LearnedError::Network { path: path.display().to_string(), source })?;
+    driver.set_lstm_reset(opts.lstm_reset);
+    let index = if sidecar.stage == 1 { AgentIndex::Zeros } else { AgentIndex::OneHot };
+    Ok((driver, index))
 }
 
 impl Policy for Learned {

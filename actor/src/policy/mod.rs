@@ -6,6 +6,7 @@
 
 mod distance;
 mod greedy;
+mod guided;
 mod learned;
 pub mod network;
 mod pibt;
@@ -20,6 +21,7 @@ use cpl_common::{Action, Env};
 
 pub use distance::DistanceTables;
 pub use greedy::Greedy;
+pub use guided::{GuideOrder, Guided};
 pub use learned::{Learned, LearnedError};
 pub use pibt::Pibt;
 pub use random::RandomLegal;
@@ -48,10 +50,20 @@ pub enum PolicySpec {
     Pibt,
     /// A learned network from a checkpoint (`checkpoint:PATH`).
     Checkpoint(PathBuf),
+    /// A learned network's preferences inside PIBT (`guided:PATH`).
+    Guided(PathBuf),
 }
 
 impl PolicySpec {
-    pub const NAMES: &'static str = "random, greedy, pibt, checkpoint:PATH";
+    pub const NAMES: &'static str = "random, greedy, pibt, checkpoint:PATH, guided:PATH";
+
+    /// The network file of a learned policy.
+    pub fn network(&self) -> Option<&std::path::Path> {
+        match self {
+            PolicySpec::Checkpoint(p) | PolicySpec::Guided(p) => Some(p),
+            _ => None,
+        }
+    }
 
     /// A fresh policy of this kind; `learned` applies to a learned policy
     /// and is ignored by the others.
@@ -61,6 +73,7 @@ impl PolicySpec {
             PolicySpec::Greedy => Box::new(Greedy::default()),
             PolicySpec::Pibt => Box::new(Pibt::default()),
             PolicySpec::Checkpoint(path) => Box::new(Learned::load(path, learned)?),
+            PolicySpec::Guided(path) => Box::new(Guided::load(path, learned)?),
         })
     }
 }
@@ -94,6 +107,8 @@ pub struct LearnedOptions {
     /// See `yield_after`; 1 (the four neighbours) by default, at most 5 (the
     /// window's reach).
     pub yield_radius: u32,
+    /// How a guided policy turns Q-values into preferences.
+    pub guide: GuideOrder,
 }
 
 #[derive(Debug, thiserror::Error, PartialEq)]
@@ -108,8 +123,9 @@ impl FromStr for PolicySpec {
             "random" => Ok(PolicySpec::Random),
             "greedy" => Ok(PolicySpec::Greedy),
             "pibt" => Ok(PolicySpec::Pibt),
-            other => match other.strip_prefix("checkpoint:") {
-                Some(path) if !path.is_empty() => Ok(PolicySpec::Checkpoint(PathBuf::from(path))),
+            other => match (other.strip_prefix("checkpoint:"), other.strip_prefix("guided:")) {
+                (Some(path), _) if !path.is_empty() => Ok(PolicySpec::Checkpoint(PathBuf::from(path))),
+                (_, Some(path)) if !path.is_empty() => Ok(PolicySpec::Guided(PathBuf::from(path))),
                 _ => Err(UnknownPolicy(other.to_string())),
             },
         }
@@ -123,6 +139,7 @@ impl fmt::Display for PolicySpec {
             PolicySpec::Greedy => f.write_str("greedy"),
             PolicySpec::Pibt => f.write_str("pibt"),
             PolicySpec::Checkpoint(p) => write!(f, "checkpoint:{}", p.display()),
+            PolicySpec::Guided(p) => write!(f, "guided:{}", p.display()),
         }
     }
 }
@@ -133,11 +150,12 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_unknown_is_refused() {
-        for name in ["random", "greedy", "pibt", "checkpoint:models/x.safetensors"] {
+        for name in ["random", "greedy", "pibt", "checkpoint:models/x.safetensors", "guided:models/x.safetensors"] {
             assert_eq!(name.parse::<PolicySpec>().unwrap().to_string(), name);
         }
         let err = "astar".parse::<PolicySpec>().unwrap_err();
-        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, checkpoint:PATH");
+        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, checkpoint:PATH, guided:PATH");
         assert!("checkpoint:".parse::<PolicySpec>().is_err());
+        assert!("guided:".parse::<PolicySpec>().is_err());
     }
 }

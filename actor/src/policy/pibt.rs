@@ -20,10 +20,48 @@ use super::{DistanceTables, Policy};
 
 const NONE: u32 = u32::MAX;
 
+/// An agent's order of preference over its next cells: its current cell
+/// and its free neighbours, most wanted first.
+pub(crate) trait Preferences {
+    /// Writes agent `i`'s candidates (its cell `here` among them) into
+    /// `out` in order of preference and returns how many there are. Called
+    /// when PIBT plans agent `i`, in priority order.
+    fn order(&mut self, env: &Env, i: usize, here: Cell, out: &mut [Cell; 5]) -> usize;
+}
+
+/// PIBT's own order: shuffled (the tie-breaker), then stably sorted by
+/// distance to the goal.
 #[derive(Debug)]
-pub struct Pibt {
-    dist: DistanceTables,
-    rng: Rng,
+pub(crate) struct DistanceOrder {
+    pub(crate) dist: DistanceTables,
+    pub(crate) rng: Rng,
+}
+
+impl Preferences for DistanceOrder {
+    fn order(&mut self, env: &Env, i: usize, here: Cell, out: &mut [Cell; 5]) -> usize {
+        let n = candidates(env, here, out);
+        self.rng.shuffle(&mut out[..n]);
+        let table = self.dist.table(i);
+        out[..n].sort_by_key(|&c| table[c as usize]);
+        n
+    }
+}
+
+/// `here` and its free neighbours, in `Action::ALL` order; their count.
+pub(crate) fn candidates(env: &Env, here: Cell, out: &mut [Cell; 5]) -> usize {
+    out[0] = here;
+    let mut n = 1;
+    for c in env.grid().neighbours(here) {
+        out[n] = c;
+        n += 1;
+    }
+    n
+}
+
+/// PIBT's priority inheritance over any order of preference: priorities,
+/// reservations and the recursive planning of one step.
+#[derive(Debug, Default)]
+pub(crate) struct Inheritance {
     priority: Vec<f64>,
     order: Vec<usize>,
     from: Vec<Cell>,
@@ -32,37 +70,22 @@ pub struct Pibt {
     occupied_next: Vec<u32>,
 }
 
-impl Default for Pibt {
-    fn default() -> Self {
-        Pibt {
-            dist: DistanceTables::default(),
-            rng: Rng::new(0),
-            priority: Vec::new(),
-            order: Vec::new(),
-            from: Vec::new(),
-            to: Vec::new(),
-            occupied_now: Vec::new(),
-            occupied_next: Vec::new(),
-        }
-    }
-}
-
-impl Policy for Pibt {
-    fn reset(&mut self, env: &Env, seed: u64) {
-        self.dist.reset(env);
-        self.rng = Rng::new(seed);
+impl Inheritance {
+    /// Priorities start at `dist(start, goal) / |V|`.
+    pub(crate) fn reset(&mut self, env: &Env, dist: &DistanceTables) {
         let cells = env.grid().num_cells();
         self.priority.clear();
-        self.priority.extend(
-            env.positions().iter().enumerate().map(|(i, &s)| self.dist.get(i, s) as f64 / cells as f64),
-        );
+        self.priority.extend(env.positions().iter().enumerate().map(|(i, &s)| dist.get(i, s) as f64 / cells as f64));
         self.occupied_now.clear();
         self.occupied_now.resize(cells, NONE);
         self.occupied_next.clear();
         self.occupied_next.resize(cells, NONE);
     }
 
-    fn act(&mut self, env: &Env, actions: &mut [Action]) {
+    /// Plans one conflict-free joint step with `prefs` and writes it into
+    /// `actions`; then updates the priorities (an agent not on its goal
+    /// gains 1, one on its goal drops to its fractional part).
+    pub(crate) fn step(&mut self, env: &Env, prefs: &mut dyn Preferences, actions: &mut [Action]) {
         let k = env.num_agents();
         self.from.clear();
         self.from.extend_from_slice(env.positions());
@@ -79,7 +102,7 @@ impl Policy for Pibt {
         for n in 0..k {
             let i = self.order[n];
             if self.to[i] == NONE {
-                self.plan(env, i);
+                self.plan(env, prefs, i);
             }
         }
         let grid = env.grid();
@@ -87,8 +110,8 @@ impl Policy for Pibt {
             *action = Action::between(grid.xy(self.from[i]), grid.xy(self.to[i])).unwrap_or(Action::Stay);
             self.occupied_now[self.from[i] as usize] = NONE;
             self.occupied_next[self.to[i] as usize] = NONE;
-            // The environment executes PIBT's conflict-free plan as is, so
-            // the planned cell is where the agent will be.
+            // The environment executes the conflict-free plan as is, so the
+            // planned cell is where the agent will be.
             if self.to[i] != env.goals()[i] {
                 self.priority[i] += 1.0;
             } else {
@@ -96,27 +119,14 @@ impl Policy for Pibt {
             }
         }
     }
-}
 
-impl Pibt {
     /// funcPIBT: finds a next cell for agent `i`; false if it must stay
     /// (after which it has reserved its current cell).
-    fn plan(&mut self, env: &Env, i: usize) -> bool {
+    fn plan(&mut self, env: &Env, prefs: &mut dyn Preferences, i: usize) -> bool {
         let here = self.from[i];
         let mut candidates = [0 as Cell; 5];
-        let mut n = 0;
-        candidates[n] = here;
-        n += 1;
-        for c in env.grid().neighbours(here) {
-            candidates[n] = c;
-            n += 1;
-        }
-        let candidates = &mut candidates[..n];
-        self.rng.shuffle(candidates);
-        let table = self.dist.table(i);
-        candidates.sort_by_key(|&c| table[c as usize]);
-
-        for &v in candidates.iter() {
+        let n = prefs.order(env, i, here, &mut candidates);
+        for &v in &candidates[..n] {
             if self.occupied_next[v as usize] != NONE {
                 continue;
             }
@@ -126,7 +136,7 @@ impl Pibt {
             }
             self.to[i] = v;
             self.occupied_next[v as usize] = i as u32;
-            if j != NONE && self.to[j as usize] == NONE && !self.plan(env, j as usize) {
+            if j != NONE && self.to[j as usize] == NONE && !self.plan(env, prefs, j as usize) {
                 continue;
             }
             return true;
@@ -134,5 +144,29 @@ impl Pibt {
         self.to[i] = here;
         self.occupied_next[here as usize] = i as u32;
         false
+    }
+}
+
+#[derive(Debug)]
+pub struct Pibt {
+    prefs: DistanceOrder,
+    core: Inheritance,
+}
+
+impl Default for Pibt {
+    fn default() -> Self {
+        Pibt { prefs: DistanceOrder { dist: DistanceTables::default(), rng: Rng::new(0) }, core: Inheritance::default() }
+    }
+}
+
+impl Policy for Pibt {
+    fn reset(&mut self, env: &Env, seed: u64) {
+        self.prefs.dist.reset(env);
+        self.prefs.rng = Rng::new(seed);
+        self.core.reset(env, &self.prefs.dist);
+    }
+
+    fn act(&mut self, env: &Env, actions: &mut [Action]) {
+        self.core.step(env, &mut self.prefs, actions);
     }
 }
