@@ -68,13 +68,13 @@ pub enum Command {
         lstm_reset: Option<u32>,
         /// A checkpoint: policy's agent that another agent has stopped N steps running takes one
         /// random legal action (not the paper's: it breaks the deadlocks greedy agents can fall
-        /// into; docs/learning.md measures it).
+        /// into; experiments/2026-12-18-greedy-deadlocks-unstick measures it).
         #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
         unstick: Option<u32>,
         /// A checkpoint: policy's agent that has stood on its goal with an agent off its own goal
         /// within --yield-radius, N steps running, steps aside with one random legal move (not the
         /// paper's: it measures how many failures are agents walled in by arrived ones;
-        /// docs/learning.md, "Arrived agents that yield").
+        /// experiments/2026-12-23-arrived-agents-yield).
         #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
         yield_after: Option<u32>,
         /// How near, in grid steps, an agent off its goal makes an arrived one yield (1: the four
@@ -109,7 +109,7 @@ pub enum Command {
         max_steps: u32,
         /// How the environment settles agents asking for one cell: stop-all (all of them stay)
         /// or lowest-index (the lowest-indexed one may enter; not the paper's, which does not
-        /// say; docs/learning.md measures it). Result files made with lowest-index say so.
+        /// say; experiments/2026-12-22-lowest-index-rule measures it). Result files made with lowest-index say so.
         #[arg(long, default_value_t = VertexRule::StopAll)]
         vertex_rule: VertexRule,
         /// Base seed of the policy's randomness (tie-breaking).

@@ -4,8 +4,8 @@
 //! Under Table I an agent on its goal earns 0 by staying, and stepping aside
 //! for another costs it moves and off-goal stays with nothing paid back (the
 //! +20 is paid once), so individual rewards teach arrived agents to wall
-//! others in. Most failed 8-agent worlds fail that way (docs/learning.md,
-//! "Arrived agents that yield"). This charges the wall.
+//! others in. Most failed 8-agent worlds fail that way
+//! (experiments/2026-12-23-arrived-agents-yield). This charges the wall.
 //!
 //! At a timestep, agent `a` standing on its own goal **blocks** agent `b`,
 //! off its own goal and within `reach` cells of `a` (Chebyshev: inside `a`'s

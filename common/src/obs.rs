@@ -32,7 +32,7 @@
 //!
 //! They show the way around obstacles the window holds and those beyond
 //! it; without them a lone agent solved 0-2 of 43 worlds needing a detour
-//! of 6+ (docs/learning.md, "Single agents fail on detours").
+//! of 6+ (experiments/2026-12-15-stage1-detours).
 //!
 //! The vector input is `[ux, uy, dist, arrived, index...]`: the unit vector
 //! from the agent to its goal (`x` right, `y` down; zero on the goal), the
@@ -56,8 +56,8 @@
 //! episode's first step. [`Observer::encode`]
 //! writes 0.0 there and [`Observer::encode_stopped`] sets it. Two agents
 //! asking for one cell see the same window step after step; without it a
-//! greedy network asks again forever (docs/learning.md, "Greedy
-//! standoffs"; the entry measured: "Standoffs seen from inside").
+//! greedy network asks again forever (experiments/2026-12-22-greedy-standoffs;
+//! the entry measured: experiments/2026-12-24-stopped-entry).
 //!
 //! The `arrived` entry is not in the paper's list. Table I pays +20 only for
 //! the *first* arrival, so without it an agent next to its goal cannot tell

@@ -100,7 +100,7 @@ pub struct LearnedOptions {
     /// steps, takes one uniformly random legal move (never `Stay`), then
     /// counts afresh (None: never). Not the paper's: it measures how many
     /// failures are agents walled in by agents that have already arrived
-    /// (docs/learning.md, "Arrived agents that yield"). Each agent needs the
+    /// (experiments/2026-12-23-arrived-agents-yield). Each agent needs the
     /// cells of the agents near it, which its window shows, and whether each
     /// stands on its own goal, one bit the observation does not carry exactly.
     pub yield_after: Option<u32>,

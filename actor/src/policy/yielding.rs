@@ -4,7 +4,7 @@
 //! an agent off its own goal within `radius` grid steps, in each of its last
 //! `after` steps, takes one uniformly random legal move (never `Stay`) and
 //! counts afresh. It measures what agents walled in by arrived ones cost
-//! (docs/learning.md, "Arrived agents that yield"), and in training it lets
+//! (experiments/2026-12-23-arrived-agents-yield), and in training it lets
 //! the learner see what a yield buys.
 
 use cpl_common::{Action, Env, Rng};
