@@ -17,7 +17,7 @@ is the goals. Every solution is checked with pypibt's own
 Writes one row per (world, seed): `instance,agents,density,seed,solved,makespan`
 (makespan = steps taken, 256 when unsolved), and prints the SR per cell over
 the seeds. Needs numpy (`python3 -m venv .venv && .venv/bin/pip install numpy`).
-The committed output is docs/pypibt-pico-20x20.csv; actor/tests/cli.rs reads it.
+The committed output is tools/pypibt-pico-20x20.csv; actor/tests/cli.rs reads it.
 """
 
 import argparse

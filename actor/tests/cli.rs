@@ -154,7 +154,7 @@ fn eval_selects_by_agents_and_density() {
 /// seeds 0-2, as `tools/pypibt_reference.py` wrote it: the lowest and highest
 /// SR % over the seeds, per (agents, density) cell.
 fn pypibt_sr() -> Vec<((usize, String), (f64, f64))> {
-    let path = repo().join("docs/pypibt-pico-20x20.csv");
+    let path = repo().join("tools/pypibt-pico-20x20.csv");
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     let mut lines = text.lines();
     assert_eq!(lines.next(), Some("instance,agents,density,seed,solved,makespan"));
