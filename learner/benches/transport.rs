@@ -53,7 +53,6 @@ use cpl_common::transport::{
 use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
 use cpl_learner::config::{LearnConfig, TrainConfig};
 use cpl_learner::ingest::{IngestRules, LearnerIngest};
-use cpl_learner::sources::run_spec;
 use cpl_learner::stats::LiveStats;
 use cpl_learner::trainer::Trainer;
 
@@ -288,7 +287,7 @@ impl Learner {
         cfg.transport.name = run.clone();
         cfg.transport.spool = env_or("CPL_BENCH_SPOOL", cfg.transport.spool);
         let rules = IngestRules {
-            spec: run_spec(&cfg),
+            spec: cfg.run_spec(),
             agents,
             max_len: STEPS as usize,
             actor_timeout: Duration::from_secs(3),
@@ -302,7 +301,7 @@ impl Learner {
         let drained = Arc::new(Drained::default());
         let stop = Arc::new(AtomicBool::new(false));
         let counting =
-            bare.then(|| Arc::new(Counting { drained: drained.clone(), joined: AtomicU64::new(0), spec: run_spec(&cfg) }));
+            bare.then(|| Arc::new(Counting { drained: drained.clone(), joined: AtomicU64::new(0), spec: cfg.run_spec() }));
         let drain = (!bare).then(|| {
             let (drained, stop) = (drained.clone(), stop.clone());
             std::thread::spawn(move || {

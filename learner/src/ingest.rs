@@ -15,6 +15,7 @@ use std::sync::mpsc::{Receiver, SyncSender, sync_channel};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use cpl_common::episode::Episode;
 use cpl_common::obs::ENCODING_VERSION;
 use cpl_common::transport::stats::{ActorInfo, LagBucket, TransportStats};
 use cpl_common::transport::{
@@ -23,6 +24,7 @@ use cpl_common::transport::{
 };
 use serde::{Deserialize, Serialize};
 
+use crate::config::TrainConfig;
 use crate::replay_log::{ReplayLog, ReplayLogError};
 
 /// Which sequence numbers of one actor incarnation have been accepted:
@@ -148,6 +150,89 @@ pub struct IngestRules {
     pub actor_forget: Duration,
 }
 
+/// What [`IngestRules::judge`] is judging.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Judging {
+    /// An episode played now, by an actor of any transport or in lock-step:
+    /// every check.
+    Played,
+    /// An episode taken back from the replay log as a run resumes: only that
+    /// it is well-formed. It passed every check when it was first accepted,
+    /// and it was acknowledged, which promises it is trained on. Judged
+    /// again it could be refused and lost: as stale, since the resumed
+    /// learner's versions have gone on past the weights it was played with,
+    /// or as a misfit, since a `--branch` may change the rules it was played
+    /// under (`env.vertex_rule`, `env.max_steps`).
+    Logged,
+}
+
+impl IngestRules {
+    /// The rules of the run `cfg` configures.
+    pub fn of(cfg: &TrainConfig) -> IngestRules {
+        let t = &cfg.transport;
+        IngestRules {
+            spec: cfg.run_spec(),
+            agents: cfg.env.agents,
+            max_len: (cfg.env.max_steps + cfg.curriculum.stage1_linger_steps) as usize,
+            actor_timeout: Duration::from_secs_f64(t.actor_timeout_secs),
+            max_actors: t.max_actors,
+            actor_forget: Duration::from_secs_f64(t.actor_forget_secs),
+        }
+    }
+
+    /// The one gate every episode passes before the loop takes it in: why
+    /// `ep` does not belong in this run, if it does not (well-formed, for
+    /// this run, played by its rules, not too old). `newest` is the newest
+    /// weights version broadcast, the reference for policy lag; `lag` hears
+    /// the lag of each played episode that gets that far, stale or not.
+    /// Deduplication is the ingest's, by actor and sequence number, apart
+    /// from this judgement of the episode itself.
+    pub fn judge(&self, ep: &Episode, newest: u64, judging: Judging, lag: impl FnOnce(u64)) -> Option<Verdict> {
+        if let Err(err) = ep.validate() {
+            return Some(Verdict::rejected(RejectReason::Malformed, err.to_string()));
+        }
+        if judging == Judging::Logged {
+            return None;
+        }
+        let r = self;
+        let want = if ep.stage == 1 { 1 } else { r.agents };
+        if ep.num_agents() != want {
+            let detail = format!("a stage-{} episode has {} agents, this run's have {want}", ep.stage, ep.num_agents());
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        if (ep.grid.width(), ep.grid.height()) != (r.spec.size, r.spec.size) {
+            let detail = format!(
+                "the grid is {}x{}, this run's worlds are {}x{}",
+                ep.grid.width(),
+                ep.grid.height(),
+                r.spec.size,
+                r.spec.size
+            );
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        if ep.len() > r.max_len {
+            let detail = format!("{} steps, this run's episodes have at most {}", ep.len(), r.max_len);
+            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
+        }
+        // The rewards (and positions, and outcome) are the rules', not the
+        // actor's word: replayed once the episode is known to fit the run.
+        if let Err(err) = ep.check_rules(r.spec.vertex_rule) {
+            return Some(Verdict::rejected(RejectReason::Malformed, err.to_string()));
+        }
+        // A version above the newest is no fault: a learner resumed from
+        // its last checkpoint counts again from there, while its actors
+        // still hold weights it broadcast after that checkpoint. Such an
+        // episode is as fresh as any.
+        let behind = newest.saturating_sub(ep.weights_version);
+        lag(behind);
+        if behind > r.spec.max_policy_lag {
+            let detail = format!("played with weights {behind} versions old (max_policy_lag {})", r.spec.max_policy_lag);
+            return Some(Verdict::rejected(RejectReason::Stale, detail));
+        }
+        None
+    }
+}
+
 /// The learner's [`Ingest`].
 pub struct LearnerIngest {
     rules: IngestRules,
@@ -229,48 +314,11 @@ impl LearnerIngest {
         crate::replay_log::retire_before(&self.log_dir, mark)
     }
 
-    /// Why `e` does not belong in this run, if it does not.
+    /// Why `e` does not belong in this run, if it does not: the gate, with
+    /// the lag of each episode counted for the stats.
     fn judge(&self, e: &Envelope) -> Option<Verdict> {
-        let ep = &e.episode;
-        if let Err(err) = ep.validate() {
-            return Some(Verdict::rejected(RejectReason::Malformed, err.to_string()));
-        }
-        let r = &self.rules;
-        let want = if ep.stage == 1 { 1 } else { r.agents };
-        if ep.num_agents() != want {
-            let detail = format!("a stage-{} episode has {} agents, this run's have {want}", ep.stage, ep.num_agents());
-            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
-        }
-        if (ep.grid.width(), ep.grid.height()) != (r.spec.size, r.spec.size) {
-            let detail = format!(
-                "the grid is {}x{}, this run's worlds are {}x{}",
-                ep.grid.width(),
-                ep.grid.height(),
-                r.spec.size,
-                r.spec.size
-            );
-            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
-        }
-        if ep.len() > r.max_len {
-            let detail = format!("{} steps, this run's episodes have at most {}", ep.len(), r.max_len);
-            return Some(Verdict::rejected(RejectReason::Mismatch, detail));
-        }
-        // The rewards (and positions, and outcome) are the rules', not the
-        // actor's word: replayed once the episode is known to fit the run.
-        if let Err(err) = ep.check_rules(r.spec.vertex_rule) {
-            return Some(Verdict::rejected(RejectReason::Malformed, err.to_string()));
-        }
-        // A version above the newest is no fault: a learner resumed from
-        // its last checkpoint counts again from there, while its actors
-        // still hold weights it broadcast after that checkpoint. Such an
-        // episode is as fresh as any.
-        let lag = self.version.load(Ordering::SeqCst).saturating_sub(ep.weights_version);
-        lock(&self.books).lag[lag_bucket(lag)] += 1;
-        if lag > r.spec.max_policy_lag {
-            let detail = format!("played with weights {lag} versions old (max_policy_lag {})", r.spec.max_policy_lag);
-            return Some(Verdict::rejected(RejectReason::Stale, detail));
-        }
-        None
+        let newest = self.version.load(Ordering::SeqCst);
+        self.rules.judge(&e.episode, newest, Judging::Played, |lag| lock(&self.books).lag[lag_bucket(lag)] += 1)
     }
 
     fn count_rejection(&self, reason: RejectReason) {

@@ -9,8 +9,9 @@
 //! - [`losses`]: Eq. 1/2 and Eq. 5 as tensor code.
 //! - [`trainer`]: online and target networks, the mixer, Adam, one update.
 //! - [`curriculum`]: the three stages and when to switch.
-//! - [`ingest`]: the intake every transport feeds: checks, dedup, policy
-//!   lag, the replay log, the bounded queue to the loop.
+//! - [`ingest`]: the intake every transport feeds: the one gate every
+//!   episode passes (checks, policy lag), dedup, the replay log, the
+//!   bounded queue to the loop.
 //! - [`replay_log`]: every accepted episode on disk before its ack.
 //! - [`endpoints`]: the gRPC and iceoryx2 servers.
 //! - [`sources`]: where the loop's episodes come from (threads, actor
@@ -20,7 +21,10 @@
 //! - [`final_eval`]: the short greedy evaluation `train` ends with.
 //! - [`plot`]: learning curves as SVG (`cpl-learner plot`).
 //! - [`progress`]: the progress bar at a terminal, and the log writer that keeps clear of it.
-//! - [`train`]: the loop: limiter, broadcasts, stage switches, checkpoints.
+//! - `run`: the run in progress (intake, updates, weights), its opening and
+//!   resume, its checkpoint.
+//! - [`train`]: the loop: limiter, broadcasts, checkpoints, time limits,
+//!   the banner.
 
 pub mod cli;
 pub mod config;
@@ -34,6 +38,7 @@ pub mod progress;
 pub mod replay;
 pub mod replay_file;
 pub mod replay_log;
+mod run;
 pub mod run_dir;
 pub mod sources;
 pub mod stats;

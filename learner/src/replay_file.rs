@@ -57,10 +57,10 @@ pub fn decode(bytes: &[u8], path: &Path, capacity: usize) -> Result<Replay, Repl
     for episode in 0..count {
         let offset = reader.position();
         let corrupt = |what: String| ReplayFileError::Corrupt { path: path_buf(), episode, offset, what };
-        let len = reader.u64("episode length").map_err(corrupt)?;
+        let len = reader.u64("episode length").map_err(|e| corrupt(e.to_string()))?;
         let len = usize::try_from(len).map_err(|_| corrupt(format!("episode length {len}")))?;
-        let body = reader.take(len, "episode").map_err(corrupt)?;
-        let e = decode_episode(body).map_err(corrupt)?;
+        let body = reader.take(len, "episode").map_err(|e| corrupt(e.to_string()))?;
+        let e = decode_episode(body).map_err(|e| corrupt(e.to_string()))?;
         replay.push(e).map_err(|source| ReplayFileError::Refused { path: path_buf(), episode, source })?;
     }
     if reader.remaining() != 0 {

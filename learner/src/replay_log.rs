@@ -234,10 +234,10 @@ fn scan_segment(
 /// The envelope of the record `body` of `segment` that ends at `end`; an
 /// error names the segment and the record's offset.
 fn decode(dir: &Path, end: LogMark, body: &[u8]) -> Result<Envelope, ReplayLogError> {
-    Envelope::decode(body).map_err(|what| ReplayLogError::Corrupt {
+    Envelope::decode(body).map_err(|e| ReplayLogError::Corrupt {
         path: segment_path(dir, end.segment),
         offset: end.offset - body.len() as u64 - 8,
-        what,
+        what: e.to_string(),
     })
 }
 

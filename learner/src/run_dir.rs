@@ -26,6 +26,42 @@ use crate::ingest::Seen;
 
 pub const CURVE_HEADER: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds,collisions\n";
 
+/// One row of the learning curve, under [`CURVE_HEADER`]: the run's
+/// counters and the means over the stage's latest episodes.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct CurveRow {
+    pub episodes: u64,
+    pub stage: u8,
+    pub updates: u64,
+    pub env_steps: u64,
+    pub success_rate: f64,
+    pub mean_len: f64,
+    pub loss: f32,
+    pub q_mean: f32,
+    pub seconds: f64,
+    /// Blocked moves (CA) per episode.
+    pub collisions: f64,
+}
+
+impl CurveRow {
+    /// The row as a line of `curve.csv`.
+    pub fn line(&self) -> String {
+        format!(
+            "{},{},{},{},{:.4},{:.1},{:.5},{:.3},{:.1},{:.2}\n",
+            self.episodes,
+            self.stage,
+            self.updates,
+            self.env_steps,
+            self.success_rate,
+            self.mean_len,
+            self.loss,
+            self.q_mean,
+            self.seconds,
+            self.collisions
+        )
+    }
+}
+
 /// The header before `collisions` (CA per episode) was added: a resumed
 /// run's curve gets the new header, its old rows one field short.
 const CURVE_HEADER_V1: &str = "episodes,stage,updates,env_steps,success_rate,mean_len,loss,q_mean,seconds\n";

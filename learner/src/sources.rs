@@ -9,6 +9,7 @@
 //! - Lock-step: actors played in the learner's thread, taking turns with
 //!   the newest weights, so that a fixed seed gives the same run.
 
+use std::path::PathBuf;
 use std::process::{Child, Command};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -22,13 +23,13 @@ use cpl_common::transport::{
     Arrival, Envelope, EpisodeSource, Ingest, JoinRequest, LogMark, Origin, RunSpec, Shutdown,
     TransportKind, Weights, WeightsPublisher, new_incarnation,
 };
+use cpl_common::transport::stats::StatsSnapshot;
 use cpl_common::Rng;
 
 use crate::config::{TrainConfig, TransportChoice};
 use crate::endpoints::{Access, Endpoints, GrpcListen};
-use crate::ingest::{IngestQueue, IngestRules, LearnerIngest};
+use crate::ingest::{IngestQueue, IngestRules, Judging, LearnerIngest, Seen};
 use crate::stats::LiveStats;
-use crate::train::{Run, layout};
 
 /// Where the actors come from.
 #[derive(Clone, Debug, Default)]
@@ -40,34 +41,42 @@ pub enum Mode {
     Serve { grpc: Option<String>, shm: Option<String>, access: Access },
 }
 
-/// The run's spec, as the learner sends it to every actor at join.
-pub fn run_spec(cfg: &TrainConfig) -> RunSpec {
-    let (stage1_density_min, stage1_density_max) = cfg.curriculum.stage1_densities(&cfg.env);
-    RunSpec {
-        run: cfg.run_name(),
-        size: cfg.env.size,
-        density_min: cfg.env.density_min,
-        density_max: cfg.env.density_max,
-        max_steps: cfg.env.max_steps,
-        layout: layout(cfg),
-        model: cfg.model.clone(),
-        stage1_linger: cfg.curriculum.stage1_linger_steps,
-        stage1_density_min,
-        stage1_density_max,
-        lstm_reset: cfg.train.acting_lstm_reset,
-        seed: cfg.train.seed,
-        max_policy_lag: cfg.transport.max_policy_lag,
-        vertex_rule: cfg.env.vertex_rule,
-        explore_guide: cfg.train.explore_guide,
-        yield_after: cfg.train.yield_after,
-        yield_radius: cfg.train.yield_radius,
-    }
+/// What the acting side starts from: the run's config and what its
+/// ingest carries on from, handed in by the loop so that the fleet never
+/// reaches back into the run.
+pub(crate) struct ActingStart<'a> {
+    pub cfg: &'a TrainConfig,
+    /// Episodes the run has taken in: a resumed run's actors draw new
+    /// worlds rather than replaying old ones.
+    pub episodes: u64,
+    /// What the ingest must treat as seen: taken in, or waiting in the
+    /// log's tail.
+    pub seen: Seen,
+    /// Episodes acknowledged before this session.
+    pub acknowledged: u64,
+    /// The run's replay log.
+    pub log_dir: PathBuf,
+    /// The loop's stats until its first tick.
+    pub stats: StatsSnapshot,
 }
 
 /// The acting side of a run, as the loop sees it.
 pub(crate) enum Acting {
     Fleet(Box<Fleet>),
-    LockStep { actors: Vec<Actor>, next: usize, incarnation: u64, seq: u64 },
+    LockStep(Box<LockStep>),
+}
+
+/// Actors played in the loop's thread, in turn. Their episodes pass the
+/// ingest's judge as a fleet's do; the ingest itself (its log, its queue,
+/// its deduplication of resends) has nothing to do for them.
+pub(crate) struct LockStep {
+    actors: Vec<Actor>,
+    next: usize,
+    incarnation: u64,
+    seq: u64,
+    rules: IngestRules,
+    /// The newest weights published: what the actors play with.
+    version: u64,
 }
 
 /// Actors behind the ingest.
@@ -238,38 +247,27 @@ impl ChildActor {
     }
 }
 
-fn acting_config(run: &Run, spec: &RunSpec, id: usize) -> ActingConfig {
+fn acting_config(start: &ActingStart, spec: &RunSpec, id: usize) -> ActingConfig {
     // A resumed run draws new worlds rather than replaying old ones.
-    let seed = Rng::derive(run.cfg.train.seed, (run.progress.episodes << 16) | id as u64).next_u64();
+    let seed = Rng::derive(start.cfg.train.seed, (start.episodes << 16) | id as u64).next_u64();
     ActingConfig::from_spec(spec, seed)
 }
 
 impl Acting {
-    pub(crate) fn start(run: &Run, mode: &Mode, run_shutdown: Shutdown) -> Result<Acting> {
-        let spec = run_spec(&run.cfg);
-        if run.cfg.run.lockstep && matches!(mode, Mode::Embedded) {
-            let actors = (0..run.cfg.run.actors).map(|id| Actor::new(acting_config(run, &spec, id))).collect();
-            return Ok(Acting::LockStep { actors, next: 0, incarnation: 0, seq: 0 });
+    pub(crate) fn start(start: ActingStart, mode: &Mode, run_shutdown: Shutdown) -> Result<Acting> {
+        let cfg = start.cfg;
+        let rules = IngestRules::of(cfg);
+        let spec = rules.spec.clone();
+        if cfg.run.lockstep && matches!(mode, Mode::Embedded) {
+            let actors = (0..cfg.run.actors).map(|id| Actor::new(acting_config(&start, &spec, id))).collect();
+            let lock_step = LockStep { actors, next: 0, incarnation: 0, seq: 0, rules, version: 0 };
+            return Ok(Acting::LockStep(Box::new(lock_step)));
         }
-        let t = &run.cfg.transport;
-        let rules = IngestRules {
-            spec: spec.clone(),
-            agents: run.cfg.env.agents,
-            max_len: (run.cfg.env.max_steps + run.cfg.curriculum.stage1_linger_steps) as usize,
-            actor_timeout: Duration::from_secs_f64(t.actor_timeout_secs),
-            max_actors: t.max_actors,
-            actor_forget: Duration::from_secs_f64(t.actor_forget_secs),
-        };
-        let (ingest, queue) = LearnerIngest::new(
-            rules,
-            &run.dir.replay_log(),
-            t.queue,
-            run.seen_with_pending(),
-            run.progress.acknowledged,
-            run_shutdown,
-        )?;
+        let t = &cfg.transport;
+        let (ingest, queue) =
+            LearnerIngest::new(rules, &start.log_dir, t.queue, start.seen.clone(), start.acknowledged, run_shutdown)?;
         let stats = LiveStats::new(spec.run.clone(), Some(ingest.clone()));
-        stats.set(run.loop_stats());
+        stats.set(start.stats.clone());
         let shutdown = Shutdown::new();
         let dyn_ingest: Arc<dyn Ingest> = ingest.clone();
         let (grpc, shm, access) = match mode {
@@ -284,7 +282,7 @@ impl Acting {
             }
         };
         let servers = Shutdown::new();
-        let endpoints = Endpoints::start(&run.cfg, grpc, shm, &access, dyn_ingest.clone(), stats.clone(), &servers)?;
+        let endpoints = Endpoints::start(cfg, grpc, shm, &access, dyn_ingest.clone(), stats.clone(), &servers)?;
         let mut publishers = endpoints.publishers();
         let mut threads = Vec::new();
         let mut children = Vec::new();
@@ -293,11 +291,11 @@ impl Acting {
                 TransportChoice::InProcess => {
                     let slot = WeightsSlot::new();
                     publishers.push(Box::new(InProcessPublisher::new(slot.clone())));
-                    for id in 0..run.cfg.run.actors {
+                    for id in 0..cfg.run.actors {
                         let request = JoinRequest::new(format!("thread-{id}"), new_incarnation() ^ id as u64);
                         let mut link =
                             InProcessActor::join(dyn_ingest.clone(), slot.clone(), &request, shutdown.clone())?;
-                        let acting = acting_config(run, &spec, id);
+                        let acting = acting_config(&start, &spec, id);
                         let stop = shutdown.clone();
                         // Each actor runs its network inside a one-thread
                         // pool of its own: candle's matmuls go to the
@@ -321,7 +319,7 @@ impl Acting {
                         TransportChoice::Shm => vec!["--shm".to_string(), spec.run.clone()],
                         _ => vec!["--learner".to_string(), format!("http://{}", endpoints.grpc_addr().context("no gRPC server")?)],
                     };
-                    for id in 0..run.cfg.run.actors {
+                    for id in 0..cfg.run.actors {
                         let name = format!("{}-actor-{id}", spec.run);
                         let mut command = vec!["--name".to_string(), name.clone()];
                         command.extend(target.iter().cloned());
@@ -358,9 +356,10 @@ impl Acting {
                     p.publish(w.clone()).context("broadcasting weights")?;
                 }
             }
-            Acting::LockStep { actors, .. } => {
+            Acting::LockStep(l) => {
+                l.version = w.version;
                 let w = Arc::new(w);
-                for a in actors {
+                for a in &mut l.actors {
                     a.set_weights(w.clone())?;
                 }
             }
@@ -370,9 +369,9 @@ impl Acting {
 
     /// Between episodes: reports the loop's counters, restarts dead actor
     /// processes, notices dead actor threads.
-    pub(crate) fn tick(&mut self, run: &Run) -> Result<()> {
+    pub(crate) fn tick(&mut self, loop_stats: impl FnOnce() -> StatsSnapshot) -> Result<()> {
         if let Acting::Fleet(f) = self {
-            f.stats.set(run.loop_stats());
+            f.stats.set(loop_stats());
             for c in &mut f.children {
                 c.supervise()?;
             }
@@ -384,16 +383,20 @@ impl Acting {
     }
 
     /// The next episode: one played now (lock-step), or one that arrives
-    /// within 50 ms; `None` if none did.
+    /// within 50 ms; `None` if none did, or the gate refused the one played.
     pub(crate) fn next_episode(&mut self) -> Result<Option<Arrival>> {
         match self {
             Acting::Fleet(f) => Ok(f.queue.as_mut().and_then(|q| q.recv(Duration::from_millis(50)))),
-            Acting::LockStep { actors, next, incarnation, seq } => {
-                let i = *next;
-                *next = (i + 1) % actors.len();
-                let episode: Episode = actors[i].episode()?;
-                *seq += 1;
-                let origin = Origin { actor: i as u32, incarnation: *incarnation, seq: *seq };
+            Acting::LockStep(l) => {
+                let i = l.next;
+                l.next = (i + 1) % l.actors.len();
+                let episode: Episode = l.actors[i].episode()?;
+                l.seq += 1;
+                if let Some(refused) = l.rules.judge(&episode, l.version, Judging::Played, |_| {}) {
+                    tracing::warn!(verdict = ?refused, "dropping an episode the gate refused");
+                    return Ok(None);
+                }
+                let origin = Origin { actor: i as u32, incarnation: l.incarnation, seq: l.seq };
                 Ok(Some(Arrival { envelope: Envelope { origin, episode }, via: TransportKind::InProcess, logged: None }))
             }
         }
@@ -403,7 +406,7 @@ impl Acting {
     pub(crate) fn acknowledged(&self) -> Option<u64> {
         match self {
             Acting::Fleet(f) => Some(f.ingest.acknowledged()),
-            Acting::LockStep { .. } => None,
+            Acting::LockStep(_) => None,
         }
     }
 

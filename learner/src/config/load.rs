@@ -95,13 +95,13 @@ mod tests {
         let e = err(&["env.vertex_rule=first"]);
         assert!(e.starts_with("--set env.vertex_rule=first: ") && e.contains("`lowest-index`"), "{e}");
         let first = TrainConfig::load_with(Some(&file), &sets(&["env.vertex_rule=lowest-index"])).unwrap();
-        assert_eq!(crate::sources::run_spec(&first).vertex_rule, VertexRule::LowestIndex, "the actors are told");
+        assert_eq!(first.run_spec().vertex_rule, VertexRule::LowestIndex, "the actors are told");
         assert!(err(&["train.explore_guide=1.5"]).contains("train.explore_guide = 1.5: expected [0, 1]"));
         let guided = TrainConfig::load_with(Some(&file), &sets(&["train.explore_guide=0.5"])).unwrap();
-        assert_eq!(crate::sources::run_spec(&guided).explore_guide, 0.5, "the actors are told");
+        assert_eq!(guided.run_spec().explore_guide, 0.5, "the actors are told");
         assert!(err(&["train.yield_radius=6"]).contains("train.yield_radius = 6: expected 1 to 5"));
         let yielding = TrainConfig::load_with(Some(&file), &sets(&["train.yield_after=4", "train.yield_radius=5"])).unwrap();
-        let spec = crate::sources::run_spec(&yielding);
+        let spec = yielding.run_spec();
         assert_eq!((spec.yield_after, spec.yield_radius), (4, 5), "the actors are told");
         std::fs::write(&file, "[env]\nagnets = 4\n").unwrap();
         let e = err(&["train.n_step=3"]);

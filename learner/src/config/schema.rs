@@ -5,8 +5,9 @@
 
 use std::path::PathBuf;
 
-use cpl_common::VertexRule;
 use cpl_common::nets::{AgentNetConfig, MixerConfig};
+use cpl_common::transport::RunSpec;
+use cpl_common::{ObsLayout, VertexRule};
 use serde::{Deserialize, Serialize};
 
 use super::MAX_ACTORS;
@@ -486,6 +487,42 @@ impl Default for TransportConfig {
 }
 
 impl TrainConfig {
+    /// What the networks see of a world, per this config.
+    pub fn obs_layout(&self) -> ObsLayout {
+        let env = &self.env;
+        ObsLayout {
+            fov: env.fov,
+            index_width: env.agents,
+            heuristic_channels: env.heuristic_channels,
+            heuristic_vector: env.heuristic_vector,
+            stopped_vector: env.stopped_vector,
+        }
+    }
+
+    /// The run's spec, as the learner sends it to every actor at join.
+    pub fn run_spec(&self) -> RunSpec {
+        let (stage1_density_min, stage1_density_max) = self.curriculum.stage1_densities(&self.env);
+        RunSpec {
+            run: self.run_name(),
+            size: self.env.size,
+            density_min: self.env.density_min,
+            density_max: self.env.density_max,
+            max_steps: self.env.max_steps,
+            layout: self.obs_layout(),
+            model: self.model.clone(),
+            stage1_linger: self.curriculum.stage1_linger_steps,
+            stage1_density_min,
+            stage1_density_max,
+            lstm_reset: self.train.acting_lstm_reset,
+            seed: self.train.seed,
+            max_policy_lag: self.transport.max_policy_lag,
+            vertex_rule: self.env.vertex_rule,
+            explore_guide: self.train.explore_guide,
+            yield_after: self.train.yield_after,
+            yield_radius: self.train.yield_radius,
+        }
+    }
+
     /// The run's name for iceoryx2 services and stats: `transport.name`,
     /// or else the run folder's name and a hash of its absolute path, so
     /// two runs in folders of the same name do not meet, and a resumed run
@@ -534,7 +571,7 @@ mod tests {
         assert_eq!(c.curriculum.stage1_densities(&c.env), (0.0, 0.3), "unset: the env range, as in the paper");
         c.curriculum.stage1_density_min = Some(0.15);
         assert_eq!(c.curriculum.stage1_densities(&c.env), (0.15, 0.3));
-        let spec = crate::sources::run_spec(&c);
+        let spec = c.run_spec();
         assert_eq!((spec.density_min, spec.stage1_density_min, spec.stage1_density_max), (0.0, 0.15, 0.3));
         let text = toml::to_string(&c).unwrap();
         assert_eq!(toml::from_str::<TrainConfig>(&text).unwrap(), c, "{text}");
