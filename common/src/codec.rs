@@ -24,6 +24,26 @@
 use crate::episode::Episode;
 use crate::grid::{Action, Grid};
 
+/// Why bytes are not an encoded episode: what was read, what it held or
+/// lacked.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum CodecError {
+    #[error("{what}: needs {needed} bytes, {left} left")]
+    Short { what: String, needed: usize, left: usize },
+    #[error("{what}: {count} entries overflow")]
+    Overflow { what: String, count: usize },
+    #[error("{what} is {value}, expected 0 or 1")]
+    Flag { what: &'static str, value: u8 },
+    #[error("grid size overflows")]
+    GridOverflow,
+    #[error("grid is {width}x{height}")]
+    EmptyGrid { width: u32, height: u32 },
+    #[error("action index {0}, expected 0-4")]
+    Action(u8),
+    #[error("{0} bytes left over after the episode")]
+    LeftOver(usize),
+}
+
 /// Appends `e` to `out` in the format above.
 pub fn encode_episode(e: &Episode, out: &mut Vec<u8>) {
     out.reserve(encoded_len(e));
@@ -59,28 +79,28 @@ fn put_u32s(out: &mut Vec<u8>, v: &[u32]) {
 }
 
 /// Decodes one episode that fills `bytes` exactly.
-pub fn decode_episode(bytes: &[u8]) -> Result<Episode, String> {
+pub fn decode_episode(bytes: &[u8]) -> Result<Episode, CodecError> {
     let mut r = Reader::new(bytes);
     let e = read_episode(&mut r)?;
     if r.remaining() != 0 {
-        return Err(format!("{} bytes left over after the episode", r.remaining()));
+        return Err(CodecError::LeftOver(r.remaining()));
     }
     Ok(e)
 }
 
 /// Reads one episode off `r`.
-pub fn read_episode(r: &mut Reader) -> Result<Episode, String> {
+pub fn read_episode(r: &mut Reader) -> Result<Episode, CodecError> {
     let weights_version = r.u64("weights_version")?;
     let stage = r.u8("stage")?;
-    let flag = |v: u8, what: &str| match v {
+    let flag = |value: u8, what: &'static str| match value {
         0 => Ok(false),
         1 => Ok(true),
-        v => Err(format!("{what} is {v}, expected 0 or 1")),
+        value => Err(CodecError::Flag { what, value }),
     };
     let success = flag(r.u8("success")?, "success")?;
     let lingered = flag(r.u8("lingered")?, "lingered")?;
     let (width, height) = (r.u32("grid width")?, r.u32("grid height")?);
-    let cells = (width as usize).checked_mul(height as usize).ok_or("grid size overflows")?;
+    let cells = (width as usize).checked_mul(height as usize).ok_or(CodecError::GridOverflow)?;
     let blocked = r.array(cells, 1, "grid cells", |b| b[0] != 0)?;
     let k = r.u32("agent count")? as usize;
     let cell = |b: &[u8]| u32::from_le_bytes(b.try_into().expect("4 bytes"));
@@ -90,13 +110,13 @@ pub fn read_episode(r: &mut Reader) -> Result<Episode, String> {
     let actions = r
         .array(steps.saturating_mul(k), 1, "actions", |b| b[0])?
         .into_iter()
-        .map(|a| Action::from_index(a as usize).ok_or_else(|| format!("action index {a}, expected 0-4")))
+        .map(|a| Action::from_index(a as usize).ok_or(CodecError::Action(a)))
         .collect::<Result<Vec<_>, _>>()?;
     let float = |b: &[u8]| f32::from_le_bytes(b.try_into().expect("4 bytes"));
     let rewards = r.array(steps.saturating_mul(k), 4, "rewards", float)?;
     let team_rewards = r.array(steps, 4, "team rewards", float)?;
     if width == 0 || height == 0 {
-        return Err(format!("grid is {width}x{height}"));
+        return Err(CodecError::EmptyGrid { width, height });
     }
     let grid = Grid::new(width, height, blocked);
     Ok(Episode { weights_version, stage, grid, goals, positions, actions, rewards, team_rewards, success, lingered })
@@ -123,30 +143,31 @@ impl<'a> Reader<'a> {
         self.bytes.len() - self.at
     }
 
-    pub fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], String> {
+    pub fn take(&mut self, n: usize, what: &str) -> Result<&'a [u8], CodecError> {
         let end = self.at.checked_add(n).filter(|&e| e <= self.bytes.len());
-        let end = end.ok_or_else(|| format!("{what}: needs {n} bytes, {} left", self.remaining()))?;
+        let short = || CodecError::Short { what: what.to_string(), needed: n, left: self.remaining() };
+        let end = end.ok_or_else(short)?;
         let s = &self.bytes[self.at..end];
         self.at = end;
         Ok(s)
     }
 
-    pub fn u8(&mut self, what: &str) -> Result<u8, String> {
+    pub fn u8(&mut self, what: &str) -> Result<u8, CodecError> {
         Ok(self.take(1, what)?[0])
     }
 
-    pub fn u32(&mut self, what: &str) -> Result<u32, String> {
+    pub fn u32(&mut self, what: &str) -> Result<u32, CodecError> {
         Ok(u32::from_le_bytes(self.take(4, what)?.try_into().expect("4 bytes")))
     }
 
-    pub fn u64(&mut self, what: &str) -> Result<u64, String> {
+    pub fn u64(&mut self, what: &str) -> Result<u64, CodecError> {
         Ok(u64::from_le_bytes(self.take(8, what)?.try_into().expect("8 bytes")))
     }
 
     /// `n` values of `size` bytes, the count checked against what is left
     /// before anything is allocated.
-    pub fn array<T>(&mut self, n: usize, size: usize, what: &str, f: impl Fn(&[u8]) -> T) -> Result<Vec<T>, String> {
-        let bytes = n.checked_mul(size).ok_or_else(|| format!("{what}: {n} entries overflow"))?;
+    pub fn array<T>(&mut self, n: usize, size: usize, what: &str, f: impl Fn(&[u8]) -> T) -> Result<Vec<T>, CodecError> {
+        let bytes = n.checked_mul(size).ok_or_else(|| CodecError::Overflow { what: what.to_string(), count: n })?;
         Ok(self.take(bytes, what)?.chunks_exact(size).map(f).collect())
     }
 }

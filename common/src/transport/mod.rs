@@ -29,7 +29,7 @@ use std::time::Duration;
 
 use serde::{Deserialize, Serialize};
 
-use crate::codec::{Reader, encode_episode, encoded_len, read_episode};
+use crate::codec::{CodecError, Reader, encode_episode, encoded_len, read_episode};
 use crate::episode::Episode;
 use crate::nets::AgentNetConfig;
 use crate::obs::ObsLayout;
@@ -135,12 +135,12 @@ impl Envelope {
     }
 
     /// Decodes an envelope that fills `bytes` exactly.
-    pub fn decode(bytes: &[u8]) -> Result<Envelope, String> {
+    pub fn decode(bytes: &[u8]) -> Result<Envelope, CodecError> {
         let mut r = Reader::new(bytes);
         let origin = Origin { actor: r.u32("actor")?, incarnation: r.u64("incarnation")?, seq: r.u64("seq")? };
         let episode = read_episode(&mut r)?;
         if r.remaining() != 0 {
-            return Err(format!("{} bytes left over after the episode", r.remaining()));
+            return Err(CodecError::LeftOver(r.remaining()));
         }
         Ok(Envelope { origin, episode })
     }
@@ -222,44 +222,51 @@ impl RunSpec {
     /// Whether an actor can play by this spec, checked by both transports
     /// as a spec arrives: the first field out of its range, named, with
     /// what it holds and what was expected.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), SpecError> {
+        let bad = |field: &'static str, value: String, expected: String| Err(SpecError { field, value, expected });
         let density = |lo: f64, hi: f64| 0.0 <= lo && lo <= hi && hi < 1.0;
+        let range = |lo: f64, hi: f64| format!("{lo} to {hi}");
+        let unit = "0 <= min <= max < 1".to_string();
         // The world's own limit: far past any training world (the learner's
         // is 128), short of a world whose allocation alone would hurt.
         let max_size = crate::world::MAX_SIDE;
         if !(2..=max_size).contains(&self.size) {
-            return Err(format!("size is {}: expected 2 to {max_size}", self.size));
+            return bad("size", self.size.to_string(), format!("2 to {max_size}"));
         }
         if !density(self.density_min, self.density_max) {
-            return Err(format!(
-                "density range is {} to {}: expected 0 <= min <= max < 1",
-                self.density_min, self.density_max
-            ));
+            return bad("density range", range(self.density_min, self.density_max), unit);
         }
         if !density(self.stage1_density_min, self.stage1_density_max) {
-            return Err(format!(
-                "stage-1 density range is {} to {}: expected 0 <= min <= max < 1",
-                self.stage1_density_min, self.stage1_density_max
-            ));
+            return bad("stage-1 density range", range(self.stage1_density_min, self.stage1_density_max), unit);
         }
         if self.max_steps == 0 {
-            return Err("max_steps is 0: expected at least 1".into());
+            return bad("max_steps", "0".into(), "at least 1".into());
         }
         let fov = self.layout.fov;
         if fov.is_multiple_of(2) || fov > crate::obs::MAX_TRAINING_FOV {
-            return Err(format!("fov is {fov}: expected an odd number up to {}", crate::obs::MAX_TRAINING_FOV));
+            return bad("fov", fov.to_string(), format!("an odd number up to {}", crate::obs::MAX_TRAINING_FOV));
         }
         if !(1..=256).contains(&self.layout.index_width) {
-            return Err(format!("index_width is {}: expected 1 to 256", self.layout.index_width));
+            return bad("index_width", self.layout.index_width.to_string(), "1 to 256".into());
         }
         if !(0.0..=1.0).contains(&self.explore_guide) {
-            return Err(format!("explore_guide is {}: expected a fraction in [0, 1]", self.explore_guide));
+            return bad("explore_guide", self.explore_guide.to_string(), "a fraction in [0, 1]".into());
         }
         if !(1..=MAX_YIELD_RADIUS).contains(&self.yield_radius) {
-            return Err(format!("yield_radius is {}: expected 1 to {MAX_YIELD_RADIUS}", self.yield_radius));
+            return bad("yield_radius", self.yield_radius.to_string(), format!("1 to {MAX_YIELD_RADIUS}"));
         }
         Ok(())
     }
+}
+
+/// A [`RunSpec`] field out of its range: which, what it holds, and what
+/// was expected (`size is 1: expected 2 to 1024`).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+#[error("{field} is {value}: expected {expected}")]
+pub struct SpecError {
+    pub field: &'static str,
+    pub value: String,
+    pub expected: String,
 }
 
 /// An actor asking to play.
@@ -534,7 +541,7 @@ mod tests {
             (RunSpec { yield_radius: 0, ..spec() }, "yield_radius is 0: expected 1 to 5"),
         ];
         for (bad, says) in cases {
-            let e = bad.validate().unwrap_err();
+            let e = bad.validate().unwrap_err().to_string();
             assert!(e.starts_with(says), "{e}");
         }
     }
@@ -554,7 +561,7 @@ mod tests {
         assert_eq!(bytes.len(), e.encoded_len());
         assert_eq!(Envelope::decode(&bytes).unwrap(), e);
         bytes.push(0);
-        assert!(Envelope::decode(&bytes).unwrap_err().contains("1 bytes left over"));
-        assert!(Envelope::decode(&bytes[..10]).unwrap_err().contains("incarnation"));
+        assert!(Envelope::decode(&bytes).unwrap_err().to_string().contains("1 bytes left over"));
+        assert!(Envelope::decode(&bytes[..10]).unwrap_err().to_string().contains("incarnation"));
     }
 }

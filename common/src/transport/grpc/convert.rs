@@ -35,7 +35,7 @@ pub enum ConvertError {
     #[error("the run spec's vertex_rule: {0}")]
     VertexRule(String),
     #[error("the run spec's {0}")]
-    Spec(String),
+    Spec(#[from] crate::transport::SpecError),
     #[error("{field} is {value}, more than it can be")]
     OutOfRange { field: &'static str, value: u64 },
     #[error("the ack for seq {seq} has verdict {value}, which is not a verdict this side knows")]
@@ -168,7 +168,7 @@ pub fn episode_to_pb(e: &Envelope) -> pb::Episode {
 /// Decodes an episode's body; the header fields must agree with it (a
 /// disagreement is as malformed as a body that does not decode).
 pub fn envelope_from_pb(e: &pb::Episode) -> Result<Envelope, String> {
-    let episode = decode_episode(&e.body)?;
+    let episode = decode_episode(&e.body).map_err(|e| e.to_string())?;
     if episode.weights_version != e.weights_version || u32::from(episode.stage) != e.stage {
         return Err(format!(
             "header says weights version {} stage {}, the body {} and {}",

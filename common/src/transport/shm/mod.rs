@@ -390,10 +390,10 @@ pub fn send_raw_episode(run: &str, bytes: &[u8], timeout: Duration) -> Result<su
     let deadline = std::time::Instant::now() + timeout;
     loop {
         if let Some(r) = pending.receive().map_err(|e| names.err("receive a verdict")(&e))? {
-            return wire::decode_verdict(r.payload()).map_err(|detail| ShmError::Iceoryx {
+            return wire::decode_verdict(r.payload()).map_err(|e| ShmError::Iceoryx {
                 what: "decode the verdict",
                 run: run.to_string(),
-                detail,
+                detail: e.to_string(),
             });
         }
         if std::time::Instant::now() >= deadline {

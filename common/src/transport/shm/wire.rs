@@ -12,7 +12,29 @@
 
 use std::sync::Arc;
 
-use crate::transport::{JoinReply, JoinRequest, RejectReason, RunSpec, Verdict, Weights};
+use crate::transport::{JoinReply, JoinRequest, RejectReason, RunSpec, SpecError, Verdict, Weights};
+
+/// Why bytes a peer wrote are not the message they should be.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum WireError {
+    #[error("{len} bytes end before the {what}")]
+    Short { len: usize, what: &'static str },
+    /// The run spec's JSON does not parse (serde's message).
+    #[error("run spec: {0}")]
+    SpecJson(String),
+    #[error("run spec: {0}")]
+    Spec(#[from] SpecError),
+    #[error("join reply of unknown kind {0}")]
+    JoinKind(u8),
+    #[error("empty join reply")]
+    EmptyJoinReply,
+    #[error("unknown reject reason {0}")]
+    RejectReason(u8),
+    #[error("verdict of {len} bytes starting {first:?}")]
+    Verdict { len: usize, first: Option<u8> },
+    #[error("heartbeat of {0} bytes, not {HEARTBEAT_LEN}")]
+    HeartbeatLen(usize),
+}
 
 /// Verdict details are cut to this many bytes: the response slots are small.
 pub const MAX_DETAIL: usize = 200;
@@ -23,15 +45,15 @@ pub const MAX_JOIN_REPLY: usize = 16 << 10;
 pub const HEARTBEAT_LEN: usize = 4 + 8 + 8;
 pub const WEIGHTS_HEADER: usize = 8 + 1 + 4 + 4;
 
-fn take<const N: usize>(b: &[u8], at: usize, what: &str) -> Result<[u8; N], String> {
-    b.get(at..at + N).and_then(|s| s.try_into().ok()).ok_or_else(|| format!("{} bytes end before the {what}", b.len()))
+fn take<const N: usize>(b: &[u8], at: usize, what: &'static str) -> Result<[u8; N], WireError> {
+    b.get(at..at + N).and_then(|s| s.try_into().ok()).ok_or(WireError::Short { len: b.len(), what })
 }
 
-fn u32_at(b: &[u8], at: usize, what: &str) -> Result<u32, String> {
+fn u32_at(b: &[u8], at: usize, what: &'static str) -> Result<u32, WireError> {
     take::<4>(b, at, what).map(u32::from_le_bytes)
 }
 
-fn u64_at(b: &[u8], at: usize, what: &str) -> Result<u64, String> {
+fn u64_at(b: &[u8], at: usize, what: &'static str) -> Result<u64, WireError> {
     take::<8>(b, at, what).map(u64::from_le_bytes)
 }
 
@@ -43,7 +65,7 @@ pub fn encode_join_request(r: &JoinRequest, out: &mut Vec<u8>) {
     out.extend_from_slice(r.name.as_bytes());
 }
 
-pub fn decode_join_request(b: &[u8]) -> Result<JoinRequest, String> {
+pub fn decode_join_request(b: &[u8]) -> Result<JoinRequest, WireError> {
     Ok(JoinRequest {
         protocol: u32_at(b, 0, "protocol")?,
         obs_encoding: u32_at(b, 4, "observation encoding")?,
@@ -90,18 +112,18 @@ pub fn encode_join_reply(reply: &Result<Joined, String>, out: &mut Vec<u8>) {
 }
 
 /// `Ok(Err(text))`: the learner refused.
-pub fn decode_join_reply(b: &[u8]) -> Result<Result<Joined, String>, String> {
+pub fn decode_join_reply(b: &[u8]) -> Result<Result<Joined, String>, WireError> {
     match b.first() {
         Some(0) => {
             let actor = u32_at(b, 1, "actor id")?;
             let max = u64_at(b, 5, "episode limit")?;
-            let spec: RunSpec = serde_json::from_slice(&b[13..]).map_err(|e| format!("run spec: {e}"))?;
-            spec.validate().map_err(|e| format!("run spec: {e}"))?;
+            let spec: RunSpec = serde_json::from_slice(&b[13..]).map_err(|e| WireError::SpecJson(e.to_string()))?;
+            spec.validate()?;
             Ok(Ok(Joined { reply: JoinReply { actor, spec }, max_episode_bytes: max as usize }))
         }
         Some(1) => Ok(Err(String::from_utf8_lossy(&b[1..]).into_owned())),
-        Some(t) => Err(format!("join reply of unknown kind {t}")),
-        None => Err("empty join reply".into()),
+        Some(&t) => Err(WireError::JoinKind(t)),
+        None => Err(WireError::EmptyJoinReply),
     }
 }
 
@@ -132,16 +154,16 @@ pub fn encode_verdict(v: &Verdict, out: &mut Vec<u8>) {
     out.extend_from_slice(&detail.as_bytes()[..cut]);
 }
 
-pub fn decode_verdict(b: &[u8]) -> Result<Verdict, String> {
+pub fn decode_verdict(b: &[u8]) -> Result<Verdict, WireError> {
     match b {
         [0] => Ok(Verdict::Accepted),
         [1, code, detail @ ..] => {
             let reason =
-                *RejectReason::ALL.get(*code as usize).ok_or_else(|| format!("unknown reject reason {code}"))?;
+                *RejectReason::ALL.get(*code as usize).ok_or(WireError::RejectReason(*code))?;
             Ok(Verdict::rejected(reason, String::from_utf8_lossy(detail)))
         }
         [2, why @ ..] => Ok(Verdict::Retry(String::from_utf8_lossy(why).into_owned())),
-        _ => Err(format!("verdict of {} bytes starting {:?}", b.len(), b.first())),
+        _ => Err(WireError::Verdict { len: b.len(), first: b.first().copied() }),
     }
 }
 
@@ -162,9 +184,9 @@ impl Heartbeat {
         b
     }
 
-    pub fn decode(b: &[u8]) -> Result<Heartbeat, String> {
+    pub fn decode(b: &[u8]) -> Result<Heartbeat, WireError> {
         if b.len() != HEARTBEAT_LEN {
-            return Err(format!("heartbeat of {} bytes, not {HEARTBEAT_LEN}", b.len()));
+            return Err(WireError::HeartbeatLen(b.len()));
         }
         Ok(Heartbeat {
             actor: u32_at(b, 0, "actor")?,
@@ -184,11 +206,11 @@ pub fn weights_header(w: &Weights) -> [u8; WEIGHTS_HEADER] {
     b
 }
 
-pub fn weights_version(b: &[u8]) -> Result<u64, String> {
+pub fn weights_version(b: &[u8]) -> Result<u64, WireError> {
     u64_at(b, 0, "weights version")
 }
 
-pub fn decode_weights(b: &[u8]) -> Result<Weights, String> {
+pub fn decode_weights(b: &[u8]) -> Result<Weights, WireError> {
     Ok(Weights {
         version: weights_version(b)?,
         stage: take::<1>(b, 8, "stage")?[0],
@@ -212,7 +234,8 @@ mod tests {
         // JSON carries what the proto's types would narrow, so the same check
         // as gRPC's stands between it and the actor.
         encode_join_reply(&joined(RunSpec { explore_guide: 2.0, ..crate::transport::tests::spec() }), &mut out);
-        assert_eq!(decode_join_reply(&out), Err("run spec: explore_guide is 2: expected a fraction in [0, 1]".into()));
-        assert!(decode_join_reply(&out[..9]).unwrap_err().contains("before the episode limit"));
+        let refused = decode_join_reply(&out).unwrap_err().to_string();
+        assert_eq!(refused, "run spec: explore_guide is 2: expected a fraction in [0, 1]");
+        assert!(decode_join_reply(&out[..9]).unwrap_err().to_string().contains("before the episode limit"));
     }
 }
