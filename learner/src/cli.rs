@@ -15,6 +15,8 @@ pub struct Cli {
 #[derive(clap::Args)]
 pub struct RunArgs {
     /// TOML config (see configs/); defaults apply to anything left out.
+    /// Without it: configs/cpl-8.toml (built in) for 14 minutes into
+    /// runs/default, which ends with an 8-agent team network.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override run.out_dir.

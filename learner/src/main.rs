@@ -30,7 +30,10 @@ fn main() -> ExitCode {
 }
 
 fn load(args: &RunArgs) -> Result<TrainConfig> {
-    let mut cfg = TrainConfig::load_with(args.config.as_deref(), &args.set)?;
+    let mut cfg = match &args.config {
+        Some(path) => TrainConfig::load_with(Some(path), &args.set)?,
+        None => TrainConfig::built_in_with(&args.set)?,
+    };
     if let Some(o) = &args.out {
         cfg.run.out_dir = o.clone();
     }

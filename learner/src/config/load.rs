@@ -16,42 +16,80 @@ impl TrainConfig {
     /// (`section.key=value`, the value in TOML, or a bare string) applied
     /// in order, validated once all are in.
     pub fn load_with(path: Option<&Path>, sets: &[String]) -> Result<TrainConfig, ConfigError> {
-        let mut table = match path {
+        let table = match path {
             Some(path) => {
                 let text = std::fs::read_to_string(path)
                     .map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
-                let parse = |message: String| ConfigError::Parse { path: path.to_path_buf(), message };
-                let table: toml::Table = toml::from_str(&text).map_err(|e| parse(e.to_string()))?;
-                // The file's own errors (unknown keys, types) name the file.
-                TrainConfig::deserialize(table.clone()).map_err(|e| parse(e.to_string()))?;
-                table
+                table_of(path, &text)?
             }
             None => toml::Table::new(),
         };
-        for arg in sets {
-            let set = |message: String| ConfigError::Set { arg: arg.clone(), message };
-            let (key, raw) = arg.split_once('=').ok_or_else(|| set("expected section.key=value".into()))?;
-            let (section, field) = key
-                .trim()
-                .split_once('.')
-                .filter(|(s, f)| !s.is_empty() && !f.is_empty() && !f.contains('.'))
-                .ok_or_else(|| set(format!("'{key}' is not section.key (e.g. train.n_step)")))?;
-            let raw = raw.trim();
-            let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
-                .ok()
-                .and_then(|mut t| t.remove("v"))
-                .unwrap_or_else(|| toml::Value::String(raw.to_string()));
-            let entry = table.entry(section.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
-            let toml::Value::Table(section_table) = entry else {
-                return Err(set(format!("'{section}' is not a section")));
-            };
-            section_table.insert(field.to_string(), value);
-            TrainConfig::deserialize(table.clone()).map_err(|e| set(e.to_string().trim().to_string()))?;
-        }
-        let cfg = TrainConfig::deserialize(table).map_err(|e| ConfigError::Invalid(e.to_string()))?;
-        cfg.validate()?;
-        Ok(cfg)
+        with_sets(table, sets)
     }
+
+    /// What `train` and `serve` run without `--config`: the shipped 8-agent
+    /// recipe ([`BUILT_IN`], configs/cpl-8.toml) with [`BUILT_IN_SETS`]
+    /// (14 minutes, a shorter stage 1), then each of `sets`. It ends with an 8-agent team
+    /// network (docs/learning.md, "The main command"); `--resume` with a
+    /// larger `run.time_limit_secs` goes on with the full curriculum.
+    pub fn built_in_with(sets: &[String]) -> Result<TrainConfig, ConfigError> {
+        let table = table_of(Path::new(BUILT_IN_NAME), BUILT_IN)?;
+        let sets: Vec<String> = BUILT_IN_SETS.iter().map(|s| s.to_string()).chain(sets.iter().cloned()).collect();
+        with_sets(table, &sets)
+    }
+}
+
+/// The recipe `train` runs without `--config`.
+pub const BUILT_IN: &str = include_str!("../../../configs/cpl-8.toml");
+/// Where [`BUILT_IN`] comes from, for its errors and the banner.
+pub const BUILT_IN_NAME: &str = "configs/cpl-8.toml (built in)";
+/// What the main command changes in [`BUILT_IN`]: a quarter-hour job into
+/// the folder README names, with the end-of-run evaluation on 100 worlds.
+/// Stage 1 runs 1,000 episodes instead of 1,500, so stage 2 gets the
+/// minutes: measured once each here, the greedy 8-agent evaluation at the
+/// end solved 53 % (1,000) against 46 % (1,500); docs/learning.md, "The
+/// main command".
+pub const BUILT_IN_SETS: [&str; 4] = [
+    "run.time_limit_secs=840",
+    "run.out_dir=runs/default",
+    "run.final_eval_worlds=25",
+    "curriculum.stage1_episodes=1000",
+];
+
+/// The table of the config text `text` read from `path`, checked to be a
+/// config (unknown keys and wrong types name the file).
+fn table_of(path: &Path, text: &str) -> Result<toml::Table, ConfigError> {
+    let parse = |message: String| ConfigError::Parse { path: path.to_path_buf(), message };
+    let table: toml::Table = toml::from_str(text).map_err(|e| parse(e.to_string()))?;
+    TrainConfig::deserialize(table.clone()).map_err(|e| parse(e.to_string()))?;
+    Ok(table)
+}
+
+/// `table` with each of `sets` applied in order, validated once all are in.
+fn with_sets(mut table: toml::Table, sets: &[String]) -> Result<TrainConfig, ConfigError> {
+    for arg in sets {
+        let set = |message: String| ConfigError::Set { arg: arg.clone(), message };
+        let (key, raw) = arg.split_once('=').ok_or_else(|| set("expected section.key=value".into()))?;
+        let (section, field) = key
+            .trim()
+            .split_once('.')
+            .filter(|(s, f)| !s.is_empty() && !f.is_empty() && !f.contains('.'))
+            .ok_or_else(|| set(format!("'{key}' is not section.key (e.g. train.n_step)")))?;
+        let raw = raw.trim();
+        let value = toml::from_str::<toml::Table>(&format!("v = {raw}"))
+            .ok()
+            .and_then(|mut t| t.remove("v"))
+            .unwrap_or_else(|| toml::Value::String(raw.to_string()));
+        let entry = table.entry(section.to_string()).or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        let toml::Value::Table(section_table) = entry else {
+            return Err(set(format!("'{section}' is not a section")));
+        };
+        section_table.insert(field.to_string(), value);
+        TrainConfig::deserialize(table.clone()).map_err(|e| set(e.to_string().trim().to_string()))?;
+    }
+    let cfg = TrainConfig::deserialize(table).map_err(|e| ConfigError::Invalid(e.to_string()))?;
+    cfg.validate()?;
+    Ok(cfg)
 }
 
 #[cfg(test)]
@@ -106,5 +144,24 @@ mod tests {
         std::fs::write(&file, "[env]\nagnets = 4\n").unwrap();
         let e = err(&["train.n_step=3"]);
         assert!(e.contains("c.toml") && e.contains("agnets"), "a bad file is the file's error: {e}");
+    }
+
+    /// The main command's recipe is configs/cpl-8.toml, the shipped one,
+    /// with only the time limit, the folder, the end-of-run evaluation and
+    /// stage 1's length changed, and `--set` still applies on top of it.
+    #[test]
+    fn the_built_in_recipe_is_the_shipped_one_for_a_quarter_hour() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/cpl-8.toml");
+        let mut shipped = TrainConfig::load(&file).unwrap();
+        let built_in = TrainConfig::built_in_with(&[]).unwrap();
+        assert_eq!(built_in.run.time_limit_secs, 840);
+        assert_eq!(built_in.run.out_dir, PathBuf::from("runs/default"));
+        assert_eq!(built_in.run.final_eval_worlds, 25);
+        assert_eq!(built_in.curriculum.stage1_episodes, 1000);
+        shipped.run = built_in.run.clone();
+        shipped.curriculum.stage1_episodes = 1000;
+        assert_eq!(built_in, shipped);
+        let longer = TrainConfig::built_in_with(&["run.time_limit_secs=21600".into()]).unwrap();
+        assert_eq!(longer.run.time_limit_secs, 21600, "--set applies after the built-in changes");
     }
 }
