@@ -341,7 +341,7 @@ mod tests {
         let d = dir("sessions");
         let (a, b, c) = (envelope(0), envelope(1), envelope(2));
         let first = ReplayLog::open(&d).unwrap().append(&[&a, &b]).unwrap();
-        // A second session appends to a segment of its own.
+        // A second opening (the next learner process) appends to a segment of its own.
         let second = ReplayLog::open(&d).unwrap().append(&[&c]).unwrap();
         assert!(second[0].segment > first[1].segment);
         let all = read_after(&d, LogMark::default()).unwrap();

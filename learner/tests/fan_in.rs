@@ -522,16 +522,16 @@ fn a_learner_killed_under_load_keeps_exactly_what_it_acknowledged() {
     assert_eq!(s2.episodes, total as u64, "{} trained on, {total} logged (before: {})", s2.episodes, s.episodes);
     learner.kill();
 
-    // The log after the resume: the first session's segment (unless a
-    // checkpoint of the second retired it, its records tallied) and the
+    // The log after the resume: the first learner's segment (unless a
+    // checkpoint of the second learner retired it, its records tallied) and the
     // second's, which holds exactly what the second accepted.
     let sent: BTreeMap<(u64, u64), Vec<u8>> =
         phase2.iter().flat_map(|(c, ..)| c.sent.iter().map(|(seq, b)| ((c.incarnation, *seq), b.clone()))).collect();
     let log2 = by_origin(&logged(&root));
     let (old, new): (Vec<_>, Vec<_>) = log2.keys().partition(|k| log1.contains_key(k));
     let new: BTreeSet<(u64, u64)> = new.into_iter().copied().collect();
-    assert!(old.is_empty() || old.len() == log1.len(), "{} of the first session's {} records left", old.len(), log1.len());
-    assert_eq!(new, accepted2, "the second session's log against what it accepted");
+    assert!(old.is_empty() || old.len() == log1.len(), "{} of the first learner's {} records left", old.len(), log1.len());
+    assert_eq!(new, accepted2, "the second learner's log against what it accepted");
     for (key, body) in &log2 {
         assert_eq!(sent.get(key), Some(body), "{key:?} is in the log and no client sent it");
     }
