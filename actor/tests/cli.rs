@@ -259,7 +259,7 @@ fn the_shipped_model_reproduces_its_recorded_figure() {
 /// driving the wrong team size falls through, and no conflict.
 #[test]
 fn the_larger_teams_shipped_networks_solve_their_own_teams() {
-    for (model, agents, floor) in [("models/cpl-16.safetensors", "16", 60.0)] {
+    for (model, agents, floor) in [("models/cpl-16.safetensors", "16", 60.0), ("models/cpl-32.safetensors", "32", 10.0)] {
         let worlds = tmp(&format!("shipped-{agents}-worlds"));
         ok(&["generate", "--agents", agents, "--density", "0.1", "--count", "20", "--seed", "7700", "--out", s(&worlds)]);
         let out = tmp(&format!("shipped-{agents}"));

@@ -85,7 +85,7 @@ fn the_shipped_models_were_trained_with_the_committed_configs() {
     // The larger teams: stage 3 run to its budget, the stage-2 network
     // at the end of stage 2 (its counters say so; the CRC is checked on
     // reading).
-    for (file, prefix) in [("configs/cpl-16.toml", "models/cpl-16")] {
+    for (file, prefix) in [("configs/cpl-16.toml", "models/cpl-16"), ("configs/cpl-32.toml", "models/cpl-32")] {
         let cfg = TrainConfig::load(&repo_file(file)).unwrap();
         let (stage3, stage2) = (format!("{prefix}.safetensors"), format!("{prefix}-stage2.safetensors"));
         assert_eq!(made_with(&stage3, &cfg), (3, cfg.clone()), "{stage3}");
