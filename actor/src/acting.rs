@@ -195,23 +195,12 @@ mod tests {
     fn spec() -> RunSpec {
         let sidecar = cpl_common::checkpoint::read_sidecar(&shipped()).unwrap();
         RunSpec {
-            run: "acting-test".into(),
-            size: 20,
-            density_min: 0.0,
             density_max: 0.0,
             max_steps: 64,
             layout: sidecar.layout(),
             model: sidecar.model,
-            stage1_linger: 0,
             stage1_density_min: 0.3,
-            stage1_density_max: 0.3,
-            lstm_reset: 0,
-            seed: 1,
-            max_policy_lag: 10,
-            vertex_rule: Default::default(),
-            explore_guide: 0.0,
-            yield_after: 0,
-            yield_radius: 1,
+            ..RunSpec::example("acting-test")
         }
     }
 

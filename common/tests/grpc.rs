@@ -93,23 +93,20 @@ impl FakeIngest {
 
 fn spec() -> RunSpec {
     RunSpec {
-        run: "grpc-test".into(),
         size: 6,
-        density_min: 0.0,
         density_max: 0.2,
         max_steps: 8,
         layout: ObsLayout::new(5, 2),
         model: AgentNetConfig::default(),
         stage1_linger: 3,
-        stage1_density_min: 0.0,
         stage1_density_max: 0.2,
-        lstm_reset: 0,
         seed: 17,
         max_policy_lag: 4,
         vertex_rule: cpl_common::VertexRule::LowestIndex,
         explore_guide: 0.5,
         yield_after: 4,
         yield_radius: 5,
+        ..RunSpec::example("grpc-test")
     }
 }
 

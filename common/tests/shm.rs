@@ -39,23 +39,17 @@ fn episode(seed: u64, steps: u32) -> Episode {
 
 fn spec(run: &str) -> RunSpec {
     RunSpec {
-        run: run.into(),
         size: 6,
         density_min: 0.1,
         density_max: 0.1,
         max_steps: 4,
-        layout: Default::default(),
-        model: Default::default(),
-        stage1_linger: 0,
         stage1_density_min: 0.1,
         stage1_density_max: 0.1,
-        lstm_reset: 0,
-        seed: 1,
-        max_policy_lag: 10,
         vertex_rule: cpl_common::VertexRule::LowestIndex,
         explore_guide: 0.5,
         yield_after: 4,
         yield_radius: 5,
+        ..RunSpec::example(run)
     }
 }
 

@@ -567,23 +567,13 @@ mod tests {
 
     fn rules() -> IngestRules {
         let spec = RunSpec {
-            run: "ingest-test".into(),
             size: 6,
-            density_min: 0.0,
             density_max: 0.1,
             max_steps: 5,
             layout: ObsLayout::new(5, 2),
             model: AgentNetConfig::default(),
-            stage1_linger: 0,
-            stage1_density_min: 0.0,
             stage1_density_max: 0.1,
-            lstm_reset: 0,
-            seed: 1,
-            max_policy_lag: 10,
-            vertex_rule: Default::default(),
-            explore_guide: 0.0,
-            yield_after: 0,
-            yield_radius: 1,
+            ..RunSpec::example("ingest-test")
         };
         IngestRules {
             spec,

@@ -219,6 +219,32 @@ fn default_yield_radius() -> u32 {
 }
 
 impl RunSpec {
+    /// A valid spec named `run` of the paper's shapes: 20x20 worlds at
+    /// 0-30 % obstacles (stage 1's too), 256 steps, the default window and
+    /// network, every option off. For tests, benches and examples, which
+    /// change what they need with `RunSpec { field, ..RunSpec::example(run) }`.
+    pub fn example(run: &str) -> RunSpec {
+        RunSpec {
+            run: run.into(),
+            size: 20,
+            density_min: 0.0,
+            density_max: 0.3,
+            max_steps: 256,
+            layout: ObsLayout::default(),
+            model: Default::default(),
+            stage1_linger: 0,
+            stage1_density_min: 0.0,
+            stage1_density_max: 0.3,
+            lstm_reset: 0,
+            seed: 1,
+            max_policy_lag: 10,
+            vertex_rule: Default::default(),
+            explore_guide: 0.0,
+            yield_after: 0,
+            yield_radius: 1,
+        }
+    }
+
     /// Whether an actor can play by this spec, checked by both transports
     /// as a spec arrives: the first field out of its range, named, with
     /// what it holds and what was expected.
@@ -504,25 +530,7 @@ mod tests {
     use crate::{Env, Rng, WorldSpec};
 
     pub(crate) fn spec() -> RunSpec {
-        RunSpec {
-            run: "r".into(),
-            size: 20,
-            density_min: 0.0,
-            density_max: 0.3,
-            max_steps: 256,
-            layout: ObsLayout::default(),
-            model: Default::default(),
-            stage1_linger: 0,
-            stage1_density_min: 0.0,
-            stage1_density_max: 0.3,
-            lstm_reset: 0,
-            seed: 1,
-            max_policy_lag: 10,
-            vertex_rule: Default::default(),
-            explore_guide: 0.0,
-            yield_after: 0,
-            yield_radius: 1,
-        }
+        RunSpec::example("r")
     }
 
     #[test]
