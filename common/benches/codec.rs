@@ -10,40 +10,15 @@
 use std::hint::black_box;
 use std::time::Instant;
 
+#[path = "support/episodes.rs"]
+mod episodes;
+
 use cpl_common::codec::{decode_episode, encode_episode, encoded_len};
-use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::transport::{Envelope, Origin};
-use cpl_common::{Action, Env, Rng, WorldSpec};
+use episodes::long_episode;
 
 const ROUNDS: usize = 31;
 const REPS: usize = 200;
-const STEPS: u32 = 256;
-
-/// A stage-2 episode of `agents` agents and 256 steps of random legal moves.
-fn long_episode(agents: usize, seed: u64) -> Episode {
-    for attempt in 0.. {
-        let mut rng = Rng::derive(seed, attempt);
-        let spec = WorldSpec { width: 20, height: 20, density: 0.1, agents };
-        let inst = spec.generate(&mut rng).expect("a 20x20 world");
-        let mut env = Env::new(&inst, STEPS);
-        let mut rec = EpisodeRecorder::new(&env, 0, 2);
-        let mut actions = vec![Action::Stay; agents];
-        while !env.is_done() {
-            for (i, a) in actions.iter_mut().enumerate() {
-                let legal = env.legal_actions(i);
-                let choices: Vec<Action> = Action::ALL.iter().copied().filter(|a| legal[*a as usize]).collect();
-                *a = choices[rng.below(choices.len() as u32) as usize];
-            }
-            let step = env.step(&actions);
-            rec.record(&actions, &env, step.team_reward);
-        }
-        let ep = rec.finish(&env);
-        if ep.len() == STEPS as usize {
-            return ep;
-        }
-    }
-    unreachable!()
-}
 
 /// Median microseconds per call of `f` over [`ROUNDS`] rounds.
 fn median_us(mut f: impl FnMut()) -> f64 {

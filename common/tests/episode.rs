@@ -4,36 +4,12 @@
 //! Test names all contain "episode", so `cargo test -p cpl-common episode`
 //! runs them.
 
-use cpl_common::episode::{Episode, EpisodeError, EpisodeRecorder};
-use cpl_common::grid::UNREACHABLE;
-use cpl_common::{Action, Cell, Env, Grid, Instance, Rng, WorldSpec};
+#[path = "support/policy.rs"]
+mod policy;
 
-/// Mostly greedy along shortest paths, sometimes random, always legal: it
-/// solves some episodes and gets cut on others.
-fn act(env: &Env, dist: &[Vec<u32>], greed: f64, rng: &mut Rng, actions: &mut [Action]) {
-    for (i, a) in actions.iter_mut().enumerate() {
-        let legal = env.legal_actions(i);
-        let here = env.positions()[i];
-        *a = if rng.unit_f64() < greed {
-            let mut best = (UNREACHABLE, Action::Stay);
-            for action in Action::ALL {
-                if let Some(c) = env.grid().apply(here, action)
-                    && dist[i][c as usize] < best.0
-                {
-                    best = (dist[i][c as usize], action);
-                }
-            }
-            best.1
-        } else {
-            loop {
-                let pick = Action::ALL[rng.below(5) as usize];
-                if legal[pick.index()] {
-                    break pick;
-                }
-            }
-        };
-    }
-}
+use cpl_common::episode::{Episode, EpisodeError, EpisodeRecorder};
+use cpl_common::{Action, Cell, Env, Grid, Instance, Rng, WorldSpec};
+use policy::act;
 
 /// What the rollout did, captured without the recorder.
 struct Seen {

@@ -41,6 +41,9 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+#[path = "../../common/benches/support/episodes.rs"]
+mod episodes;
+
 use cpl_common::episode::{Episode, EpisodeRecorder};
 use cpl_common::nets::{AgentNetConfig, MixerConfig};
 use cpl_common::transport::grpc::{GrpcActor, GrpcClientOptions, GrpcServer, GrpcServerConfig, serve};
@@ -51,6 +54,7 @@ use cpl_common::transport::{
     TransportKind, Verdict, Weights, WeightsPublisher,
 };
 use cpl_common::{Action, Env, ObsLayout, Rng, WorldSpec};
+use episodes::long_episode;
 use cpl_learner::config::{LearnConfig, TrainConfig};
 use cpl_learner::ingest::{IngestRules, LearnerIngest};
 use cpl_learner::stats::LiveStats;
@@ -88,33 +92,6 @@ impl Kind {
             _ => Kind::InProcess,
         }
     }
-}
-
-/// A valid stage-2 episode of `agents` agents and exactly 256 steps of
-/// random legal moves (redrawn in the unlikely case it solves the world).
-fn long_episode(agents: usize, seed: u64) -> Episode {
-    for attempt in 0.. {
-        let mut rng = Rng::derive(seed, attempt);
-        let spec = WorldSpec { width: SIZE, height: SIZE, density: 0.1, agents };
-        let inst = spec.generate(&mut rng).expect("a 20x20 world");
-        let mut env = Env::new(&inst, STEPS);
-        let mut rec = EpisodeRecorder::new(&env, 0, 2);
-        let mut actions = vec![Action::Stay; agents];
-        while !env.is_done() {
-            for (i, a) in actions.iter_mut().enumerate() {
-                let legal = env.legal_actions(i);
-                let choices: Vec<Action> = Action::ALL.iter().copied().filter(|a| legal[*a as usize]).collect();
-                *a = choices[rng.below(choices.len() as u32) as usize];
-            }
-            let step = env.step(&actions);
-            rec.record(&actions, &env, step.team_reward);
-        }
-        let ep = rec.finish(&env);
-        if ep.len() == STEPS as usize && !ep.success {
-            return ep;
-        }
-    }
-    unreachable!()
 }
 
 /// A stage-1 episode of one agent and a few steps: the "I hold v" signal.

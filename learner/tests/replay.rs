@@ -2,39 +2,16 @@
 //! actor renders them: sampled batches must hold exactly those, with the
 //! padding, burn-in and terminal rules of `replay`'s module doc.
 
+#[path = "../../common/tests/support/policy.rs"]
+mod policy;
+
 use std::collections::HashMap;
 
 use cpl_common::episode::{Episode, EpisodeRecorder};
-use cpl_common::grid::UNREACHABLE;
 use cpl_common::obs::STATE_CHANNELS;
 use cpl_common::{Action, AgentIndex, Env, Grid, Instance, ObsLayout, Observer, Rng, WorldSpec};
 use cpl_learner::replay::{Batch, Replay, ReplayError, SampleSpec, Shape};
-
-/// Mostly greedy along shortest paths, sometimes random, always legal.
-fn act(env: &Env, dist: &[Vec<u32>], greed: f64, rng: &mut Rng, actions: &mut [Action]) {
-    for (i, a) in actions.iter_mut().enumerate() {
-        let legal = env.legal_actions(i);
-        let here = env.positions()[i];
-        *a = if rng.unit_f64() < greed {
-            let mut best = (UNREACHABLE, Action::Stay);
-            for action in Action::ALL {
-                if let Some(c) = env.grid().apply(here, action)
-                    && dist[i][c as usize] < best.0
-                {
-                    best = (dist[i][c as usize], action);
-                }
-            }
-            best.1
-        } else {
-            loop {
-                let pick = Action::ALL[rng.below(5) as usize];
-                if legal[pick.index()] {
-                    break pick;
-                }
-            }
-        };
-    }
-}
+use policy::act;
 
 /// An episode, and what its actor saw at every timestep `0..=T`, rendered
 /// during the rollout by the actor's own observer and environment.
