@@ -129,3 +129,33 @@ pub enum Command {
     /// Draw one episode (a map and a result file) as an animated SVG, and optionally PNG stills.
     Render(RenderArgs),
 }
+
+/// What both binaries (`cpl-actor`, `cpl-learner`) do before parsing their
+/// command line: candle's element-wise ops on one thread (rayon's pool is
+/// the one that runs), freed memory kept instead of given back each step,
+/// and logs (`RUST_LOG`, `info` by default) to `writer`, coloured only for
+/// a person at a terminal.
+pub fn init_process<W>(writer: W)
+where
+    W: for<'w> tracing_subscriber::fmt::MakeWriter<'w> + Send + Sync + 'static,
+{
+    cpl_common::nets::single_threaded_candle_pool();
+    cpl_common::nets::keep_freed_memory();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_writer(writer)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .init();
+}
+
+/// A binary's exit: success, or the error's whole chain on stderr and a
+/// failure code.
+pub fn exit_code(result: anyhow::Result<()>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", cpl_common::report::chain(e.as_ref()));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -13,25 +13,9 @@ use cpl_actor::summary::{Reference, summarize, write_summaries};
 use cpl_common::WorldSpec;
 
 fn main() -> ExitCode {
-    cpl_common::nets::single_threaded_candle_pool();
-    cpl_common::nets::keep_freed_memory();
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_writer(std::io::stderr)
-        // Colour codes only for a person at a terminal, not into log files.
-        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
-        .init();
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {}", cpl_common::report::chain(e.as_ref()));
-            ExitCode::FAILURE
-        }
-    }
+    cpl_actor::cli::init_process(std::io::stderr);
+    cpl_actor::cli::exit_code(run(Cli::parse()))
 }
-
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
