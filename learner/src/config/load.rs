@@ -46,9 +46,9 @@ pub const BUILT_IN_NAME: &str = "configs/cpl-8.toml (built in)";
 /// What the main command changes in [`BUILT_IN`]: a quarter-hour job into
 /// the folder README names, with the end-of-run evaluation on 100 worlds.
 /// Stage 1 runs 1,000 episodes instead of 1,500, so stage 2 gets the
-/// minutes: measured once each here, the greedy 8-agent evaluation at the
-/// end solved 53 % (1,000) against 46 % (1,500); docs/learning.md, "The
-/// main command".
+/// minutes: measured here beside another run, the greedy 8-agent
+/// evaluation at the end solved 53 % (1,000) against 46 % (1,500), and 62 %
+/// (1,000) alone; docs/learning.md, "The main command".
 pub const BUILT_IN_SETS: [&str; 4] = [
     "run.time_limit_secs=840",
     "run.out_dir=runs/default",
