@@ -48,7 +48,7 @@ impl Preferences for DistanceOrder {
 }
 
 /// `here` and its free neighbours, in `Action::ALL` order; their count.
-pub(crate) fn candidates(env: &Env, here: Cell, out: &mut [Cell; 5]) -> usize {
+fn candidates(env: &Env, here: Cell, out: &mut [Cell; 5]) -> usize {
     out[0] = here;
     let mut n = 1;
     for c in env.grid().neighbours(here) {
