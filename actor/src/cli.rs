@@ -139,6 +139,8 @@ pub fn init_process<W>(writer: W)
 where
     W: for<'w> tracing_subscriber::fmt::MakeWriter<'w> + Send + Sync + 'static,
 {
+    // Started as a probe of shm services (see probe_main): do that, exit.
+    cpl_common::transport::shm::probe_main();
     cpl_common::nets::single_threaded_candle_pool();
     cpl_common::nets::keep_freed_memory();
     tracing_subscriber::fmt()

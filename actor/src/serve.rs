@@ -131,6 +131,7 @@ fn connect(opts: &ActorOptions, request: JoinRequest, shutdown: &Shutdown) -> Re
         LearnerAddr::Shm { run } => {
             let mut c = ShmActorConfig::new(run.clone());
             c.spool_capacity = opts.spool;
+            c.probe = cpl_common::transport::shm::own_probe();
             let link = ShmActor::connect(c, request, shutdown.clone())
                 .with_context(|| format!("joining run {run:?} over iceoryx2"))?;
             let reply = link.reply().clone();

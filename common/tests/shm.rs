@@ -111,8 +111,13 @@ impl FakeIngest {
         self.log.lock().unwrap()
     }
 
+    /// In increasing order: the server judges batches on several threads,
+    /// so one actor's episodes may be taken out of the order sent.
     fn accepted_seqs(&self, actor: u32) -> Vec<u64> {
-        self.log().accepted.iter().filter(|e| e.origin.actor == actor).map(|e| e.origin.seq).collect()
+        let mut seqs: Vec<u64> =
+            self.log().accepted.iter().filter(|e| e.origin.actor == actor).map(|e| e.origin.seq).collect();
+        seqs.sort_unstable();
+        seqs
     }
 }
 

@@ -13,6 +13,8 @@
 //!   figure quoted is the median over rounds.
 //! - `CPL_BENCH_WINDOW_MS` (default 2000): the ingest measuring window.
 //! - `CPL_BENCH_BROADCASTS` (default 20): broadcasts per broadcast case.
+//! - `CPL_BENCH_SHM_JUDGES` (default one per core): the shm server's
+//!   judge threads ([`ShmConfig::judges`]), 1 for the one-thread baseline.
 //! - `CPL_BENCH_ONLY` (`ingest`, `broadcast` or `bare`): run one part;
 //!   `bare` (only when asked) is the transports alone, shm and gRPC against
 //!   an ingest that only counts, with CPU per episode (getrusage for this
@@ -314,6 +316,7 @@ impl Learner {
                 let mut c = ShmConfig::new(run.clone());
                 c.max_episode_bytes = cfg.transport.max_episode_bytes;
                 c.max_in_flight = c.max_in_flight.max(cfg.transport.spool);
+                c.judges = env_or("CPL_BENCH_SHM_JUDGES", c.judges);
                 let s = ShmServer::start(c, dyn_ingest.clone(), shutdown.clone()).expect("shm start");
                 let p = s.publisher();
                 (None, Some(s), Box::new(p), run.clone())

@@ -85,6 +85,7 @@ impl Endpoints {
             c.max_episode_bytes = cfg.transport.max_episode_bytes;
             c.max_actors = cfg.transport.max_actors;
             c.max_in_flight = c.max_in_flight.max(cfg.transport.spool);
+            c.probe = cpl_common::transport::shm::own_probe();
             let server = ShmServer::start(c, ingest.clone(), shutdown.clone())
                 .with_context(|| format!("serving iceoryx2 actors of run {run:?}"))?;
             tracing::info!(%run, "iceoryx2: actors on this host join with `cpl-actor run --shm {run}`");

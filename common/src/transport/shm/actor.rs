@@ -25,6 +25,10 @@ pub struct ShmActorConfig {
     pub heartbeat: Duration,
     /// A join or heartbeat unanswered this long means the learner is lost.
     pub learner_timeout: Duration,
+    /// The executable to start as a probe of the run's services before this
+    /// actor maps any ([`probe_and_repair`](super::probe_and_repair));
+    /// `None` skips the probe.
+    pub probe: Option<std::path::PathBuf>,
 }
 
 impl ShmActorConfig {
@@ -34,6 +38,7 @@ impl ShmActorConfig {
             spool_capacity: 32,
             heartbeat: Duration::from_millis(500),
             learner_timeout: Duration::from_secs(3),
+            probe: None,
         }
     }
 }
@@ -82,6 +87,11 @@ impl ShmActor {
             max_episode_bytes: AtomicUsize::new(0),
         });
         let closed = |e: super::ShmError| LinkError::Closed(e.to_string());
+        if let Some(exe) = &cfg.probe {
+            // Before the node: creating it cleans up dead nodes, which maps
+            // the services they used.
+            super::probe_and_repair(exe, &cfg.run).map_err(closed)?;
+        }
         let node = create_node(&names, &actor_node_name(request.incarnation)).map_err(closed)?;
         // Rung by the learner (its answers, broadcasts) and by this process.
         let wake_name = names.actor_wake(request.incarnation).map_err(closed)?;

@@ -53,14 +53,15 @@
 //!
 //! | event service | listener | rung by |
 //! | --- | --- | --- |
-//! | `wake/learner` | the learner's thread | every actor after it sends a request; the learner's submit thread after a batch's verdicts; [`ShmPublisher::publish`]; the server's drop |
+//! | `wake/learner` | the learner's thread | every actor after it sends a request; each of the learner's judge threads after a batch's verdicts; [`ShmPublisher::publish`]; the server's drop |
 //! | `wake/cpl-actor-<incarnation>` | that actor's link thread | the learner after answering that actor and after every broadcast; the actor's loop after spooling an episode; the actor's drop |
 //!
 //! A wait's timeout only paces the timers (the learner's node scan, the
 //! actor's heartbeat) and the learner's look at the run's shutdown, which
 //! rings nothing: 100 ms at most ([`WAIT`]), so an idle side wakes ten
-//! times a second. The learner's [`Ingest::submit`] runs on a second
-//! thread so a slow fsync never delays joins and heartbeats. Both sides
+//! times a second. The learner's [`Ingest::submit`] runs on judge threads
+//! (one per core by default), so a slow fsync never delays joins and
+//! heartbeats and several batches are judged at once. Both sides
 //! use the `ipc_threadsafe` service variant so these notifiers can be
 //! shared across threads (iceoryx2's plain `ipc` ports are not `Send`).
 //!
@@ -81,16 +82,18 @@ use iceoryx2::prelude::*;
 
 mod actor;
 mod link;
+mod probe;
 mod server;
 pub mod wire;
 
 pub use actor::{ShmActor, ShmActorConfig};
 pub use iceoryx2::prelude::MessagingPattern;
+pub use probe::{PROBE_ENV, dynamic_segment, own_probe, probe_and_repair, probe_main};
 pub use server::{ShmPublisher, ShmServer};
 
 /// The iceoryx2 service variant both ends use: `ipc` with its ports behind
 /// a mutex, so a [`Wake`] notifier can be shared with the threads that
-/// hand the transport thread work (the ingest's submit thread, the weights
+/// hand the transport thread work (the ingest's judge threads, the weights
 /// publisher, the actor's loop). Same shared memory and files as `ipc`.
 pub(crate) type Svc = ipc_threadsafe::Service;
 
@@ -131,11 +134,21 @@ pub struct ShmConfig {
     /// The weights publisher's first slice size; 0 sizes it from the first
     /// weights. Larger weights later grow it (power of two).
     pub weights_bytes: usize,
+    /// Threads that run [`Ingest::submit`](super::Ingest::submit) on
+    /// batches of received episodes, each batch on one; the learner's
+    /// gate replays every episode through the rules, so with several
+    /// actors one thread was the bound. Default: one per core.
+    pub judges: usize,
+    /// The executable to start as a probe of the run's services before the
+    /// learner maps them ([`probe_and_repair`]); `None` skips the probe.
+    /// The binaries set their own ([`own_probe`]).
+    pub probe: Option<std::path::PathBuf>,
 }
 
 impl ShmConfig {
     pub fn new(run: impl Into<String>) -> ShmConfig {
-        ShmConfig { run: run.into(), max_episode_bytes: 4 << 20, max_actors: 16, max_in_flight: 32, weights_bytes: 0 }
+        let judges = std::thread::available_parallelism().map_or(1, |n| n.get());
+        ShmConfig { run: run.into(), max_episode_bytes: 4 << 20, max_actors: 16, max_in_flight: 32, weights_bytes: 0, judges, probe: None }
     }
 }
 

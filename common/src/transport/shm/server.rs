@@ -1,11 +1,12 @@
 //! The learner's end: one thread owns the iceoryx2 node, answers joins and
 //! heartbeats, receives episodes, publishes weights and watches the node
-//! list; a second thread runs [`Ingest::submit`] on what arrived while the
-//! previous batch was being judged (group commit).
+//! list; [`ShmConfig::judges`] more threads each run [`Ingest::submit`]
+//! on a batch of what arrived, so batches are judged side by side while
+//! new ones gather (group commit within a batch).
 
 use std::collections::HashMap;
 use std::sync::Arc;
-use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::sync::mpsc::{self, Receiver, Sender};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -20,8 +21,8 @@ use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFac
 
 use super::wire::{self, Heartbeat, Joined};
 use super::{
-    LEARNER_NODE, Names, ShmConfig, ShmError, Svc, WAIT, Wake, create_node, open_repairing, ring, scan_nodes,
-    wake_notifier, wake_service,
+    LEARNER_NODE, Names, ShmConfig, ShmError, Svc, WAIT, Wake, create_node, open_repairing, probe_and_repair, ring,
+    scan_nodes, wake_notifier, wake_service,
 };
 use crate::transport::in_process::WeightsSlot;
 use crate::transport::{
@@ -49,10 +50,14 @@ pub struct ShmServer {
 }
 
 impl ShmServer {
-    /// Cleans up what dead processes left, creates the run's services and
-    /// starts serving. Returns once the services exist.
+    /// Probes the run's services if [`ShmConfig::probe`] names a probe,
+    /// cleans up what dead processes left, creates the services and starts
+    /// serving. Returns once the services exist.
     pub fn start(cfg: ShmConfig, ingest: Arc<dyn Ingest>, shutdown: Shutdown) -> Result<ShmServer, ShmError> {
         let names = Names::new(&cfg.run)?;
+        if let Some(exe) = &cfg.probe {
+            probe_and_repair(exe, &cfg.run)?;
+        }
         let stop = Shutdown::new();
         let weights = WeightsSlot::new();
         let (ready_tx, ready_rx) = mpsc::channel();
@@ -186,7 +191,7 @@ struct Serving {
     episodes: Srv,
     heartbeat: Srv,
     publisher: Option<Publisher<Svc, [u8], ()>>,
-    /// What the serving thread waits on: actors, the submit thread and the
+    /// What the serving thread waits on: actors, the judge threads and the
     /// weights publisher ring it.
     listener: Listener<Svc>,
     /// This process's notifier on `listener`'s service.
@@ -200,12 +205,15 @@ struct Serving {
     node: Node<Svc>,
     weights: Arc<WeightsSlot>,
     published: Option<u64>,
-    /// Valid episodes waiting for the submit thread.
+    /// Valid episodes waiting for a judge.
     queued: Batch,
-    /// Requests of the batch the submit thread is judging.
-    judging: Option<Vec<(Option<Active>, u32)>>,
-    to_submit: Sender<Vec<Envelope>>,
-    verdicts: Receiver<Vec<Verdict>>,
+    /// Requests of the batches the judges are working on, by batch number.
+    judging: HashMap<u64, Vec<(Option<Active>, u32)>>,
+    /// Judges not working on a batch.
+    idle: usize,
+    next_batch: u64,
+    to_submit: Sender<(u64, Vec<Envelope>)>,
+    verdicts: Receiver<(u64, Vec<Verdict>)>,
     last_scan: Instant,
     buf: Vec<u8>,
 }
@@ -272,7 +280,7 @@ impl Serving {
                 .open_or_create()
         })
         .map_err(|e| names.err("open the weights service")(&e))?;
-        // Every actor rings it, and so do this process's submit thread and
+        // Every actor rings it, and so do this process's judge threads and
         // weights publisher.
         let wake_service = wake_service(&node, &names, &names.learner_wake, cfg.max_actors + 4)?;
         let listener =
@@ -281,22 +289,29 @@ impl Serving {
             wake_service.notifier_builder().create().map_err(|e| names.err("create the wake-up notifier")(&e))?,
         );
 
-        let (to_submit, batches) = mpsc::channel::<Vec<Envelope>>();
+        let (to_submit, batches) = mpsc::channel::<(u64, Vec<Envelope>)>();
         let (verdict_tx, verdicts) = mpsc::channel();
-        {
-            let (ingest, wake) = (ingest.clone(), wake.clone());
+        let batches = Arc::new(std::sync::Mutex::new(batches));
+        let judges = cfg.judges.max(1);
+        for j in 0..judges {
+            let (ingest, wake, batches, verdict_tx) = (ingest.clone(), wake.clone(), batches.clone(), verdict_tx.clone());
             std::thread::Builder::new()
-                .name(format!("shm-submit-{}", cfg.run))
+                .name(format!("shm-judge-{j}-{}", cfg.run))
                 .spawn(move || {
                     // Ends when the serving thread drops its sender.
-                    for batch in batches {
-                        if verdict_tx.send(ingest.submit(SHM, batch)).is_err() {
+                    loop {
+                        let next = match batches.lock() {
+                            Ok(rx) => rx.recv(),
+                            Err(_) => break,
+                        };
+                        let Ok((n, batch)) = next else { break };
+                        if verdict_tx.send((n, ingest.submit(SHM, batch))).is_err() {
                             break;
                         }
                         ring(&wake);
                     }
                 })
-                .map_err(|e| ShmError::Thread("submit", e))?;
+                .map_err(|e| ShmError::Thread("judge", e))?;
         }
         Ok(Serving {
             cfg,
@@ -316,7 +331,9 @@ impl Serving {
             weights,
             published: None,
             queued: (Vec::new(), Vec::new()),
-            judging: None,
+            judging: HashMap::new(),
+            idle: judges,
+            next_batch: 0,
             to_submit,
             verdicts,
             last_scan: Instant::now(),
@@ -498,35 +515,43 @@ impl Serving {
         any
     }
 
-    /// Hands what is queued to the submit thread if it is idle.
+    /// Hands what is queued to the idle judges, split evenly among them.
     fn dispatch(&mut self) {
-        if self.judging.is_some() || self.queued.0.is_empty() {
-            return;
-        }
-        let (envelopes, requests) = std::mem::take(&mut self.queued);
-        if self.to_submit.send(envelopes).is_ok() {
-            self.judging = Some(requests);
+        while self.idle > 0 && !self.queued.0.is_empty() {
+            let take = self.queued.0.len().div_ceil(self.idle);
+            let envelopes: Vec<Envelope> = self.queued.0.drain(..take).collect();
+            let requests: Vec<_> = self.queued.1.drain(..take).collect();
+            let n = self.next_batch;
+            self.next_batch += 1;
+            if self.to_submit.send((n, envelopes)).is_err() {
+                return;
+            }
+            self.judging.insert(n, requests);
+            self.idle -= 1;
         }
     }
 
     fn collect_verdicts(&mut self) -> bool {
-        let verdicts = match self.verdicts.try_recv() {
-            Ok(v) => v,
-            Err(TryRecvError::Empty | TryRecvError::Disconnected) => return false,
-        };
-        let requests = self.judging.take().unwrap_or_default();
-        if verdicts.len() != requests.len() {
-            tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
+        let mut any = false;
+        while let Ok((n, verdicts)) = self.verdicts.try_recv() {
+            any = true;
+            self.idle += 1;
+            let requests = self.judging.remove(&n).unwrap_or_default();
+            if verdicts.len() != requests.len() {
+                tracing::error!("shm: ingest answered {} verdicts for {} episodes", verdicts.len(), requests.len());
+            }
+            for (i, (req, actor)) in requests.iter().enumerate() {
+                let Some(req) = req else { continue };
+                let v = verdicts
+                    .get(i)
+                    .cloned()
+                    .unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
+                wire::encode_verdict(&v, &mut self.buf);
+                Self::respond(req, &self.buf);
+                self.answered.push(*actor);
+            }
         }
-        for (i, (req, actor)) in requests.iter().enumerate() {
-            let Some(req) = req else { continue };
-            let v =
-                verdicts.get(i).cloned().unwrap_or_else(|| Verdict::rejected(RejectReason::Malformed, "no verdict"));
-            wire::encode_verdict(&v, &mut self.buf);
-            Self::respond(req, &self.buf);
-            self.answered.push(*actor);
-        }
-        true
+        any
     }
 
     /// Lets go of the requests whose client has disconnected (it resends
@@ -535,7 +560,7 @@ impl Serving {
     /// while the ingest is behind would overflow it when many actors
     /// reconnect at once.
     fn release_disconnected(&mut self) {
-        for (req, _) in self.queued.1.iter_mut().chain(self.judging.iter_mut().flatten()) {
+        for (req, _) in self.queued.1.iter_mut().chain(self.judging.values_mut().flatten()) {
             if req.as_ref().is_some_and(|r| !r.is_connected()) {
                 *req = None;
             }
