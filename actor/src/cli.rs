@@ -47,10 +47,14 @@ pub enum Command {
     // number rather than as an unknown flag.
     #[command(allow_negative_numbers = true)]
     Eval {
-        /// random, greedy, pibt, checkpoint:PATH (a learned policy) or guided:PATH (a learned
-        /// policy's preferences inside PIBT).
+        /// random, greedy, pibt, lacam (LaCAM's search, PIBT's order), checkpoint:PATH (a learned
+        /// policy) or guided:PATH (a learned policy's preferences inside PIBT).
         #[arg(long)]
         policy: String,
+        /// How long lacam may search one world, in seconds (default 5, the budget of
+        /// shared/benchmarks/pico-20x20-lacam.csv); a world not solved in time counts as unsolved.
+        #[arg(long, value_name = "SECS")]
+        time_budget: Option<f64>,
         /// Exploration rate of a checkpoint: policy, in [0, 1] (default 0: greedy); for a guided:
         /// policy, how often an agent's preferences are a random order.
         #[arg(long)]

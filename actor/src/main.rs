@@ -28,6 +28,7 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Eval {
             policy,
+            time_budget,
             epsilon,
             guide,
             lstm_reset,
@@ -65,6 +66,16 @@ fn run(cli: Cli) -> Result<()> {
                     "--lstm-reset applies only to checkpoint: and guided: policies (a learned network); {policy} has no memory"
                 );
             }
+            let policy = match time_budget {
+                None => policy,
+                Some(_) if !matches!(policy, PolicySpec::Lacam { .. }) => {
+                    bail!("--time-budget applies only to lacam (a search); {policy} plans step by step")
+                }
+                Some(t) if !(t.is_finite() && t > 0.0 && t <= 3600.0) => {
+                    bail!("--time-budget {t}: expected seconds in (0, 3600]")
+                }
+                Some(t) => policy.with_time_budget(std::time::Duration::from_secs_f64(t)),
+            };
             if guide.is_some() && !matches!(policy, PolicySpec::Guided(_)) {
                 bail!("--guide applies only to guided: policies; {policy} is not guided");
             }

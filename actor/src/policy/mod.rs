@@ -7,6 +7,7 @@
 mod distance;
 mod greedy;
 mod guided;
+mod lacam;
 mod learned;
 pub mod network;
 mod pibt;
@@ -22,6 +23,7 @@ use cpl_common::{Action, Env};
 pub use distance::DistanceTables;
 pub use greedy::Greedy;
 pub use guided::{GuideOrder, Guided};
+pub use lacam::{Lacam, SearchReport};
 pub use learned::{Learned, LearnedError};
 pub use pibt::Pibt;
 pub use random::RandomLegal;
@@ -52,10 +54,13 @@ pub enum PolicySpec {
     Checkpoint(PathBuf),
     /// A learned network's preferences inside PIBT (`guided:PATH`).
     Guided(PathBuf),
+    /// LaCAM's search with PIBT's own order (`lacam`), planning each world
+    /// within `budget`.
+    Lacam { budget: std::time::Duration },
 }
 
 impl PolicySpec {
-    pub const NAMES: &'static str = "random, greedy, pibt, checkpoint:PATH, guided:PATH";
+    pub const NAMES: &'static str = "random, greedy, pibt, lacam, checkpoint:PATH, guided:PATH";
 
     /// The network file of a learned policy.
     pub fn network(&self) -> Option<&std::path::Path> {
@@ -74,7 +79,17 @@ impl PolicySpec {
             PolicySpec::Pibt => Box::new(Pibt::default()),
             PolicySpec::Checkpoint(path) => Box::new(Learned::load(path, learned)?),
             PolicySpec::Guided(path) => Box::new(Guided::load(path, learned)?),
+            PolicySpec::Lacam { budget } => Box::new(Lacam::new(*budget)),
         })
+    }
+
+    /// This spec with a search policy's budget per world set to `budget`
+    /// (the others have none).
+    pub fn with_time_budget(self, budget: std::time::Duration) -> PolicySpec {
+        match self {
+            PolicySpec::Lacam { .. } => PolicySpec::Lacam { budget },
+            other => other,
+        }
     }
 }
 
@@ -123,6 +138,7 @@ impl FromStr for PolicySpec {
             "random" => Ok(PolicySpec::Random),
             "greedy" => Ok(PolicySpec::Greedy),
             "pibt" => Ok(PolicySpec::Pibt),
+            "lacam" => Ok(PolicySpec::Lacam { budget: lacam::DEFAULT_BUDGET }),
             other => match (other.strip_prefix("checkpoint:"), other.strip_prefix("guided:")) {
                 (Some(path), _) if !path.is_empty() => Ok(PolicySpec::Checkpoint(PathBuf::from(path))),
                 (_, Some(path)) if !path.is_empty() => Ok(PolicySpec::Guided(PathBuf::from(path))),
@@ -140,6 +156,7 @@ impl fmt::Display for PolicySpec {
             PolicySpec::Pibt => f.write_str("pibt"),
             PolicySpec::Checkpoint(p) => write!(f, "checkpoint:{}", p.display()),
             PolicySpec::Guided(p) => write!(f, "guided:{}", p.display()),
+            PolicySpec::Lacam { .. } => f.write_str("lacam"),
         }
     }
 }
@@ -150,11 +167,11 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_unknown_is_refused() {
-        for name in ["random", "greedy", "pibt", "checkpoint:models/x.safetensors", "guided:models/x.safetensors"] {
+        for name in ["random", "greedy", "pibt", "lacam", "checkpoint:models/x.safetensors", "guided:models/x.safetensors"] {
             assert_eq!(name.parse::<PolicySpec>().unwrap().to_string(), name);
         }
         let err = "astar".parse::<PolicySpec>().unwrap_err();
-        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, checkpoint:PATH, guided:PATH");
+        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, lacam, checkpoint:PATH, guided:PATH");
         assert!("checkpoint:".parse::<PolicySpec>().is_err());
         assert!("guided:".parse::<PolicySpec>().is_err());
     }

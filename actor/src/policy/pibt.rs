@@ -120,6 +120,71 @@ impl Inheritance {
         }
     }
 
+    /// LaCAM's configuration generator: the next configuration after
+    /// `from` in which each agent of `fixed` goes to its given cell and the
+    /// others decide by priority inheritance in `order`, written into
+    /// `next`. False if the fixed moves collide with each other (two on one
+    /// cell, or two swapping) or leave an agent nowhere to be (a fixed agent
+    /// took its cell and it cannot move). Priorities are the caller's
+    /// (`order`).
+    pub(crate) fn generate(
+        &mut self,
+        env: &Env,
+        from: &[Cell],
+        order: &[u32],
+        fixed: &[(u32, Cell)],
+        prefs: &mut dyn Preferences,
+        next: &mut Vec<Cell>,
+    ) -> bool {
+        let k = from.len();
+        self.from.clear();
+        self.from.extend_from_slice(from);
+        self.to.clear();
+        self.to.resize(k, NONE);
+        for (i, &v) in from.iter().enumerate() {
+            self.occupied_now[v as usize] = i as u32;
+        }
+        let mut ok = true;
+        for &(i, v) in fixed {
+            let j = self.occupied_now[v as usize];
+            if self.occupied_next[v as usize] != NONE || (j != NONE && self.to[j as usize] == from[i as usize]) {
+                ok = false;
+                break;
+            }
+            self.to[i as usize] = v;
+            self.occupied_next[v as usize] = i;
+        }
+        if ok {
+            for &i in order {
+                // Without constraints an agent that can go nowhere stays; here
+                // a fixed agent may have taken its cell, and then it cannot.
+                if self.to[i as usize] == NONE && !self.plan(env, prefs, i as usize) {
+                    ok = false;
+                    break;
+                }
+            }
+        }
+        for i in 0..k {
+            self.occupied_now[self.from[i] as usize] = NONE;
+            if self.to[i] != NONE {
+                self.occupied_next[self.to[i] as usize] = NONE;
+            }
+        }
+        next.clear();
+        next.extend_from_slice(&self.to);
+        ok
+    }
+
+    /// Sizes the cell maps for `env`'s grid, priorities left alone (LaCAM
+    /// keeps its own per configuration).
+    pub(crate) fn size_for(&mut self, env: &Env) {
+        let cells = env.grid().num_cells();
+        self.occupied_now.clear();
+        self.occupied_now.resize(cells, NONE);
+        self.occupied_next.clear();
+        self.occupied_next.resize(cells, NONE);
+    }
+
     /// funcPIBT: finds a next cell for agent `i`; false if it must stay
     /// (after which it has reserved its current cell).
     fn plan(&mut self, env: &Env, prefs: &mut dyn Preferences, i: usize) -> bool {
