@@ -209,6 +209,34 @@ fn pibt_and_greedy_on_the_shared_benchmark() {
     }
 }
 
+/// LaCAM, the complete search baseline, against the reference file beside
+/// the set (LaCAM, 5 s a world): within 3 points of its SR in every 8- and
+/// 16-agent cell even at a 1 s budget, and collision-free by the
+/// independent checker. (At 5 s, all 16 cells are within 3 points:
+/// docs/baselines.md.) Misused budgets are refused.
+#[test]
+fn lacam_matches_the_reference_file() {
+    let bench = shared_benchmarks();
+    let instances = bench.join("pico-20x20");
+    let reference = bench.join("pico-20x20-lacam.csv");
+    let out = tmp("pico-lacam");
+    let args = ["eval", "--policy", "lacam", "--time-budget", "1", "--agents", "8", "--agents", "16"];
+    ok(&[&args[..], &["--instances", s(&instances), "--out", s(&out), "--reference", s(&reference), "--quiet"]].concat());
+    assert_eq!(check(&instances, &out, &[]), "checked 800 files: 0 violations");
+    let cells = summary(&out);
+    assert_eq!(cells.len(), 8);
+    for (agents, density, v) in &cells {
+        // SR, and the reference's (after MS, CR, TM, SoC and its instances).
+        let (sr, reference_sr) = (v[3], v[9]);
+        assert!(sr >= reference_sr - 3.0, "lacam SR {sr} at {agents} agents, {density}: the reference has {reference_sr}");
+        assert_eq!(v[1], 0.0, "LaCAM's plans are collision-free, so CA must be 0");
+    }
+    let e = fails(&["eval", "--policy", "pibt", "--time-budget", "1", "--instances", s(&instances), "--out", s(&tmp("x"))]);
+    assert!(e.contains("--time-budget applies only to lacam"), "{e}");
+    let e = fails(&["eval", "--policy", "lacam", "--time-budget", "0", "--instances", s(&instances), "--out", s(&tmp("y"))]);
+    assert!(e.contains("--time-budget 0: expected seconds in (0, 3600]"), "{e}");
+}
+
 #[test]
 fn checker_self_tests_pass() {
     // The checker is only worth trusting if it flags what it should.
