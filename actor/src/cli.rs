@@ -48,10 +48,11 @@ pub enum Command {
     #[command(allow_negative_numbers = true)]
     Eval {
         /// random, greedy, pibt, lacam (LaCAM's search, PIBT's order), checkpoint:PATH (a learned
-        /// policy) or guided:PATH (a learned policy's preferences inside PIBT).
+        /// policy), guided:PATH (a learned policy's preferences inside PIBT) or guided-lacam:PATH
+        /// (LaCAM with guided PIBT generating its configurations).
         #[arg(long)]
         policy: String,
-        /// How long lacam may search one world, in seconds (default 5, the budget of
+        /// How long lacam or guided-lacam: may search one world, in seconds (default 5, the budget of
         /// shared/benchmarks/pico-20x20-lacam.csv); a world not solved in time counts as unsolved.
         #[arg(long, value_name = "SECS")]
         time_budget: Option<f64>,
@@ -59,10 +60,11 @@ pub enum Command {
         /// policy, how often an agent's preferences are a random order.
         #[arg(long)]
         epsilon: Option<f64>,
-        /// How a guided: policy orders an agent's next cells: margin[=M] (by Q-value, but the cells
-        /// within M of the best in PIBT's order; the default, M = 5), q (by Q-value alone),
+        /// How a guided: or guided-lacam: policy orders an agent's next cells: margin[=M] (by Q-value,
+        /// but the cells within M of the best in PIBT's order; guided:'s default, M = 5), q (by Q-value
+        /// alone),
         /// q-dist[=TIE] (Q minus TIE times the distance to the goal; 0.01), dist-q (PIBT's order,
-        /// Q-values breaking its ties).
+        /// Q-values breaking its ties; guided-lacam:'s default).
         #[arg(long, value_name = "ORDER")]
         guide: Option<crate::policy::GuideOrder>,
         /// Start a checkpoint: policy's LSTM states afresh every N steps

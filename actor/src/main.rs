@@ -61,6 +61,9 @@ fn run(cli: Cli) -> Result<()> {
                 Some(e) if !(0.0..=1.0).contains(&e) => bail!("--epsilon {e}: expected a number in [0, 1]"),
                 Some(e) => e,
             };
+            if lstm_reset.is_some() && matches!(policy, PolicySpec::GuidedLacam { .. }) {
+                bail!("--lstm-reset applies only to checkpoint: and guided: policies; guided-lacam: carries one state per configuration");
+            }
             if lstm_reset.is_some() && policy.network().is_none() {
                 bail!(
                     "--lstm-reset applies only to checkpoint: and guided: policies (a learned network); {policy} has no memory"
@@ -68,16 +71,16 @@ fn run(cli: Cli) -> Result<()> {
             }
             let policy = match time_budget {
                 None => policy,
-                Some(_) if !matches!(policy, PolicySpec::Lacam { .. }) => {
-                    bail!("--time-budget applies only to lacam (a search); {policy} plans step by step")
+                Some(_) if !matches!(policy, PolicySpec::Lacam { .. } | PolicySpec::GuidedLacam { .. }) => {
+                    bail!("--time-budget applies only to lacam and guided-lacam: (a search); {policy} plans step by step")
                 }
                 Some(t) if !(t.is_finite() && t > 0.0 && t <= 3600.0) => {
                     bail!("--time-budget {t}: expected seconds in (0, 3600]")
                 }
                 Some(t) => policy.with_time_budget(std::time::Duration::from_secs_f64(t)),
             };
-            if guide.is_some() && !matches!(policy, PolicySpec::Guided(_)) {
-                bail!("--guide applies only to guided: policies; {policy} is not guided");
+            if guide.is_some() && !matches!(policy, PolicySpec::Guided(_) | PolicySpec::GuidedLacam { .. }) {
+                bail!("--guide applies only to guided: and guided-lacam: policies; {policy} is not guided");
             }
             if unstick.is_some() && !matches!(policy, PolicySpec::Checkpoint(_)) {
                 bail!("--unstick applies only to checkpoint: policies (a learned network); {policy} has its own rules");
@@ -94,7 +97,7 @@ fn run(cli: Cli) -> Result<()> {
                 tracing::warn!("skipping an invalid instance: {e}");
             }
             tracing::info!(instances = selection.instances.len(), policy = %policy, "evaluating");
-            let guide = guide.unwrap_or_default();
+            let guide = guide.unwrap_or(policy.default_guide());
             let learned = LearnedOptions { epsilon, lstm_reset, unstick, yield_after, yield_radius, guide };
             let opts = EvalOptions { policy: policy.clone(), max_steps, seed, learned, progress: !quiet, vertex_rule };
             let started = std::time::Instant::now();

@@ -213,7 +213,8 @@ impl Episode {
         let spec: PolicySpec = solver.parse().map_err(|e| fail(format!("solver={solver}: {e}")))?;
         let seed_text = self.get("seed").ok_or_else(|| fail("the result file has no seed= to replay with".into()))?;
         let seed: u64 = seed_text.trim().parse().map_err(|_| fail(format!("seed={seed_text}: not a whole number")))?;
-        let mut policy = spec.build(crate::policy::LearnedOptions::default()).map_err(|e| fail(format!("solver={solver}: {e}")))?;
+        let opts = crate::policy::LearnedOptions { guide: spec.default_guide(), ..Default::default() };
+        let mut policy = spec.build(opts).map_err(|e| fail(format!("solver={solver}: {e}")))?;
         if let Some(max) = policy.max_agents().filter(|&max| max < self.agents()) {
             let agents = self.agents();
             return Err(fail(format!("{solver} drives teams of at most {max} agents; the episode has {agents}")));

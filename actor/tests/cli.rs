@@ -232,7 +232,7 @@ fn lacam_matches_the_reference_file() {
         assert_eq!(v[1], 0.0, "LaCAM's plans are collision-free, so CA must be 0");
     }
     let e = fails(&["eval", "--policy", "pibt", "--time-budget", "1", "--instances", s(&instances), "--out", s(&tmp("x"))]);
-    assert!(e.contains("--time-budget applies only to lacam"), "{e}");
+    assert!(e.contains("--time-budget applies only to lacam and guided-lacam:"), "{e}");
     let e = fails(&["eval", "--policy", "lacam", "--time-budget", "0", "--instances", s(&instances), "--out", s(&tmp("y"))]);
     assert!(e.contains("--time-budget 0: expected seconds in (0, 3600]"), "{e}");
 }

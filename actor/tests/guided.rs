@@ -107,18 +107,21 @@ fn guided_play_is_conflict_free_at_every_team_size_and_repeatable() {
     }
 }
 
-/// A guided policy whose network is narrower than the team is refused
-/// before any episode with the greedy policy's words: the model, its
-/// widest team and the world it cannot drive.
+/// A guided policy (guided play or guided LaCAM) whose network is narrower
+/// than the team is refused before any episode with the greedy policy's
+/// words: the model, its widest team and the world it cannot drive.
 #[test]
 fn a_guided_network_refuses_a_team_wider_than_it_was_built_for() {
     let worlds = tmp("guided-too-wide-worlds");
     ok(&["generate", "--agents", "16", "--density", "0.1", "--count", "2", "--seed", "1", "--out", s(&worlds)]);
     let model = repo().join("models/cpl-8.safetensors");
-    let out = tmp("guided-too-wide");
-    let err = fails(&["eval", "--policy", &format!("guided:{}", s(&model)), "--instances", s(&worlds), "--out", s(&out), "--quiet"]);
-    assert!(err.contains(s(&model)) && err.contains("at most 8 agents") && err.contains("has 16"), "{err}");
-    assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "nothing written: {err}");
+    for kind in ["guided", "guided-lacam"] {
+        let out = tmp(&format!("{kind}-too-wide"));
+        let policy = format!("{kind}:{}", s(&model));
+        let err = fails(&["eval", "--policy", &policy, "--instances", s(&worlds), "--out", s(&out), "--quiet"]);
+        assert!(err.contains(s(&model)) && err.contains("at most 8 agents") && err.contains("has 16"), "{err}");
+        assert_eq!(std::fs::read_dir(&out).unwrap().count(), 0, "nothing written: {err}");
+    }
 }
 
 /// The guide orders are checked, and `--guide` applies only to guided play.
@@ -136,5 +139,34 @@ fn guide_flags_are_checked() {
     let err = run(&format!("guided:{model}"), "margin=-2");
     assert!(err.contains("'-2' is not a finite number >= 0"), "{err}");
     let err = run("pibt", "q");
-    assert!(err.contains("--guide applies only to guided: policies"), "{err}");
+    assert!(err.contains("--guide applies only to guided: and guided-lacam: policies"), "{err}");
+}
+
+/// Guided LaCAM (`guided-lacam:PATH`, the network's preferences inside
+/// LaCAM's configuration generator): on 80 generated worlds a team size
+/// (the shipped 8- and 16-agent networks) it solves nearly every world
+/// plain LaCAM solves, with no conflict the checker can find, and the same
+/// seed gives the same result files.
+#[test]
+fn guided_lacam_solves_about_what_lacam_solves_without_conflicts_and_repeatably() {
+    for (agents, model) in [("8", "models/cpl-8.safetensors"), ("16", "models/cpl-16.safetensors")] {
+        let worlds = tmp(&format!("gl-worlds-{agents}"));
+        for density in ["0", "0.1", "0.2", "0.3"] {
+            ok(&["generate", "--agents", agents, "--density", density, "--count", "20", "--seed", "9191", "--out", s(&worlds)]);
+        }
+        let policy = format!("guided-lacam:{}", s(&repo().join(model)));
+        let (lacam, a, b) = (tmp(&format!("gl-lacam-{agents}")), tmp(&format!("gl-{agents}-a")), tmp(&format!("gl-{agents}-b")));
+        ok(&["eval", "--policy", "lacam", "--instances", s(&worlds), "--seed", "3", "--out", s(&lacam), "--quiet"]);
+        for out in [&a, &b] {
+            ok(&["eval", "--policy", &policy, "--instances", s(&worlds), "--seed", "3", "--out", s(out), "--quiet"]);
+        }
+        assert_eq!(check(&worlds, &a), "checked 80 files: 0 violations", "{agents} agents");
+        // Within the same 5 s a forward pass costs what thousands of PIBT
+        // orders do, so a hard world LaCAM solves late may be left unsolved
+        // (docs/baselines.md); more than two would be a regression.
+        let count = |dir: &Path| results_without_timing(dir).iter().filter(|(name, _)| solved(&dir.join(name))).count();
+        let (by_lacam, by_guided) = (count(&lacam), count(&a));
+        assert!(by_guided + 2 >= by_lacam, "{agents} agents: guided-lacam solved {by_guided}, lacam {by_lacam}");
+        assert_eq!(results_without_timing(&a), results_without_timing(&b), "{agents} agents: the same seed gave other result files");
+    }
 }

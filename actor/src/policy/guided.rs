@@ -94,30 +94,35 @@ impl fmt::Display for GuideOrder {
     }
 }
 
-/// The network's preferences, for [`Inheritance`].
-struct QOrder {
-    /// Q-values of this step, `Action::COUNT` per agent.
-    q: Vec<f32>,
-    dist: DistanceTables,
+/// The network's preferences, for [`Inheritance`] (guided play, and guided
+/// LaCAM's configuration generator).
+pub(crate) struct QOrder {
+    /// Q-values at the configuration being planned from, `Action::COUNT`
+    /// per agent.
+    pub(crate) q: Vec<f32>,
+    pub(crate) dist: DistanceTables,
     order: GuideOrder,
     /// Probability that an agent's preferences are a random order instead.
     epsilon: f64,
-    rng: Rng,
+    pub(crate) rng: Rng,
+}
+
+impl QOrder {
+    pub(crate) fn new(opts: &LearnedOptions) -> QOrder {
+        QOrder { q: Vec::new(), dist: DistanceTables::default(), order: opts.guide, epsilon: opts.epsilon, rng: Rng::new(0) }
+    }
 }
 
 impl Preferences for QOrder {
     fn order(&mut self, env: &Env, i: usize, here: Cell, out: &mut [Cell; 5]) -> usize {
         let grid = env.grid();
-        let legal = env.legal_actions(i);
         let q = &self.q[i * Action::COUNT..(i + 1) * Action::COUNT];
         let table = self.dist.table(i);
-        // (cell, score) for every legal action; staying is always legal.
+        // (cell, score) for every legal action (one that stays on the grid
+        // and off obstacles, from `here`); staying is always legal.
         let mut scored = [(0 as Cell, 0f32); 5];
         let mut n = 0;
         for a in Action::ALL {
-            if !legal[a.index()] {
-                continue;
-            }
             let Some(c) = grid.apply(here, a) else { continue };
             let score = match self.order {
                 GuideOrder::QDist { tie } => q[a.index()] - tie * table[c as usize] as f32,
@@ -162,14 +167,7 @@ pub struct Guided {
 impl Guided {
     pub fn load(path: &Path, opts: LearnedOptions) -> Result<Guided, LearnedError> {
         let (driver, index) = load_network(path, opts)?;
-        let prefs = QOrder {
-            q: Vec::new(),
-            dist: DistanceTables::default(),
-            order: opts.guide,
-            epsilon: opts.epsilon,
-            rng: Rng::new(0),
-        };
-        Ok(Guided { driver, index, prefs, core: Inheritance::default() })
+        Ok(Guided { driver, index, prefs: QOrder::new(&opts), core: Inheritance::default() })
     }
 }
 

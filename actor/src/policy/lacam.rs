@@ -15,6 +15,16 @@
 //!   constraint trees eventually enumerate every successor, the search is
 //!   complete: given time, it finds a solution whenever one exists.
 //!
+//! Guided LaCAM (`guided-lacam:PATH`) generates configurations with guided
+//! PIBT instead: at each configuration it expands, every agent's network
+//! runs on its own view of that configuration (its LSTM state the one it
+//! had at the parent configuration), and its Q-values order its next
+//! cells ([`QOrder`], the `--guide` orders of guided play). A forward pass
+//! costs milliseconds where PIBT's own order costs microseconds, so once
+//! the network has seen [`NET_AGENT_STEPS`] agent observations the
+//! configurations expanded from then on use PIBT's order: the search stays
+//! complete and keeps most of its speed on the hard worlds.
+//!
 //! The policy plans the whole solution when an episode starts, within its
 //! time budget, then plays it. A search that runs out of time or space
 //! plays nothing (every agent stays), so the world counts as unsolved, as
@@ -23,13 +33,31 @@
 use std::collections::{HashMap, VecDeque};
 use std::time::{Duration, Instant};
 
-use cpl_common::{Action, Cell, Env, Rng};
+use std::path::Path;
 
-use super::pibt::{DistanceOrder, Inheritance};
-use super::{DistanceTables, Policy};
+use cpl_common::nets::LstmState;
+use cpl_common::{Action, AgentIndex, Cell, Env, Rng};
+
+use super::guided::{GuideOrder, QOrder};
+use super::learned::load_network;
+use super::network::NetworkDriver;
+use super::pibt::{DistanceOrder, Inheritance, Preferences};
+use super::{DistanceTables, LearnedError, LearnedOptions, Policy};
 
 /// The reference's budget per world.
 pub const DEFAULT_BUDGET: Duration = Duration::from_secs(5);
+
+/// How many agent observations guided LaCAM puts through the network per
+/// world: 25,000 / team size configurations (3,125 at 8 agents, 390 at
+/// 64), about half of a 5 s budget on this machine. A count, not a time,
+/// so the same seed gives the same plan however busy the machine is.
+pub const NET_AGENT_STEPS: usize = 25_000;
+
+/// Guided LaCAM's order when none is named, chosen on the validation
+/// worlds (docs/baselines.md, "Guided LaCAM"): `dist-q`, PIBT's order with
+/// the network breaking its ties. In guided play a deterministic order can
+/// cycle; here the search's revisits break the cycle.
+pub const GUIDED_LACAM_ORDER: GuideOrder = GuideOrder::DistQ;
 
 const NONE: u32 = u32::MAX;
 
@@ -42,6 +70,14 @@ struct Node {
     order: Vec<u32>,
     /// Constraint sets still to try, as indices into [`Search::constraints`].
     tree: VecDeque<u32>,
+    /// Guided: which agents have stood on their goals (the observation's
+    /// `arrived`), the LSTM states the network starts from here (`None`
+    /// once the network's share is spent), and, once expanded, the
+    /// Q-values here and the states after them.
+    arrived: Vec<bool>,
+    state: Option<LstmState>,
+    q: Vec<f32>,
+    state_after: Option<LstmState>,
 }
 
 /// A constraint set, as a chain: the agent `who` goes to `to`, and so do
@@ -63,10 +99,17 @@ pub struct SearchReport {
     pub elapsed: Duration,
 }
 
-#[derive(Debug)]
+/// Guided LaCAM's network and preferences.
+struct NetGuide {
+    driver: NetworkDriver,
+    index: AgentIndex,
+    prefs: QOrder,
+}
+
 pub struct Lacam {
     budget: Duration,
     prefs: DistanceOrder,
+    guide: Option<NetGuide>,
     core: Inheritance,
     /// The plan being played: configurations from the starts to the goals.
     plan: Vec<Vec<Cell>>,
@@ -79,11 +122,22 @@ impl Lacam {
         Lacam {
             budget,
             prefs: DistanceOrder { dist: DistanceTables::default(), rng: Rng::new(0) },
+            guide: None,
             core: Inheritance::default(),
             plan: Vec::new(),
             t: 0,
             report: SearchReport::default(),
         }
+    }
+
+    /// Guided LaCAM with the network at `path` (`guided-lacam:PATH`);
+    /// `opts.guide` and `opts.epsilon` shape its preferences as in guided
+    /// play.
+    pub fn guided(path: &Path, opts: LearnedOptions, budget: Duration) -> Result<Lacam, LearnedError> {
+        let (driver, index) = load_network(path, opts)?;
+        let mut lacam = Lacam::new(budget);
+        lacam.guide = Some(NetGuide { driver, index, prefs: QOrder::new(&opts) });
+        Ok(lacam)
     }
 
     /// The last search's outcome.
@@ -99,7 +153,13 @@ impl Lacam {
         let dist = &self.prefs.dist;
         let start = env.positions().to_vec();
         let priority: Vec<f64> = start.iter().enumerate().map(|(i, &s)| dist.get(i, s) as f64 / cells).collect();
-        let root = Search::node(start, NONE, priority);
+        let mut root = Search::node(start, NONE, priority);
+        root.arrived = env.arrived().to_vec();
+        if let Some(g) = &self.guide {
+            root.state = Some(g.driver.initial_state(env.num_agents()).expect("an LSTM state for a validated team"));
+        }
+        let mut net_left = NET_AGENT_STEPS / env.num_agents().max(1);
+        let stopped = vec![false; env.num_agents()];
         let mut s = Search { nodes: vec![root], constraints: Vec::new(), explored: HashMap::new() };
         s.explored.insert(s.nodes[0].config.clone(), 0);
         s.constraints.push(Constraint { parent: NONE, who: NONE, to: 0, depth: 0 });
@@ -147,8 +207,29 @@ impl Lacam {
                 k = cc.parent;
             }
             fixed.reverse();
+            let node = &mut s.nodes[n as usize];
+            if let Some(g) = &mut self.guide
+                && node.q.is_empty()
+                && net_left > 0
+                && let Some(state) = &node.state
+            {
+                net_left -= 1;
+                let after = g
+                    .driver
+                    .step_at(&node.config, goals, &node.arrived, &stopped, g.index, state)
+                    .expect("network step on validated shapes");
+                node.q = g.driver.last_q().to_vec();
+                node.state_after = Some(after);
+            }
             let node = &s.nodes[n as usize];
-            if !self.core.generate(env, &node.config, &node.order, &fixed, &mut self.prefs, &mut next) {
+            let prefs: &mut dyn Preferences = match &mut self.guide {
+                Some(g) if !node.q.is_empty() => {
+                    g.prefs.q.clone_from(&node.q);
+                    &mut g.prefs
+                }
+                _ => &mut self.prefs,
+            };
+            if !self.core.generate(env, &node.config, &node.order, &fixed, prefs, &mut next) {
                 continue;
             }
             match s.explored.get(&next) {
@@ -160,8 +241,12 @@ impl Lacam {
                         .enumerate()
                         .map(|(i, &p)| if next[i] == goals[i] { p - p.floor() } else { p + 1.0 })
                         .collect();
+                    let arrived = node.arrived.iter().zip(next.iter().zip(goals)).map(|(&a, (c, g))| a || c == g).collect();
+                    let state = node.state_after.clone();
                     let id = s.nodes.len() as u32;
                     let mut child = Search::node(next.clone(), n, priority);
+                    child.arrived = arrived;
+                    child.state = state;
                     child.tree.push_back(0);
                     s.nodes.push(child);
                     s.explored.insert(next.clone(), id);
@@ -193,7 +278,7 @@ impl Search {
         let mut order: Vec<u32> = (0..config.len() as u32).collect();
         // Stable: equal priorities keep index order.
         order.sort_by(|&a, &b| priority[b as usize].total_cmp(&priority[a as usize]));
-        Node { config, parent, priority, order, tree: VecDeque::new() }
+        Node { config, parent, priority, order, tree: VecDeque::new(), arrived: Vec::new(), state: None, q: Vec::new(), state_after: None }
     }
 }
 
@@ -201,6 +286,12 @@ impl Policy for Lacam {
     fn reset(&mut self, env: &Env, seed: u64) {
         self.prefs.dist.reset(env);
         self.prefs.rng = Rng::new(seed);
+        if let Some(g) = &mut self.guide {
+            g.prefs.dist.reset(env);
+            g.prefs.rng = Rng::new(seed);
+            // The harness checks team sizes before running (see `eval`).
+            g.driver.reset(env).expect("observer for a validated instance");
+        }
         self.core.size_for(env);
         self.plan = self.search(env).unwrap_or_default();
         self.t = 0;
@@ -218,6 +309,11 @@ impl Policy for Lacam {
             }
             _ => actions.fill(Action::Stay),
         }
+    }
+
+    /// Guided: the widest team the network's one-hot index admits.
+    fn max_agents(&self) -> Option<usize> {
+        self.guide.as_ref().map(|g| g.driver.layout().index_width)
     }
 }
 

@@ -23,7 +23,7 @@ use cpl_common::{Action, Env};
 pub use distance::DistanceTables;
 pub use greedy::Greedy;
 pub use guided::{GuideOrder, Guided};
-pub use lacam::{Lacam, SearchReport};
+pub use lacam::{GUIDED_LACAM_ORDER, Lacam, SearchReport};
 pub use learned::{Learned, LearnedError};
 pub use pibt::Pibt;
 pub use random::RandomLegal;
@@ -57,15 +57,18 @@ pub enum PolicySpec {
     /// LaCAM's search with PIBT's own order (`lacam`), planning each world
     /// within `budget`.
     Lacam { budget: std::time::Duration },
+    /// LaCAM with guided PIBT as its configuration generator
+    /// (`guided-lacam:PATH`).
+    GuidedLacam { path: PathBuf, budget: std::time::Duration },
 }
 
 impl PolicySpec {
-    pub const NAMES: &'static str = "random, greedy, pibt, lacam, checkpoint:PATH, guided:PATH";
+    pub const NAMES: &'static str = "random, greedy, pibt, lacam, checkpoint:PATH, guided:PATH, guided-lacam:PATH";
 
     /// The network file of a learned policy.
     pub fn network(&self) -> Option<&std::path::Path> {
         match self {
-            PolicySpec::Checkpoint(p) | PolicySpec::Guided(p) => Some(p),
+            PolicySpec::Checkpoint(p) | PolicySpec::Guided(p) | PolicySpec::GuidedLacam { path: p, .. } => Some(p),
             _ => None,
         }
     }
@@ -80,7 +83,18 @@ impl PolicySpec {
             PolicySpec::Checkpoint(path) => Box::new(Learned::load(path, learned)?),
             PolicySpec::Guided(path) => Box::new(Guided::load(path, learned)?),
             PolicySpec::Lacam { budget } => Box::new(Lacam::new(*budget)),
+            PolicySpec::GuidedLacam { path, budget } => Box::new(Lacam::guided(path, learned, *budget)?),
         })
+    }
+
+    /// The guide order this policy plays with when none is named: guided
+    /// LaCAM's ([`GUIDED_LACAM_ORDER`]) or guided play's ([`GuideOrder`]'s
+    /// default).
+    pub fn default_guide(&self) -> GuideOrder {
+        match self {
+            PolicySpec::GuidedLacam { .. } => GUIDED_LACAM_ORDER,
+            _ => GuideOrder::default(),
+        }
     }
 
     /// This spec with a search policy's budget per world set to `budget`
@@ -88,6 +102,7 @@ impl PolicySpec {
     pub fn with_time_budget(self, budget: std::time::Duration) -> PolicySpec {
         match self {
             PolicySpec::Lacam { .. } => PolicySpec::Lacam { budget },
+            PolicySpec::GuidedLacam { path, .. } => PolicySpec::GuidedLacam { path, budget },
             other => other,
         }
     }
@@ -139,9 +154,12 @@ impl FromStr for PolicySpec {
             "greedy" => Ok(PolicySpec::Greedy),
             "pibt" => Ok(PolicySpec::Pibt),
             "lacam" => Ok(PolicySpec::Lacam { budget: lacam::DEFAULT_BUDGET }),
-            other => match (other.strip_prefix("checkpoint:"), other.strip_prefix("guided:")) {
-                (Some(path), _) if !path.is_empty() => Ok(PolicySpec::Checkpoint(PathBuf::from(path))),
-                (_, Some(path)) if !path.is_empty() => Ok(PolicySpec::Guided(PathBuf::from(path))),
+            other => match (other.strip_prefix("checkpoint:"), other.strip_prefix("guided:"), other.strip_prefix("guided-lacam:")) {
+                (Some(path), _, _) if !path.is_empty() => Ok(PolicySpec::Checkpoint(PathBuf::from(path))),
+                (_, Some(path), _) if !path.is_empty() => Ok(PolicySpec::Guided(PathBuf::from(path))),
+                (_, _, Some(path)) if !path.is_empty() => {
+                    Ok(PolicySpec::GuidedLacam { path: PathBuf::from(path), budget: lacam::DEFAULT_BUDGET })
+                }
                 _ => Err(UnknownPolicy(other.to_string())),
             },
         }
@@ -157,6 +175,7 @@ impl fmt::Display for PolicySpec {
             PolicySpec::Checkpoint(p) => write!(f, "checkpoint:{}", p.display()),
             PolicySpec::Guided(p) => write!(f, "guided:{}", p.display()),
             PolicySpec::Lacam { .. } => f.write_str("lacam"),
+            PolicySpec::GuidedLacam { path, .. } => write!(f, "guided-lacam:{}", path.display()),
         }
     }
 }
@@ -167,11 +186,11 @@ mod tests {
 
     #[test]
     fn names_round_trip_and_unknown_is_refused() {
-        for name in ["random", "greedy", "pibt", "lacam", "checkpoint:models/x.safetensors", "guided:models/x.safetensors"] {
+        for name in ["random", "greedy", "pibt", "lacam", "checkpoint:models/x.safetensors", "guided:models/x.safetensors", "guided-lacam:models/x.safetensors"] {
             assert_eq!(name.parse::<PolicySpec>().unwrap().to_string(), name);
         }
         let err = "astar".parse::<PolicySpec>().unwrap_err();
-        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, lacam, checkpoint:PATH, guided:PATH");
+        assert_eq!(err.to_string(), "unknown policy 'astar': expected one of random, greedy, pibt, lacam, checkpoint:PATH, guided:PATH, guided-lacam:PATH");
         assert!("checkpoint:".parse::<PolicySpec>().is_err());
         assert!("guided:".parse::<PolicySpec>().is_err());
     }

@@ -91,23 +91,55 @@ impl NetworkDriver {
             self.state = Some(self.net.initial_state(k, &self.device)?);
         }
         self.steps += 1;
+        self.stopped.clear();
+        self.stopped.extend(env.outcomes().iter().map(|o| o.stopped()));
+        let stopped = std::mem::take(&mut self.stopped);
+        let state = self.state.take().expect("reset before q_values");
+        let stepped = self.step_at(env.positions(), env.goals(), env.arrived(), &stopped, index, &state);
+        self.stopped = stopped;
+        let next = stepped?;
+        self.state = Some(next);
+        Ok(&self.q)
+    }
+
+    /// A fresh LSTM state for `agents` agents.
+    pub fn initial_state(&self, agents: usize) -> Result<LstmState, NetworkError> {
+        Ok(self.net.initial_state(agents, &self.device)?)
+    }
+
+    /// Q-values of every agent at any configuration (`positions`, with
+    /// `arrived` and `stopped` as the environment would have them), from
+    /// the LSTM states `state`: into [`NetworkDriver::last_q`], and the
+    /// states after this step returned. The episode's own state is not
+    /// touched: a search keeps one per configuration it expands.
+    pub fn step_at(
+        &mut self,
+        positions: &[cpl_common::Cell],
+        goals: &[cpl_common::Cell],
+        arrived: &[bool],
+        stopped: &[bool],
+        index: AgentIndex,
+        state: &LstmState,
+    ) -> Result<LstmState, NetworkError> {
+        let k = positions.len();
         let lay = self.layout;
         self.windows.resize(k * lay.window_len(), 0.0);
         self.vectors.resize(k * lay.vector_len(), 0.0);
-        let observer = self.observer.as_mut().expect("reset before q_values");
-        observer.encode(env.positions(), env.goals(), env.arrived(), index, &mut self.windows, &mut self.vectors)?;
+        let observer = self.observer.as_mut().expect("reset before a step");
+        observer.encode(positions, goals, arrived, index, &mut self.windows, &mut self.vectors)?;
         if lay.stopped_vector {
-            self.stopped.clear();
-            self.stopped.extend(env.outcomes().iter().map(|o| o.stopped()));
-            observer.encode_stopped(&self.stopped, &mut self.vectors)?;
+            observer.encode_stopped(stopped, &mut self.vectors)?;
         }
         let w = Tensor::from_slice(&self.windows, (k, lay.channels(), lay.fov, lay.fov), &self.device)?;
         let v = Tensor::from_slice(&self.vectors, (k, lay.vector_len()), &self.device)?;
-        let state = self.state.as_ref().expect("reset before q_values");
         let (q, next) = self.net.step(&w, &v, state)?;
-        self.state = Some(next);
         self.q = q.flatten_all()?.to_vec1::<f32>()?;
-        Ok(&self.q)
+        Ok(next)
+    }
+
+    /// The Q-values of the last step, `Action::COUNT` per agent.
+    pub fn last_q(&self) -> &[f32] {
+        &self.q
     }
 }
 
