@@ -511,41 +511,60 @@ fn damaged_iceoryx2_service_files_are_removed_at_start_and_reported() {
 /// Garbage in a service's dynamic segment (the shared memory iceoryx2 maps
 /// and trusts; it crashed both sides with SIGSEGV): the learner's probe, a
 /// child that opens the services first, crashes in its place, and the
-/// learner removes the damaged service's files, names them, and serves; an
-/// actor joins over shared memory and delivers. Every process of the first
-/// session is SIGKILLed, so nothing cleans up the segment before the damage.
+/// learner removes the damaged services' files, names them, and serves; an
+/// actor joins over shared memory and delivers. Then the actor's side: an
+/// actor started first beside a damaged episodes service reports and
+/// removes it, and delivers once a learner comes.
+///
+/// No dead node may point at a damaged segment while it exists: every
+/// iceoryx2 process on the host removes dead nodes from their services,
+/// which maps the segment, so other tests' processes would crash. So the
+/// segment outlives its learner by a frozen actor (SIGSTOP) that keeps the
+/// services open, and the learner stops with SIGTERM; the frozen actor is
+/// killed only after the repair has removed the damaged files.
 #[test]
 fn a_damaged_dynamic_segment_is_found_by_a_probe_and_the_services_made_anew() {
     use cpl_common::transport::shm::{MessagingPattern, dynamic_segment};
     let root = tmp("damaged-segment");
     let shm = shm_name("damaged-segment");
+    let signal = |p: &Proc, sig| unsafe { libc::kill(p.child.id() as i32, sig) };
+    // Stops `learner` with SIGTERM while `holder`, frozen, keeps the
+    // services, then writes garbage past the version stamp of `service`'s
+    // dynamic segment, which it returns.
+    let damage = |learner: &mut Proc, holder: &Proc, service: &str| {
+        signal(holder, libc::SIGSTOP);
+        signal(learner, libc::SIGTERM);
+        learner.wait();
+        let segment = dynamic_segment(&shm, service, MessagingPattern::RequestResponse)
+            .unwrap()
+            .unwrap_or_else(|| panic!("the {service} service's dynamic segment, kept by the frozen actor"));
+        // The first 8 bytes are iceoryx2's version stamp: garbage there is
+        // refused as a version mismatch; past it, iceoryx2 trusts what it reads.
+        let mut bytes = std::fs::read(&segment).unwrap();
+        bytes[8..].fill(0xa5);
+        std::fs::write(&segment, bytes).unwrap();
+        segment
+    };
     let (mut learner, url) = serve(&root, &["--shm", &shm], &[], "1");
     let mut first = actor(&root, "first", &["--shm", &shm], &[]);
     wait_for(&url, "the shm actor delivering", &learner, |s| accepted(s) >= 3);
-    learner.kill();
-    first.kill();
-    let segment = dynamic_segment(&shm, "join", MessagingPattern::RequestResponse)
-        .unwrap()
-        .expect("the join service's dynamic segment outlives its SIGKILLed users");
-    // The first 8 bytes are iceoryx2's version stamp: garbage there is
-    // refused as a version mismatch; past it, iceoryx2 trusts what it reads.
-    let mut bytes = std::fs::read(&segment).unwrap();
-    bytes[8..].fill(0xa5);
-    std::fs::write(&segment, bytes).unwrap();
+    let segment = damage(&mut learner, &first, "join");
     let (mut learner, url) = serve(&root, &["--shm", &shm, "--resume"], &[], "2");
+    // Once the repair is done (the services are up): an actor's probe racing
+    // the learner's could see its half-made services.
+    let deadline = Instant::now() + PATIENCE;
+    while !learner.log().contains("actors on this host join with") {
+        assert!(Instant::now() < deadline, "the learner never served shm:\n{}", learner.log());
+        std::thread::sleep(Duration::from_millis(20));
+    }
     let mut second = actor(&root, "second", &["--shm", &shm], &[]);
     wait_for(&url, "an shm actor delivering after the repair", &learner, |s| {
         actor_named(s, "second").is_some_and(|a| a.episodes >= 2)
     });
     let log = learner.log();
     assert!(log.contains("services are damaged") && log.contains(&segment.display().to_string()), "{log}");
-    // The actor's side: it starts first, beside a damaged episodes service.
-    learner.kill();
-    second.kill();
-    let segment = dynamic_segment(&shm, "episodes", MessagingPattern::RequestResponse).unwrap().unwrap();
-    let mut bytes = std::fs::read(&segment).unwrap();
-    bytes[8..].fill(0xa5);
-    std::fs::write(&segment, bytes).unwrap();
+    first.kill();
+    let segment = damage(&mut learner, &second, "episodes");
     let third = actor(&root, "third", &["--shm", &shm], &[]);
     let deadline = Instant::now() + PATIENCE;
     while !third.log().contains("services are damaged") {
@@ -553,6 +572,7 @@ fn a_damaged_dynamic_segment_is_found_by_a_probe_and_the_services_made_anew() {
         std::thread::sleep(Duration::from_millis(50));
     }
     assert!(third.log().contains(&segment.display().to_string()), "{}", third.log());
+    second.kill();
     let (learner, url) = serve(&root, &["--shm", &shm, "--resume"], &[], "3");
     wait_for(&url, "the actor that found the damage delivering", &learner, |s| {
         actor_named(s, "third").is_some_and(|a| a.episodes >= 2)

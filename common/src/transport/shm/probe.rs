@@ -101,11 +101,23 @@ fn probe(run: &str) -> Result<(), ShmError> {
 }
 
 /// Runs `exe` as a probe of run `run`'s services. If it crashes, removes
-/// the services' files and returns them (empty if the probe ended well).
+/// the services' files and returns them, with those the crashed probe
+/// removed itself (empty if the probe ended well).
 /// An `exe` that cannot be started, or a probe that hangs, is warned about
 /// and the caller goes on unprobed.
 pub fn probe_and_repair(exe: &Path, run: &str) -> Result<Vec<PathBuf>, ShmError> {
     let names = Names::new(run)?;
+    // Named before the probe runs, with their inodes: a probe that panics
+    // may remove some of them itself as it unwinds, and a learner may make
+    // the services anew meanwhile (its files are then not the damaged ones).
+    let files: Vec<(PathBuf, u64)> = services(&names)
+        .into_iter()
+        .flat_map(|(name, pattern)| {
+            let file = static_config_file(name, pattern);
+            dynamic_segment_of(&file).into_iter().chain([file])
+        })
+        .filter_map(|p| inode(&p).map(|i| (p, i)))
+        .collect();
     let spawned = Command::new(exe)
         .env(PROBE_ENV, run)
         .env("IOX2_LOG_LEVEL", "Fatal")
@@ -138,24 +150,32 @@ pub fn probe_and_repair(exe: &Path, run: &str) -> Result<Vec<PathBuf>, ShmError>
             }
         }
     };
-    let mut removed = Vec::new();
-    for (name, pattern) in services(&names) {
-        let file = static_config_file(name, pattern);
-        let segment = dynamic_segment_of(&file);
-        for path in segment.into_iter().chain([file]) {
-            match std::fs::remove_file(&path) {
+    let (mut removed, mut gone) = (Vec::new(), Vec::new());
+    for (path, before) in files {
+        match inode(&path) {
+            None => gone.push(path),
+            // Made anew since (by a learner starting beside this process).
+            Some(now) if now != before => {}
+            Some(_) => match std::fs::remove_file(&path) {
                 Ok(()) => removed.push(path),
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => gone.push(path),
                 Err(e) => tracing::error!("shm: damaged service file {} cannot be removed: {e}", path.display()),
-            }
+            },
         }
     }
-    let list: Vec<String> = removed.iter().map(|p| p.display().to_string()).collect();
-    tracing::warn!(
-        "shm: run {run}'s services are damaged (a probe that opened them crashed: {ended}): removed {}",
-        if list.is_empty() { "nothing".to_string() } else { list.join(", ") }
-    );
+    let list = |paths: &[PathBuf]| paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ");
+    let mut what = if removed.is_empty() { "removed nothing".to_string() } else { format!("removed {}", list(&removed)) };
+    if !gone.is_empty() {
+        what += &format!("; the probe's own clean-up removed {}", list(&gone));
+    }
+    tracing::warn!("shm: run {run}'s services are damaged (a probe that opened them crashed: {ended}): {what}");
+    removed.extend(gone);
     Ok(removed)
+}
+
+fn inode(path: &Path) -> Option<u64> {
+    use std::os::unix::fs::MetadataExt;
+    std::fs::metadata(path).ok().map(|m| m.ino())
 }
 
 /// The dynamic segment of run `run`'s service `service` (as in
