@@ -93,12 +93,12 @@ impl NetworkDriver {
         self.steps += 1;
         self.stopped.clear();
         self.stopped.extend(env.outcomes().iter().map(|o| o.stopped()));
+        // Out of `self` for the step (which borrows it whole), then back.
         let stopped = std::mem::take(&mut self.stopped);
-        let state = self.state.take().expect("reset before q_values");
+        let state = self.state.clone().expect("reset before q_values");
         let stepped = self.step_at(env.positions(), env.goals(), env.arrived(), &stopped, index, &state);
         self.stopped = stopped;
-        let next = stepped?;
-        self.state = Some(next);
+        self.state = Some(stepped?);
         Ok(&self.q)
     }
 

@@ -76,10 +76,7 @@ impl Inheritance {
         let cells = env.grid().num_cells();
         self.priority.clear();
         self.priority.extend(env.positions().iter().enumerate().map(|(i, &s)| dist.get(i, s) as f64 / cells as f64));
-        self.occupied_now.clear();
-        self.occupied_now.resize(cells, NONE);
-        self.occupied_next.clear();
-        self.occupied_next.resize(cells, NONE);
+        self.size_for(env);
     }
 
     /// Plans one conflict-free joint step with `prefs` and writes it into
@@ -87,13 +84,7 @@ impl Inheritance {
     /// gains 1, one on its goal drops to its fractional part).
     pub(crate) fn step(&mut self, env: &Env, prefs: &mut dyn Preferences, actions: &mut [Action]) {
         let k = env.num_agents();
-        self.from.clear();
-        self.from.extend_from_slice(env.positions());
-        self.to.clear();
-        self.to.resize(k, NONE);
-        for (i, &v) in self.from.iter().enumerate() {
-            self.occupied_now[v as usize] = i as u32;
-        }
+        self.begin(env.positions());
         self.order.clear();
         self.order.extend(0..k);
         let priority = &self.priority;
@@ -136,14 +127,7 @@ impl Inheritance {
         prefs: &mut dyn Preferences,
         next: &mut Vec<Cell>,
     ) -> bool {
-        let k = from.len();
-        self.from.clear();
-        self.from.extend_from_slice(from);
-        self.to.clear();
-        self.to.resize(k, NONE);
-        for (i, &v) in from.iter().enumerate() {
-            self.occupied_now[v as usize] = i as u32;
-        }
+        self.begin(from);
         let mut ok = true;
         for &(i, v) in fixed {
             let j = self.occupied_now[v as usize];
@@ -164,15 +148,27 @@ impl Inheritance {
                 }
             }
         }
-        for i in 0..k {
-            self.occupied_now[self.from[i] as usize] = NONE;
-            if self.to[i] != NONE {
-                self.occupied_next[self.to[i] as usize] = NONE;
+        for (&v, &u) in self.from.iter().zip(&self.to) {
+            self.occupied_now[v as usize] = NONE;
+            if u != NONE {
+                self.occupied_next[u as usize] = NONE;
             }
         }
         next.clear();
         next.extend_from_slice(&self.to);
         ok
+    }
+
+    /// Starts planning one step from `from`: nobody has a next cell yet,
+    /// and each agent stands on its cell.
+    fn begin(&mut self, from: &[Cell]) {
+        self.from.clear();
+        self.from.extend_from_slice(from);
+        self.to.clear();
+        self.to.resize(from.len(), NONE);
+        for (i, &v) in from.iter().enumerate() {
+            self.occupied_now[v as usize] = i as u32;
+        }
     }
 
     /// Sizes the cell maps for `env`'s grid, priorities left alone (LaCAM
