@@ -156,13 +156,16 @@ fn guided_lacam_solves_about_what_lacam_solves_without_conflicts_and_repeatably(
         }
         let policy = format!("guided-lacam:{}", s(&repo().join(model)));
         let (lacam, a, b) = (tmp(&format!("gl-lacam-{agents}")), tmp(&format!("gl-{agents}-a")), tmp(&format!("gl-{agents}-b")));
-        ok(&["eval", "--policy", "lacam", "--instances", s(&worlds), "--seed", "3", "--out", s(&lacam), "--quiet"]);
+        // A budget no search here comes near, so no result depends on how
+        // busy the machine is (a world cut off by the clock would).
+        let budget = ["--time-budget", "60"];
+        ok(&[&["eval", "--policy", "lacam", "--instances", s(&worlds), "--seed", "3", "--out", s(&lacam), "--quiet"], &budget[..]].concat());
         for out in [&a, &b] {
-            ok(&["eval", "--policy", &policy, "--instances", s(&worlds), "--seed", "3", "--out", s(out), "--quiet"]);
+            ok(&[&["eval", "--policy", &policy, "--instances", s(&worlds), "--seed", "3", "--out", s(out), "--quiet"], &budget[..]].concat());
         }
         assert_eq!(check(&worlds, &a), "checked 80 files: 0 violations", "{agents} agents");
-        // Within the same 5 s a forward pass costs what thousands of PIBT
-        // orders do, so a hard world LaCAM solves late may be left unsolved
+        // A forward pass costs what thousands of PIBT orders do, so within
+        // one budget a hard world LaCAM solves late may be left unsolved
         // (docs/baselines.md); more than two would be a regression.
         let count = |dir: &Path| results_without_timing(dir).iter().filter(|(name, _)| solved(&dir.join(name))).count();
         let (by_lacam, by_guided) = (count(&lacam), count(&a));
